@@ -1,0 +1,28 @@
+"""Shared test set-up.
+
+Four simulated CPU devices are requested before JAX starts so the data-parallel tests can run on a
+CPU-only machine; everything else runs on device 0 as usual.
+"""
+
+import jax
+
+jax.config.update("jax_num_cpu_devices", 4)
+
+import pathlib  # noqa: E402
+
+import pytest  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+FIXTURES = ROOT / "tests" / "fixtures"
+
+
+@pytest.fixture
+def x64():
+    """Run the test body with float64 enabled (gradient checks and numerical references)."""
+    with jax.enable_x64(True):
+        yield
+
+
+@pytest.fixture(scope="session")
+def fixtures_dir():
+    return FIXTURES
