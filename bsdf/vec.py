@@ -1,0 +1,134 @@
+"""Numerically safe vector math, in one place.
+
+Every helper here is finite in value *and* gradient (first and second order) for every finite
+input, including zero vectors and zero arguments, so the shader never makes NaN/inf in the backward
+pass. The pattern is the "double where": the unsafe operation only ever sees a benign argument and
+the outer `jnp.where` picks the intended value, so the discarded branch adds an exact zero gradient.
+
+All vector helpers work on the last axis and keep it (`[..., 3] -> [..., 1]`), so results broadcast
+against per-channel arrays without reshaping.
+"""
+
+import jax.numpy as jnp
+from jax import lax
+
+# Squared lengths below this count as zero vectors: |x| < 1e-10 has no usable direction.
+_TINY_SQUARED_LENGTH = 1e-20
+
+
+def dot(a, b):
+    """Dot product over the last axis.
+
+    Args:
+        a: [..., N] array.
+        b: [..., N] array (broadcast against `a`).
+
+    Returns:
+        [..., 1] array.
+    """
+    return jnp.sum(a * b, axis=-1, keepdims=True)
+
+
+def clamped_dot(a, b):
+    """`max(a . b, 0)`: the cosine of an angle, zero below the horizon.
+
+    Args:
+        a: [..., N] array.
+        b: [..., N] array (broadcast against `a`).
+
+    Returns:
+        [..., 1] array, >= 0.
+    """
+    return jnp.maximum(dot(a, b), 0.0)
+
+
+def squared_length(x):
+    """`|x|^2` over the last axis.
+
+    Args:
+        x: [..., N] array.
+
+    Returns:
+        [..., 1] array.
+    """
+    return dot(x, x)
+
+
+def safe_rsqrt(x):
+    """`1 / sqrt(x)` for x > 0, and 0 where x is (numerically) zero or negative.
+
+    Args:
+        x: array.
+
+    Returns:
+        array of the same shape; finite value and gradients everywhere.
+    """
+    positive = x > _TINY_SQUARED_LENGTH
+    return jnp.where(positive, lax.rsqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
+def safe_normalize(x):
+    """`x / |x|` over the last axis; a zero vector maps to the zero vector.
+
+    Args:
+        x: [..., N] array.
+
+    Returns:
+        [..., N] array of unit length, or zeros where `|x|` is (numerically) zero.
+    """
+    return x * safe_rsqrt(squared_length(x))
+
+
+def safe_normalize_and_inverse_square(x):
+    """`x / |x|` and `1 / |x|^2` from one reciprocal square root (a point light's wi and falloff).
+
+    Args:
+        x: [..., N] array.
+
+    Returns:
+        (unit, inverse_square): [..., N] unit vectors and [..., 1] `1/|x|^2`; both zero where
+        `|x|` is (numerically) zero.
+    """
+    inverse_length = safe_rsqrt(squared_length(x))
+    return x * inverse_length, inverse_length * inverse_length
+
+
+def safe_sqrt(x):
+    """`sqrt(max(x, 0))` with a zero (not infinite) gradient at and below 0.
+
+    Args:
+        x: array.
+
+    Returns:
+        array of the same shape.
+    """
+    positive = x > 0.0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
+def safe_div(numerator, denominator):
+    """`numerator / denominator`, and 0 where the denominator is exactly 0.
+
+    Args:
+        numerator: array.
+        denominator: array (broadcast against `numerator`).
+
+    Returns:
+        the broadcast quotient; finite value and gradients wherever the inputs are finite.
+    """
+    nonzero = denominator != 0.0
+    return jnp.where(nonzero, numerator / jnp.where(nonzero, denominator, 1.0), 0.0)
+
+
+def safe_pow(x, exponent):
+    """`max(x, 0) ** exponent` for exponent > 0, with finite gradients at 0 (e.g. the sRGB curve).
+
+    Args:
+        x: array.
+        exponent: positive Python float or array (broadcast against `x`).
+
+    Returns:
+        array of the broadcast shape; 0 where x <= 0.
+    """
+    positive = x > 0.0
+    return jnp.where(positive, jnp.power(jnp.where(positive, x, 1.0), exponent), 0.0)
