@@ -1,0 +1,469 @@
+"""Neural-network layers as ``(init, apply)`` pairs of pure functions, channels-last.
+
+Params are plain dicts of arrays. Every ``*_init`` follows torch's default initialisation, and
+every apply function reproduces the matching torch operator (``nn.Conv2d``, ``nn.GroupNorm``,
+``nn.Linear``, ``nn.LayerNorm``, ``nn.MultiheadAttention``, ``F.interpolate``) so that torch
+weights convert one to one.
+All functions run in float32 and float64 and under ``jit`` / ``vmap`` / ``grad``.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from hafmat_jax.errors import InputError
+
+# Keys torch's MultiheadAttention would call in_proj (q, k, v) and out_proj.
+MHA_PROJECTIONS = ("q", "k", "v", "out")
+BICUBIC_A = -0.75
+
+
+# --------------------------------------------------------------------------------------------------
+# Initialisation helpers (torch defaults).
+
+
+def _uniform(key, shape, bound, dtype):
+    return jax.random.uniform(key, shape, dtype, minval=-bound, maxval=bound)
+
+
+def _kaiming_uniform_bound(fan_in):
+    """torch's ``kaiming_uniform_(a=sqrt(5))`` bound, which reduces to ``1 / sqrt(fan_in)``."""
+    gain = math.sqrt(2.0 / (1.0 + 5.0))
+    return gain * math.sqrt(3.0 / fan_in)
+
+
+# --------------------------------------------------------------------------------------------------
+# Convolution.
+
+
+def conv2d_init(key, in_channels, out_channels, kernel_size=3, bias=True, dtype=jnp.float32):
+    """Initialises a 2-D convolution like ``torch.nn.Conv2d``.
+
+    Args:
+        key: PRNG key.
+        in_channels: input channels.
+        out_channels: output channels.
+        kernel_size: square kernel side k.
+        bias: whether to add a per-channel bias.
+        dtype: parameter dtype.
+
+    Returns:
+        ``{"w": [k, k, in, out] (HWIO), "b": [out]}`` (no ``"b"`` when ``bias`` is False).
+    """
+    if in_channels < 1 or out_channels < 1 or kernel_size < 1:
+        raise InputError(
+            "conv2d_init: channels and kernel_size must be positive, got "
+            f"in_channels={in_channels}, out_channels={out_channels}, kernel_size={kernel_size}"
+        )
+    fan_in = in_channels * kernel_size * kernel_size
+    bound = _kaiming_uniform_bound(fan_in)
+    key_w, key_b = jax.random.split(key)
+    params = {
+        "w": _uniform(key_w, (kernel_size, kernel_size, in_channels, out_channels), bound, dtype)
+    }
+    if bias:
+        params["b"] = _uniform(key_b, (out_channels,), 1.0 / math.sqrt(fan_in), dtype)
+    return params
+
+
+def conv2d(params, x, stride=1, padding=None):
+    """2-D convolution, ``torch.nn.Conv2d`` semantics (zero padding on both sides).
+
+    Args:
+        params: ``{"w": [k, k, in, out], "b": [out]}`` (bias optional).
+        x: [B, H, W, in].
+        stride: the same stride along H and W.
+        padding: zeros added on *each* side of H and W; None means ``k // 2`` (torch's
+            ``padding=k//2``). This is symmetric at every stride, unlike XLA's "SAME".
+
+    Returns:
+        [B, H', W', out] with ``H' = (H + 2 padding - k) // stride + 1`` (likewise W').
+    """
+    weight = params["w"]
+    kernel_size, _, in_channels, _ = weight.shape
+    if x.ndim != 4 or x.shape[-1] != in_channels:
+        raise InputError(
+            f"conv2d: expected input [B, H, W, {in_channels}], got shape {tuple(x.shape)}"
+        )
+    if padding is None:
+        padding = kernel_size // 2
+    pad = ((padding, padding), (padding, padding))
+    y = lax.conv_general_dilated(
+        x,
+        weight.astype(x.dtype),
+        window_strides=(stride, stride),
+        padding=pad,
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
+    if "b" in params:
+        y = y + params["b"].astype(y.dtype)
+    return y
+
+
+# --------------------------------------------------------------------------------------------------
+# Normalisation.
+
+
+def group_norm_init(channels, dtype=jnp.float32):
+    """Initialises GroupNorm's affine parameters like torch: scale 1, bias 0.
+
+    Args:
+        channels: C.
+        dtype: parameter dtype.
+
+    Returns:
+        ``{"scale": [C], "bias": [C]}``.
+    """
+    return {"scale": jnp.ones((channels,), dtype), "bias": jnp.zeros((channels,), dtype)}
+
+
+def _per_group_mean(per_channel_sum, groups, count):
+    """Reduces per-channel sums [B, C] to per-group means broadcast back to channels [B, C]."""
+    batch, channels = per_channel_sum.shape
+    group_sum = per_channel_sum.reshape(batch, groups, channels // groups).sum(axis=-1)
+    group_mean = group_sum / count
+    return jnp.repeat(group_mean, channels // groups, axis=-1)
+
+
+def group_norm(params, x, groups=32, eps=1e-5):
+    """Group normalisation, ``torch.nn.GroupNorm(groups, C, eps)`` semantics.
+
+    Statistics come from per-channel sums over the spatial axes (first of x, then of the squared
+    deviations from the group mean), reduced per group: no 5-D reshape of the activations, and the
+    two-pass variance avoids the cancellation of ``E[x^2] - E[x]^2`` in float32.
+
+    Args:
+        params: ``{"scale": [C], "bias": [C]}``.
+        x: [B, ..., C] (usually [B, H, W, C]); C must be divisible by ``groups``.
+        groups: number of channel groups.
+        eps: added to the (biased) variance.
+
+    Returns:
+        An array of x's shape.
+    """
+    channels = x.shape[-1]
+    if x.ndim < 2 or channels % groups != 0:
+        raise InputError(
+            f"group_norm: channels ({channels}) of input shape {tuple(x.shape)} must be divisible "
+            f"by groups ({groups})"
+        )
+    spatial_axes = tuple(range(1, x.ndim - 1))
+    count = math.prod(x.shape[1:-1]) * (channels // groups)
+    broadcast = (x.shape[0],) + (1,) * len(spatial_axes) + (channels,)
+    mean = _per_group_mean(x.sum(axis=spatial_axes), groups, count).reshape(broadcast)
+    centred = x - mean
+    variance = _per_group_mean((centred * centred).sum(axis=spatial_axes), groups, count)
+    inverse_std = lax.rsqrt(variance + eps).reshape(broadcast)
+    return centred * inverse_std * params["scale"].astype(x.dtype) + params["bias"].astype(x.dtype)
+
+
+def layer_norm_init(dim, dtype=jnp.float32):
+    """Initialises LayerNorm's affine parameters like torch: scale 1, bias 0.
+
+    Args:
+        dim: size of the normalised (last) axis.
+        dtype: parameter dtype.
+
+    Returns:
+        ``{"scale": [dim], "bias": [dim]}``.
+    """
+    return {"scale": jnp.ones((dim,), dtype), "bias": jnp.zeros((dim,), dtype)}
+
+
+def layer_norm(params, x, eps=1e-5):
+    """Layer normalisation over the last axis, ``torch.nn.LayerNorm(dim, eps)`` semantics.
+
+    Args:
+        params: ``{"scale": [dim], "bias": [dim]}``.
+        x: [..., dim].
+        eps: added to the (biased) variance.
+
+    Returns:
+        An array of x's shape.
+    """
+    mean = x.mean(axis=-1, keepdims=True)
+    centred = x - mean
+    variance = (centred * centred).mean(axis=-1, keepdims=True)
+    normalised = centred * lax.rsqrt(variance + eps)
+    return normalised * params["scale"].astype(x.dtype) + params["bias"].astype(x.dtype)
+
+
+# --------------------------------------------------------------------------------------------------
+# Dense layers and attention.
+
+
+def linear_init(key, in_features, out_features, bias=True, dtype=jnp.float32):
+    """Initialises a dense layer like ``torch.nn.Linear``.
+
+    Args:
+        key: PRNG key.
+        in_features: input size.
+        out_features: output size.
+        bias: whether to add a bias.
+        dtype: parameter dtype.
+
+    Returns:
+        ``{"w": [in, out], "b": [out]}`` (no ``"b"`` when ``bias`` is False). Note ``w`` is the
+        transpose of torch's ``weight``.
+    """
+    if in_features < 1 or out_features < 1:
+        raise InputError(
+            f"linear_init: features must be positive, got in_features={in_features}, "
+            f"out_features={out_features}"
+        )
+    bound = _kaiming_uniform_bound(in_features)
+    key_w, key_b = jax.random.split(key)
+    params = {"w": _uniform(key_w, (in_features, out_features), bound, dtype)}
+    if bias:
+        params["b"] = _uniform(key_b, (out_features,), 1.0 / math.sqrt(in_features), dtype)
+    return params
+
+
+def linear(params, x):
+    """Dense layer ``x @ w + b``.
+
+    Args:
+        params: ``{"w": [in, out], "b": [out]}`` (bias optional).
+        x: [..., in].
+
+    Returns:
+        [..., out].
+    """
+    weight = params["w"]
+    if x.shape[-1] != weight.shape[0]:
+        raise InputError(
+            f"linear: expected input [..., {weight.shape[0]}], got shape {tuple(x.shape)}"
+        )
+    y = jnp.matmul(x, weight.astype(x.dtype))
+    if "b" in params:
+        y = y + params["b"].astype(y.dtype)
+    return y
+
+
+def gelu(x):
+    """Exact GELU ``x * Phi(x)`` (erf form, torch's default ``nn.GELU()``)."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+def mha_init(key, dim, kv_dim=None, dtype=jnp.float32):
+    """Initialises attention like ``torch.nn.MultiheadAttention(dim, heads, kdim=vdim=kv_dim)``.
+
+    torch initialises the in-projections with Xavier-uniform and zero biases, and the out-projection
+    with Linear's default weight and a zero bias; this does the same.
+
+    Args:
+        key: PRNG key.
+        dim: model (query and output) width.
+        kv_dim: width of the key/value input; None means ``dim``.
+        dtype: parameter dtype.
+
+    Returns:
+        ``{"q": linear, "k": linear, "v": linear, "out": linear}`` with weights [in, dim].
+    """
+    kv_dim = dim if kv_dim is None else kv_dim
+    key_q, key_k, key_v, key_out = jax.random.split(key, 4)
+    if kv_dim == dim:
+        # torch draws one fused [3 dim, dim] in_proj_weight: Xavier fans are (dim, 3 dim).
+        xavier = math.sqrt(6.0 / (dim + 3 * dim))
+        bounds = (xavier, xavier, xavier)
+    else:
+        bounds = (
+            math.sqrt(6.0 / (dim + dim)),
+            math.sqrt(6.0 / (kv_dim + dim)),
+            math.sqrt(6.0 / (kv_dim + dim)),
+        )
+    in_sizes = (dim, kv_dim, kv_dim)
+    params = {}
+    for name, sub_key, in_size, bound in zip(
+        ("q", "k", "v"), (key_q, key_k, key_v), in_sizes, bounds, strict=True
+    ):
+        params[name] = {
+            "w": _uniform(sub_key, (in_size, dim), bound, dtype),
+            "b": jnp.zeros((dim,), dtype),
+        }
+    out = linear_init(key_out, dim, dim, dtype=dtype)
+    params["out"] = {"w": out["w"], "b": jnp.zeros((dim,), dtype)}
+    return params
+
+
+def mha(params, query, key_value, heads=8):
+    """Multi-head attention, ``torch.nn.MultiheadAttention(batch_first=True)`` semantics (eq. 8).
+
+    ``softmax(Q K^T / sqrt(d_head)) V`` per head, with separate in-projections of the query and the
+    key/value input, then the out-projection. No residual (the caller decides).
+
+    Args:
+        params: ``{"q", "k", "v", "out"}`` linear params (see ``mha_init``).
+        query: [B, Lq, dim].
+        key_value: [B, Lk, kv_dim] (keys and values come from the same input).
+        heads: number of heads; must divide dim.
+
+    Returns:
+        [B, Lq, dim].
+    """
+    dim = params["q"]["w"].shape[1]
+    if dim % heads != 0:
+        raise InputError(f"mha: width {dim} must be divisible by heads ({heads})")
+    if query.ndim != key_value.ndim or query.shape[:-2] != key_value.shape[:-2]:
+        raise InputError(
+            f"mha: query {tuple(query.shape)} and key_value {tuple(key_value.shape)} must share "
+            "their batch axes"
+        )
+    head_dim = dim // heads
+
+    def split_heads(tokens):
+        return tokens.reshape(*tokens.shape[:-1], heads, head_dim)
+
+    queries = split_heads(linear(params["q"], query))
+    keys = split_heads(linear(params["k"], key_value))
+    values = split_heads(linear(params["v"], key_value))
+    scores = jnp.einsum("...qhd,...khd->...hqk", queries, keys) / math.sqrt(head_dim)
+    weights = jax.nn.softmax(scores, axis=-1)
+    attended = jnp.einsum("...hqk,...khd->...qhd", weights, values)
+    return linear(params["out"], attended.reshape(*attended.shape[:-2], dim))
+
+
+# --------------------------------------------------------------------------------------------------
+# Resizing (F.interpolate on axes -3 and -2), as static gathers with per-output weights.
+#
+# The source coordinates are computed in numpy in the input's dtype, exactly as torch computes them
+# (float32 for float32 tensors, float64 for float64), so that the chosen taps agree bit for bit.
+
+
+def _source_scale(in_size, out_size, dtype):
+    return dtype.type(in_size) / dtype.type(out_size)
+
+
+def _linear_taps(in_size, out_size, dtype):
+    """Two-tap indices and weights [out, 2] of bilinear resampling with align_corners=False."""
+    scale = _source_scale(in_size, out_size, dtype)
+    half = dtype.type(0.5)
+    source = scale * (np.arange(out_size, dtype=dtype) + half) - half
+    source = np.maximum(source, dtype.type(0))
+    lower = np.minimum(np.floor(source).astype(np.int64), in_size - 1)
+    upper = np.minimum(lower + 1, in_size - 1)
+    frac = (source - lower.astype(dtype)).astype(dtype)
+    indices = np.stack([lower, upper], axis=-1)
+    weights = np.stack([dtype.type(1) - frac, frac], axis=-1)
+    return indices, weights
+
+
+def _nearest_taps(in_size, out_size, dtype):
+    """One-tap indices [out, 1] of torch's legacy "nearest" mode (floor of ``dst * in/out``)."""
+    if out_size == in_size:
+        indices = np.arange(out_size)
+    elif out_size == 2 * in_size:
+        indices = np.arange(out_size) // 2
+    else:
+        # torch computes this product in float32 whatever the tensor dtype.
+        scale = np.float32(in_size) / np.float32(out_size)
+        product = np.arange(out_size, dtype=np.float32) * scale
+        indices = np.minimum(np.floor(product).astype(np.int64), in_size - 1)
+    return indices[:, None], np.ones((out_size, 1), dtype)
+
+
+def _cubic_weights(frac, a):
+    """Keys cubic-convolution weights of the four taps at offsets -1, 0, 1, 2 for fraction t."""
+    one = frac.dtype.type(1)
+
+    def near(x):  # |x| <= 1
+        return ((a + 2) * x - (a + 3)) * x * x + one
+
+    def far(x):  # 1 < |x| < 2
+        return ((a * x - 5 * a) * x + 8 * a) * x - 4 * a
+
+    return np.stack([far(frac + one), near(frac), near(one - frac), far(2 * one - frac)], axis=-1)
+
+
+def _cubic_taps(in_size, out_size, dtype):
+    """Four-tap indices and weights [out, 4] of bicubic resampling with align_corners=False."""
+    scale = _source_scale(in_size, out_size, dtype)
+    half = dtype.type(0.5)
+    source = scale * (np.arange(out_size, dtype=dtype) + half) - half  # not clamped for cubic
+    base = np.minimum(np.floor(source).astype(np.int64), in_size - 1)
+    frac = np.clip(source - base.astype(dtype), dtype.type(0), dtype.type(1)).astype(dtype)
+    offsets = np.arange(-1, 3)
+    indices = np.clip(base[:, None] + offsets[None, :], 0, in_size - 1)
+    weights = _cubic_weights(frac, dtype.type(BICUBIC_A)).astype(dtype)
+    return indices, weights
+
+
+def _resample_axis(x, axis, out_size, taps_fn):
+    """Resamples x along one axis with the taps [out, T] that ``taps_fn`` returns."""
+    in_size = x.shape[axis]
+    if (
+        out_size == in_size
+    ):  # every mode is then the identity (cubic weights are exactly 0, 1, 0, 0)
+        return x
+    dtype = np.dtype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else np.dtype(np.float32)
+    indices, weights = taps_fn(in_size, out_size, dtype)
+    num_taps = indices.shape[1]
+    axis = axis % x.ndim
+    gathered = jnp.take(x, jnp.asarray(indices.reshape(-1)), axis=axis)
+    if num_taps == 1:
+        return gathered
+    gathered = gathered.reshape(*x.shape[:axis], out_size, num_taps, *x.shape[axis + 1 :])
+    weight_shape = (out_size, num_taps) + (1,) * (x.ndim - axis - 1)
+    weights = jnp.asarray(weights.reshape(weight_shape), dtype=x.dtype)
+    return (gathered * weights).sum(axis=axis + 1)
+
+
+def _check_resize(name, x, height, width):
+    if x.ndim < 3 or height < 1 or width < 1:
+        raise InputError(
+            f"{name}: expected input [..., H, W, C] and a positive size, got shape "
+            f"{tuple(x.shape)} and size ({height}, {width})"
+        )
+
+
+def resize_bilinear(x, height, width):
+    """Bilinear resize, ``F.interpolate(mode="bilinear", align_corners=False, antialias=False)``.
+
+    Args:
+        x: [B, H, W, C] (any leading axes).
+        height: output H'.
+        width: output W'.
+
+    Returns:
+        [B, height, width, C].
+    """
+    _check_resize("resize_bilinear", x, height, width)
+    x = _resample_axis(x, -3, height, _linear_taps)
+    return _resample_axis(x, -2, width, _linear_taps)
+
+
+def resize_nearest(x, height, width):
+    """Nearest-neighbour resize, ``F.interpolate(mode="nearest")`` (floor of ``i * in / out``).
+
+    Args:
+        x: [B, H, W, C] (any leading axes).
+        height: output H'.
+        width: output W'.
+
+    Returns:
+        [B, height, width, C].
+    """
+    _check_resize("resize_nearest", x, height, width)
+    x = _resample_axis(x, -3, height, _nearest_taps)
+    return _resample_axis(x, -2, width, _nearest_taps)
+
+
+def resize_bicubic(x, height, width):
+    """Bicubic resize, ``F.interpolate(mode="bicubic", align_corners=False)`` with A = -0.75.
+
+    Taps beyond the border repeat the edge pixel, as in torch.
+
+    Args:
+        x: [B, H, W, C] (any leading axes).
+        height: output H'.
+        width: output W'.
+
+    Returns:
+        [B, height, width, C].
+    """
+    _check_resize("resize_bicubic", x, height, width)
+    x = _resample_axis(x, -3, height, _cubic_taps)
+    return _resample_axis(x, -2, width, _cubic_taps)
