@@ -1,0 +1,170 @@
+"""The paper's Table 1 and Table 2 columns (DESIGN §8).
+
+Masked PSNR on the stored [0, 1] encodings (relit images sRGB, clamped), per image, then the mean
+over images. Columns: N D R S SSS | Point Real_1..4 Syn | Mean Material, Mean Relit, Total.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import pathlib
+from collections.abc import Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+from skimage.metrics import peak_signal_noise_ratio
+
+import bsdf
+from hafmat_jax.errors import InputError
+from hafmat_jax.relight import RELIT_CONDITIONS, render_srgb
+
+#: Material columns of Table 1 -> the map they score.
+MATERIAL_COLUMNS = {"N": "normal", "D": "diffuse", "R": "roughness", "S": "specular", "SSS": "sss"}
+#: Relit columns of Table 1 -> the stored relit image they score.
+RELIT_COLUMNS = {column: f"relit_{name}" for name, column in RELIT_CONDITIONS.items()}
+SUMMARY_COLUMNS = ("Mean Material", "Mean Relit", "Total")
+COLUMNS = (*MATERIAL_COLUMNS, *RELIT_COLUMNS, *SUMMARY_COLUMNS)
+
+#: PSNR of identical images is infinite; cap it so means stay finite (MSE floor 1e-10).
+PSNR_CAP = 100.0
+
+
+def masked_psnr(reference: np.ndarray, estimate: np.ndarray, mask: np.ndarray) -> float:
+    """PSNR in dB over the masked pixels of two [0, 1] images (data range 1), capped at PSNR_CAP.
+
+    Args:
+      reference: [H, W, C] ground truth.
+      estimate: [H, W, C] prediction.
+      mask: [H, W, 1] or [H, W]; pixels with mask > 0.5 count.
+
+    Returns:
+      The PSNR of the masked pixels.
+    """
+    inside = np.asarray(mask).reshape(mask.shape[0], mask.shape[1]) > 0.5
+    if not inside.any():
+        raise InputError("masked PSNR of an empty mask")
+    ref = np.clip(np.asarray(reference, np.float64)[inside], 0.0, 1.0)
+    est = np.clip(np.asarray(estimate, np.float64)[inside], 0.0, 1.0)
+    if np.array_equal(ref, est):
+        return PSNR_CAP
+    return min(PSNR_CAP, float(peak_signal_noise_ratio(ref, est, data_range=1.0)))
+
+
+def relit_predictions(maps: Mapping[str, np.ndarray], mask, lights: Mapping[str, object]):
+    """Render predicted maps (stored encodings) under every relit condition of Table 1.
+
+    Args:
+      maps: the five maps, [B, H, W, C] in stored encodings.
+      mask: [B, H, W, 1].
+      lights: {"point": PointLights, "real_1": DirectionalLights, ...} (hafmat_jax.relight).
+
+    Returns:
+      {"relit_point": [B, H, W, 3] sRGB, ...}.
+    """
+    materials = bsdf.materials_from_encoded(
+        maps["normal"], maps["diffuse"], maps["roughness"], maps["specular"], maps["sss"]
+    )
+    return {
+        f"relit_{name}": np.asarray(render_srgb(materials, mask, lights[name])) for name in lights
+    }
+
+
+def score_batch(
+    predicted: Mapping[str, np.ndarray],
+    batch: Mapping[str, np.ndarray],
+    lights: Mapping[str, object],
+) -> list[dict[str, float]]:
+    """Per-image Table 1 columns of one batch.
+
+    Args:
+      predicted: the five predicted maps [B, H, W, C] in stored encodings.
+      batch: the ground truth: the five maps, `mask` and the stored `relit_*` images.
+      lights: the relit conditions, as hafmat_jax.relight.lights_from_meta gives them.
+
+    Returns:
+      One dict per image mapping every material and relit column to its PSNR.
+    """
+    relit = relit_predictions(predicted, batch["mask"], lights)
+    rows = []
+    for b in range(np.asarray(batch["mask"]).shape[0]):
+        mask = batch["mask"][b]
+        row = {
+            column: masked_psnr(batch[name][b], np.asarray(predicted[name][b]), mask)
+            for column, name in MATERIAL_COLUMNS.items()
+        }
+        for column, name in RELIT_COLUMNS.items():
+            row[column] = masked_psnr(batch[name][b], relit[name][b], mask)
+        rows.append(row)
+    return rows
+
+
+def summarise(per_image: Sequence[Mapping[str, float]]) -> dict[str, float]:
+    """Means over images, then Mean Material, Mean Relit and Total (mean of the two means)."""
+    if not per_image:
+        raise InputError("no images to evaluate")
+    summary = {
+        column: float(np.mean([row[column] for row in per_image]))
+        for column in (*MATERIAL_COLUMNS, *RELIT_COLUMNS)
+    }
+    summary["Mean Material"] = float(np.mean([summary[c] for c in MATERIAL_COLUMNS]))
+    summary["Mean Relit"] = float(np.mean([summary[c] for c in RELIT_COLUMNS]))
+    summary["Total"] = (summary["Mean Material"] + summary["Mean Relit"]) / 2
+    return summary
+
+
+def evaluate(
+    predict: Callable[[Mapping[str, np.ndarray]], Mapping[str, np.ndarray]],
+    batches: Iterable[Mapping[str, np.ndarray]],
+    lights: Mapping[str, object],
+) -> tuple[dict[str, float], list[dict[str, float]]]:
+    """Table 1 of a predictor over batches of a dataset split.
+
+    Args:
+      predict: batch -> the five maps in stored encodings.
+      batches: batches with the ground-truth maps, mask and relit images.
+      lights: the dataset's relit conditions.
+
+    Returns:
+      (summary, per_image): the Table 1 row and the per-image columns.
+    """
+    per_image: list[dict[str, float]] = []
+    for batch in batches:
+        per_image.extend(score_batch(predict(batch), batch, lights))
+    return summarise(per_image), per_image
+
+
+def format_table(rows: Mapping[str, Mapping[str, float]], title: str = "Table 1") -> str:
+    """An aligned text table like the paper's: one row per method, PSNR (dB) with 2 decimals."""
+    name_width = max([len("Method"), *(len(name) for name in rows)])
+    widths = [max(len(c), 6) for c in COLUMNS]
+    header = "  ".join(["Method".ljust(name_width), *(c.rjust(w) for c, w in zip(COLUMNS, widths))])
+    groups = (
+        f"{'':{name_width}}  {'Material (PSNR dB)':^{sum(widths[:5]) + 8}}  "
+        f"{'Relit (PSNR dB)':^{sum(widths[5:11]) + 10}}"
+    )
+    lines = [title, groups, header, "-" * len(header)]
+    for name, row in rows.items():
+        cells = [_cell(row.get(c), w) for c, w in zip(COLUMNS, widths)]
+        lines.append("  ".join([name.ljust(name_width), *cells]))
+    return "\n".join(lines)
+
+
+def _cell(value: float | None, width: int) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-".rjust(width)
+    return f"{value:.2f}".rjust(width)
+
+
+def write_results(path: str | pathlib.Path, rows: Mapping[str, Mapping[str, float]]) -> list[str]:
+    """Write a table as JSON at `path` and as CSV beside it (same stem); returns both paths."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"columns": list(COLUMNS), "rows": rows}, indent=2) + "\n")
+    csv_path = path.with_suffix(".csv")
+    with open(csv_path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["method", *COLUMNS])
+        for name, row in rows.items():
+            writer.writerow([name, *(f"{row[c]:.4f}" if c in row else "" for c in COLUMNS)])
+    return [str(path), str(csv_path)]
