@@ -1,0 +1,341 @@
+"""hafmat_jax.io: EXR/PNG round trips, the PNG scanline decoder, map encodings and bad-file errors.
+
+References are independent of the code under test: exact quantisation arithmetic, Pillow's own PNG
+encoder/decoder, filter encoders written here from the PNG spec, and closed-form sRGB values.
+"""
+
+import pathlib
+import struct
+import zlib
+
+import numpy as np
+import OpenEXR
+import pytest
+from PIL import Image
+
+from hafmat_jax import io
+from hafmat_jax.errors import InputError
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+HDRIS = sorted((ROOT / "assets" / "hdri").glob("*/*.exr"))
+
+
+def _random_image(shape, seed=0):
+    return np.random.default_rng(seed).random(shape).astype(np.float32)
+
+
+def _assert_input_error(path, call, *fragments):
+    """`call()` raises InputError with a one-line message naming `path` (and each fragment)."""
+    with pytest.raises(InputError) as caught:
+        call()
+    message = str(caught.value)
+    assert str(path) in message
+    assert "\n" not in message
+    for fragment in fragments:
+        assert fragment in message
+    return message
+
+
+# ------------------------------------------------------------------------------------------ EXR
+
+
+@pytest.mark.parametrize("shape", [(7, 9, 3), (7, 9, 4), (7, 9, 1), (7, 9)])
+def test_exr_float32_round_trip_is_bit_exact(tmp_path, shape):
+    image = _random_image(shape) * 100.0
+    path = tmp_path / "a.exr"
+    io.write_exr(path, image)
+    back = io.read_exr(path)
+    expected = image if len(shape) == 3 else image[..., None]
+    assert back.dtype == np.float32
+    assert back.shape == expected.shape
+    np.testing.assert_array_equal(back, expected)
+
+
+def test_exr_half_within_half_precision(tmp_path):
+    image = _random_image((5, 6, 3)) * 1000.0 + 1e-3
+    path = tmp_path / "half.exr"
+    io.write_exr(path, image, half=True)
+    back = io.read_exr(path)
+    assert back.dtype == np.float32
+    # float16 has an 11-bit significand: round-to-nearest error <= 2^-11 relative (normal range).
+    np.testing.assert_array_less(np.abs(back - image), image * 2.0**-11 + 1e-7)
+    with OpenEXR.File(str(path)) as exr_file:
+        assert exr_file.channels()["RGB"].pixels.dtype == np.float16
+
+
+def test_exr_negative_pixels_are_clamped_on_read(tmp_path):
+    image = _random_image((4, 5, 3)) - 0.5
+    path = tmp_path / "neg.exr"
+    io.write_exr(path, image)
+    np.testing.assert_array_equal(io.read_exr(path), np.maximum(image, 0.0))
+
+
+def test_exr_separate_channels_are_ordered_rgb(tmp_path):
+    image = _random_image((4, 5, 4))
+    path = tmp_path / "sep.exr"
+    planes = {name: np.ascontiguousarray(image[..., k]) for k, name in enumerate("RGBA")}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, planes) as exr_file:
+        exr_file.write(str(path))
+    np.testing.assert_array_equal(io.read_exr(path), image)
+
+
+@pytest.mark.parametrize("hdri", HDRIS[:1] + HDRIS[-1:], ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_vendored_hdri_loads_as_equirect(hdri):
+    env = io.read_exr(hdri)
+    height, width, channels = env.shape
+    assert (width, channels) == (2 * height, 3)
+    assert env.dtype == np.float32
+    assert env.min() >= 0.0 and np.all(np.isfinite(env)) and env.max() > 0.0
+
+
+def test_exr_nan_is_an_error(tmp_path):
+    image = _random_image((4, 4, 3))
+    image[1, 2, 0] = np.nan
+    path = tmp_path / "nan.exr"
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, {"RGB": image}) as exr_file:
+        exr_file.write(str(path))
+    _assert_input_error(path, lambda: io.read_exr(path), "NaN")
+    _assert_input_error(path, lambda: io.write_exr(path, image), "NaN")
+
+
+def test_exr_with_unknown_channel_layout_is_an_error(tmp_path):
+    path = tmp_path / "xy.exr"
+    planes = {"X": np.zeros((3, 3), np.float32), "Z": np.zeros((3, 3), np.float32)}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, planes) as exr_file:
+        exr_file.write(str(path))
+    _assert_input_error(path, lambda: io.read_exr(path), "channels")
+
+
+# ------------------------------------------------------------------------------------------ PNG
+
+
+@pytest.mark.parametrize("channels", [1, 2, 3, 4])
+def test_png_8bit_round_trip_is_exact_on_the_grid(tmp_path, channels):
+    levels = np.random.default_rng(channels).integers(0, 256, (6, 7, channels))
+    path = tmp_path / "a.png"
+    io.write_png(path, levels / 255.0)
+    back = io.read_image(path)
+    assert back.dtype == np.float32 and back.shape == levels.shape
+    np.testing.assert_array_equal(np.rint(back * 255.0), levels)
+    np.testing.assert_allclose(back, levels / 255.0, atol=1e-7)
+
+
+@pytest.mark.parametrize("channels", [1, 2, 3, 4])
+def test_png_16bit_round_trip_exact_to_1_over_65535(tmp_path, channels):
+    image = _random_image((9, 11, channels), seed=channels)
+    path = tmp_path / "a16.png"
+    io.write_png(path, image, bits=16)
+    back = io.read_image(path)
+    assert back.shape == image.shape
+    np.testing.assert_array_equal(
+        np.rint(back * 65535.0), np.rint(image.astype(np.float64) * 65535)
+    )
+    assert np.abs(back - image).max() <= 0.5 / 65535 + 1e-7
+
+
+def test_png_16bit_grey_from_pillow_matches_pillow(tmp_path):
+    levels = np.random.default_rng(3).integers(0, 65536, (13, 17)).astype(np.uint16)
+    path = tmp_path / "pillow16.png"
+    Image.fromarray(levels).save(path)
+    np.testing.assert_array_equal(np.rint(io.read_image(path)[..., 0] * 65535), levels)
+
+
+def test_png_write_clips_to_unit_range(tmp_path):
+    path = tmp_path / "clip.png"
+    io.write_png(path, np.array([[-0.5, 0.25, 2.0]], np.float32))
+    np.testing.assert_array_equal(np.rint(io.read_image(path)[0, :, 0] * 255), [0, 64, 255])
+
+
+def _filtered_scanlines(rows, kind, bytes_per_pixel):
+    """PNG filter `kind` applied to [H, stride] bytes, written from the spec (encoder side)."""
+    rows = rows.astype(np.int64)
+    above = np.vstack([np.zeros_like(rows[:1]), rows[:-1]])
+    left = np.hstack([np.zeros_like(rows[:, :bytes_per_pixel]), rows[:, :-bytes_per_pixel]])
+    corner = np.hstack([np.zeros_like(above[:, :bytes_per_pixel]), above[:, :-bytes_per_pixel]])
+    if kind == 0:
+        predictor = np.zeros_like(rows)
+    elif kind == 1:
+        predictor = left
+    elif kind == 2:
+        predictor = above
+    elif kind == 3:
+        predictor = (left + above) // 2
+    else:
+        estimate = left + above - corner
+        to_left, to_up, to_corner = (np.abs(estimate - v) for v in (left, above, corner))
+        predictor = np.where(
+            (to_left <= to_up) & (to_left <= to_corner),
+            left,
+            np.where(to_up <= to_corner, above, corner),
+        )
+    return ((rows - predictor) % 256).astype(np.uint8)
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+@pytest.mark.parametrize("filter_kind", [0, 1, 2, 3, 4])
+def test_png_decoder_undoes_each_filter(tmp_path, bits, filter_kind):
+    height, width, channels = 5, 6, 3
+    dtype = ">u2" if bits == 16 else np.uint8
+    pixels = np.random.default_rng(filter_kind).integers(0, 2**bits, (height, width, channels))
+    rows = pixels.astype(dtype).view(np.uint8).reshape(height, -1)
+    scanlines = _filtered_scanlines(rows, filter_kind, channels * bits // 8)
+    raw = np.hstack([np.full((height, 1), filter_kind, np.uint8), scanlines]).tobytes()
+
+    def chunk(kind, data):
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
+    header = struct.pack(">IIBBBBB", width, height, bits, 2, 0, 0, 0)
+    path = tmp_path / "filtered.png"
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(raw))
+        + chunk(b"IEND", b"")
+    )
+    np.testing.assert_array_equal(np.rint(io.read_image(path) * (2**bits - 1)), pixels)
+    if bits == 8:  # Pillow decodes the same file independently
+        np.testing.assert_array_equal(np.asarray(Image.open(path)), pixels)
+
+
+def test_jpeg_reads_as_unit_range_rgb(tmp_path):
+    path = tmp_path / "photo.jpg"
+    Image.fromarray((_random_image((16, 24, 3)) * 255).astype(np.uint8)).save(path, quality=95)
+    image = io.read_image(path)
+    assert image.shape == (16, 24, 3) and image.dtype == np.float32
+    assert 0.0 <= image.min() and image.max() <= 1.0
+
+
+def test_read_image_channel_conversion(tmp_path):
+    grey, rgba = tmp_path / "grey.png", tmp_path / "rgba.png"
+    io.write_png(grey, _random_image((4, 5, 1)))
+    io.write_png(rgba, _random_image((4, 5, 4)))
+    as_rgb = io.read_image(grey, channels=3)
+    assert as_rgb.shape == (4, 5, 3)
+    np.testing.assert_array_equal(as_rgb[..., 0], as_rgb[..., 2])
+    np.testing.assert_array_equal(io.read_image(rgba, channels=3), io.read_image(rgba)[..., :3])
+    _assert_input_error(rgba, lambda: io.read_image(rgba, channels=1), "4 channels")
+
+
+# ------------------------------------------------------------------------------------- bad files
+
+
+def test_missing_file_errors(tmp_path):
+    path = tmp_path / "nowhere.png"
+    for read in (io.read_image, io.read_exr, io.read_mask, lambda p: io.read_map(p, "normal")):
+        _assert_input_error(path, lambda read=read: read(path), "no such file")
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_truncated_png_errors(tmp_path, bits):
+    path = tmp_path / f"cut{bits}.png"
+    io.write_png(path, _random_image((32, 32, 3)), bits=bits)
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    _assert_input_error(path, lambda: io.read_image(path))
+
+
+def test_truncated_exr_errors(tmp_path):
+    path = tmp_path / "cut.exr"
+    io.write_exr(path, _random_image((64, 64, 3)))
+    path.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.8)])
+    _assert_input_error(path, lambda: io.read_exr(path), "EXR")
+
+
+@pytest.mark.parametrize("name", ["notes.png", "notes.jpg", "notes.exr"])
+def test_text_file_with_image_suffix_errors(tmp_path, name):
+    path = tmp_path / name
+    path.write_text("this is not an image\n")
+    _assert_input_error(path, lambda: io.read_image(path))
+
+
+def test_wrong_channels_errors(tmp_path):
+    grey, colour = tmp_path / "grey.png", tmp_path / "colour.png"
+    io.write_png(grey, _random_image((8, 8, 1)))
+    io.write_png(colour, _random_image((8, 8, 3)))
+    _assert_input_error(grey, lambda: io.read_map(grey, "normal"), "3 channels")
+    _assert_input_error(colour, lambda: io.read_map(colour, "roughness"), "1 channel")
+    _assert_input_error(colour, lambda: io.write_map(colour, _random_image((8, 8, 1)), "diffuse"))
+    _assert_input_error(colour, lambda: io.write_exr(colour, _random_image((8, 8, 2))), "channels")
+
+
+def test_wrong_size_errors(tmp_path):
+    path = tmp_path / "normal.png"
+    io.write_map(path, _random_image((8, 6, 3)), "normal")
+    _assert_input_error(path, lambda: io.read_map(path, "normal", expected_size=(8, 8)), "8x6")
+    _assert_input_error(path, lambda: io.read_mask(path, expected_size=(6, 8)), "8x6")
+
+
+def test_unsupported_bit_depth_and_kind_errors(tmp_path):
+    path = tmp_path / "deep.png"
+    _assert_input_error(path, lambda: io.write_png(path, _random_image((4, 4)), bits=12), "12")
+    float_tiff = tmp_path / "deep.tif"
+    Image.fromarray(_random_image((4, 4))).save(float_tiff)  # 32-bit float pixels
+    _assert_input_error(float_tiff, lambda: io.read_image(float_tiff), "bit depth")
+    with pytest.raises(InputError, match="unknown map kind"):
+        io.map_channels("albedo")
+
+
+# ------------------------------------------------------------------------------------- encodings
+
+
+def test_normal_encoding_round_trip_and_zero_safety():
+    normal = np.random.default_rng(0).normal(size=(50, 3))
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    encoded = io.encode_normal(normal)
+    assert encoded.min() >= 0.0 and encoded.max() <= 1.0
+    np.testing.assert_allclose(io.decode_normal(encoded), normal, atol=1e-6)
+    np.testing.assert_array_equal(io.encode_normal([0.0, 0.0, 1.0]), [0.5, 0.5, 1.0])
+    zero = io.decode_normal(np.full((2, 3), 0.5))
+    np.testing.assert_array_equal(zero, np.zeros((2, 3)))
+    # An 8-bit stored normal is not unit length; decoding renormalises it.
+    np.testing.assert_allclose(
+        np.linalg.norm(io.decode_normal([0.2, 0.7, 0.9]), axis=-1), 1.0, 1e-6
+    )
+
+
+def test_srgb_albedo_encoding_matches_iec_61966_2_1():
+    linear = np.array([0.0, 0.0031308, 0.18, 0.5, 1.0, 1.5, -0.2], np.float64)
+    # Closed form of the piecewise curve, computed here in float64.
+    clamped = np.clip(linear, 0.0, 1.0)
+    expected = np.where(clamped <= 0.0031308, 12.92 * clamped, 1.055 * clamped ** (1 / 2.4) - 0.055)
+    np.testing.assert_allclose(io.encode_albedo(linear), expected, atol=2e-6)
+    assert abs(float(io.encode_albedo(0.5)) - 0.735356983) < 2e-6
+    values = np.linspace(0.0, 1.0, 101)
+    np.testing.assert_allclose(io.decode_albedo(io.encode_albedo(values)), values, atol=2e-6)
+
+
+def test_map_round_trip_png_and_exr(tmp_path):
+    diffuse = _random_image((6, 5, 3))
+    roughness = _random_image((6, 5, 1), seed=1)
+    io.write_map(tmp_path / "diffuse.exr", diffuse, "diffuse")
+    np.testing.assert_array_equal(io.read_map(tmp_path / "diffuse.exr", "diffuse"), diffuse)
+    io.write_map(tmp_path / "roughness.png", roughness, "hm_roughness", bits=16)
+    back = io.read_map(tmp_path / "roughness.png", "hm_roughness", expected_size=(6, 5))
+    assert back.shape == (6, 5, 1) and np.abs(back - roughness).max() <= 0.5 / 65535 + 1e-7
+    # A scalar map saved as grey-in-RGB is accepted; a grey photo becomes three channels.
+    io.write_png(tmp_path / "grey_rgb.png", np.repeat(roughness, 3, axis=-1))
+    assert io.read_map(tmp_path / "grey_rgb.png", "specular").shape == (6, 5, 1)
+    assert io.read_map(tmp_path / "roughness.png", "image").shape == (6, 5, 3)
+    assert io.map_channels("afhr_diffuse") == 3 and io.map_channels("relit_real_2") == 3
+
+
+def test_read_mask_rules(tmp_path):
+    soft = np.zeros((4, 6, 1), np.float32)
+    soft[1:3, 2:5] = 1.0
+    soft[0, 0] = 0.4
+    io.write_png(tmp_path / "grey.png", soft)
+    np.testing.assert_allclose(io.read_mask(tmp_path / "grey.png"), np.rint(soft * 255) / 255)
+    rgba = np.concatenate([np.ones((4, 6, 3), np.float32), soft], axis=-1)  # alpha carries the mask
+    io.write_png(tmp_path / "rgba.png", rgba)
+    np.testing.assert_allclose(io.read_mask(tmp_path / "rgba.png"), np.rint(soft * 255) / 255)
+    label = np.zeros((4, 6, 3), np.float32)
+    label[..., 1] = soft[..., 0]  # any non-black channel is foreground
+    io.write_png(tmp_path / "label.png", label)
+    binary = io.read_mask(tmp_path / "label.png", threshold=0.5)
+    np.testing.assert_array_equal(binary, (soft >= 0.5).astype(np.float32))
+    assert binary.shape == (4, 6, 1) and binary.dtype == np.float32
