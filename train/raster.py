@@ -47,7 +47,7 @@ def to_pixels(points: np.ndarray, height: int, width: int) -> np.ndarray:
 
 
 def _candidates(corners, depths, first, box, width):
-    """Pixel hits of triangles whose boxes fit in `box` = (columns, rows): index, depth, barycentrics."""
+    """Hits of triangles whose boxes fit in `box` (columns, rows): pixel, depth, triangle, weights."""
     offsets_col, offsets_row = np.meshgrid(np.arange(box[0]), np.arange(box[1]), indexing="xy")
     columns = first[:, None, 0] + offsets_col.reshape(1, -1)  # [T, box]
     rows = first[:, None, 1] + offsets_row.reshape(1, -1)
