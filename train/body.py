@@ -1,8 +1,8 @@
 """The MakeHuman body of the synthetic data (DESIGN §7): mesh, macro targets, rig and skinning.
 
 Everything here is numpy and runs once per subject; the loaded assets are cached per process.
-Coordinates are those of MakeHuman's `base.obj` (decimetres, y up, the body faces +z, +x is the body's
-left side), which are already DESIGN §3 camera space for a body facing the camera.
+Coordinates are those of MakeHuman's `base.obj` (decimetres, y up, the body faces +z, +x is the
+body's left side), which are already DESIGN §3 camera space for a body facing the camera.
 
 What is kept of the base mesh: the skin surface (vertex group `body`) and the two eyeballs
 (`helper-l-eye`, `helper-r-eye`) so the eye sockets are not holes. The other helpers (tights, skirt,
@@ -102,7 +102,7 @@ class BodyAssets:
 
 
 def _parse_obj(path: pathlib.Path):
-    """Vertices, texture coordinates and the kept faces (with uv indices and group names) of an obj."""
+    """Vertices, uvs and the kept faces (with uv indices and group names) of an obj file."""
     vertices, uvs, faces, face_uvs, face_groups = [], [], [], [], []
     group = ""
     for line in path.read_text().splitlines():
@@ -239,9 +239,9 @@ def load_assets() -> BodyAssets:
 class Shape:
     """MakeHuman macro parameters, each in [0, 1] (MakeHuman's slider values).
 
-    gender 0 female .. 1 male; age 0.5 = 25 years .. 1 = 90 years (only the young and old targets are
-    vendored, so ages below 25 are not reachable); muscle and weight 0.5 = average; the three ethnic
-    weights are normalised to sum to 1.
+    gender 0 female .. 1 male; age 0.5 = 25 years .. 1 = 90 years (only the young and old targets
+    are vendored, so ages below 25 are not reachable); muscle and weight 0.5 = average; the three
+    ethnic weights are normalised to sum to 1.
     """
 
     gender: float = 0.5
@@ -261,7 +261,7 @@ def _three_way(value: float) -> dict[str, float]:
 
 
 def macro_target_weights(shape: Shape) -> dict[str, float]:
-    """The weight of every vendored macro target for a shape, as MakeHuman's macro modifiers set them.
+    """The weight of every vendored macro target, as MakeHuman's macro modifiers set them.
 
     Universal targets get gender x age x muscle x weight; ethnic targets get race x gender x age.
 

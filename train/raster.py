@@ -47,7 +47,7 @@ def to_pixels(points: np.ndarray, height: int, width: int) -> np.ndarray:
 
 
 def _candidates(corners, depths, first, box, width):
-    """Hits of triangles whose boxes fit in `box` (columns, rows): pixel, depth, triangle, weights."""
+    """Triangle hits of one box size (columns, rows): pixel, depth, triangle index, weights."""
     offsets_col, offsets_row = np.meshgrid(np.arange(box[0]), np.arange(box[1]), indexing="xy")
     columns = first[:, None, 0] + offsets_col.reshape(1, -1)  # [T, box]
     rows = first[:, None, 1] + offsets_row.reshape(1, -1)
@@ -61,7 +61,7 @@ def _candidates(corners, depths, first, box, width):
 
     inverse_area = 1.0 / area[:, None]
     weights = np.stack([edge(b, c), edge(c, a), edge(a, b)], axis=-1) * inverse_area[..., None]
-    inside = np.all(weights >= -1e-9, axis=-1)
+    inside = weights.min(axis=-1) >= -1e-9
     depth = np.einsum("tbk,tk->tb", weights, depths)
     triangle = np.broadcast_to(np.arange(len(corners))[:, None], inside.shape)
     return (
@@ -100,21 +100,29 @@ def rasterize(vertices: np.ndarray, triangles: np.ndarray, height: int, width: i
     area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     visible = np.all(extent > 0, axis=1) & (np.abs(area) > 1e-12)
     # Bin boxes by their power-of-two size so each bin is one dense [T, box] test.
-    bins = np.where(visible[:, None], 2 ** np.ceil(np.log2(np.maximum(extent, 1))), 0).astype(
-        np.int64
-    )
+    log_size = np.ceil(np.log2(np.maximum(extent, 1))).astype(np.int64)  # [F, 2]
+    bin_id = np.where(visible, log_size[:, 0] * 64 + log_size[:, 1], -1)
+    order = np.argsort(bin_id, kind="stable")
+    order = order[bin_id[order] >= 0]
+    bin_ids, starts = np.unique(bin_id[order], return_index=True)
     hits = []
-    for box in np.unique(bins[visible], axis=0):
-        chosen = np.flatnonzero(visible & np.all(bins == box, axis=1))
-        hits.append(_candidates(corners[chosen], depths[chosen], first[chosen], box, width))
-        hits[-1] = (*hits[-1][:2], chosen[hits[-1][2]], hits[-1][3])
+    for k, key in enumerate(bin_ids):
+        chosen = order[starts[k] : starts[k + 1] if k + 1 < len(starts) else len(order)]
+        box = (1 << int(key // 64), 1 << int(key % 64))
+        pixel, hit_depth, local, weights = _candidates(
+            corners[chosen], depths[chosen], first[chosen], box, width
+        )
+        hits.append((pixel, hit_depth, chosen[local], weights))
     triangle = np.full(height * width, -1, np.int64)
     barycentric = np.zeros((height * width, 3))
     depth = np.full(height * width, -np.inf)
     if hits:
         pixel, hit_depth, hit_triangle, hit_weights = (np.concatenate(h) for h in zip(*hits))
-        # Nearest first within each pixel, ties broken by triangle index for determinism.
-        order = np.lexsort((hit_triangle, -hit_depth, pixel))
+        # One sort on (pixel, nearest first): depth quantised to 31 bits below the pixel index.
+        # Hits come in a fixed order and the sort is stable, so ties resolve the same every run.
+        near, far = hit_depth.max(initial=0.0), hit_depth.min(initial=0.0)
+        rank = ((near - hit_depth) / max(near - far, 1e-30) * (2**31 - 1)).astype(np.int64)
+        order = np.argsort(pixel * 2**31 + rank, kind="stable")
         pixel = pixel[order]
         keep = np.ones(len(pixel), bool)
         keep[1:] = pixel[1:] != pixel[:-1]
