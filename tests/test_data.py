@@ -291,7 +291,7 @@ def test_load_errors_name_the_path(broken, breakage):
         else:
             io.write_exr(path, values)
     dataset = data.Dataset(broken)  # headers are fine: the problem shows on load
-    index = [str(p) for p, _ in dataset.samples].index(str(view))
+    index = [p for p, _ in dataset.samples].index(str(view))
     with pytest.raises(InputError) as error:
         dataset.load(index)
     message = str(error.value)
@@ -332,7 +332,7 @@ def test_skip_bad_skips_and_logs_once(broken, caplog):
     caplog.set_level(logging.WARNING, logger="train.data")
     dataset = data.Dataset(broken, skip_bad=True)
     assert len(dataset) == TRAIN_VIEWS - 1
-    assert str(broken / VIEW) not in [str(p) for p, _ in dataset.samples]
+    assert str(broken / VIEW) not in [p for p, _ in dataset.samples]
     skipped = [r for r in caplog.records if str(broken / VIEW) in r.getMessage()]
     assert len(skipped) == 1 and "normal.png" in skipped[0].getMessage()
 
@@ -346,7 +346,7 @@ def test_skip_bad_at_load_time(broken, caplog):
         for _ in strict.batches(1, seed=0, prefetch=0):
             pass
     with data.Dataset(broken, skip_bad=True) as dataset:
-        paths = [str(p) for p, _ in dataset.samples]
+        paths = [p for p, _ in dataset.samples]
         bad = paths.index(str(broken / VIEW))
         for epoch in range(2):
             order = dataset.epoch_order(0, epoch)
@@ -398,7 +398,7 @@ def _paths(batches):
 def test_shuffling_is_deterministic_and_covers_each_epoch(base):
     root, _ = base
     first, second = data.Dataset(root), data.Dataset(root)
-    everyone = sorted(str(p) for p, _ in first.samples)
+    everyone = sorted(p for p, _ in first.samples)
     orders = []
     for epoch in range(4):
         a = _paths(first.batches(2, seed=5, epoch=epoch))
@@ -423,7 +423,7 @@ def test_batch_arrays(base):
     assert batch["image"].shape == (4, 16, 16, 3) and batch["mask"].shape == (4, 16, 16, 1)
     assert batch["pnor"].dtype == np.float32 and batch["valid"].tolist() == [True] * 4
     for k, path in enumerate(batch["path"]):
-        index = [str(p) for p, _ in dataset.samples].index(path)
+        index = [p for p, _ in dataset.samples].index(path)
         np.testing.assert_array_equal(batch["normal"][k], dataset.load(index)["normal"])
 
 
@@ -434,7 +434,7 @@ def test_drop_last_false_pads_and_marks(base):
     batches = list(dataset.batches(4, seed=0, drop_last=False))
     assert [b["valid"].tolist() for b in batches] == [[True] * 4, [True, True, False, False]]
     real = [p for b in batches for p, ok in zip(b["path"], b["valid"]) if ok]
-    assert sorted(real) == sorted(str(p) for p, _ in dataset.samples)
+    assert sorted(real) == sorted(p for p, _ in dataset.samples)
 
 
 def test_resume_yields_exactly_the_remaining_batches(base):
@@ -529,7 +529,37 @@ def test_antialiased_mask_is_binarised(broken):
     mask[4, 4:8, 0] = (0.3, 0.5, 0.7, 0.9)  # 4 / 256 soft pixels
     write_map(broken / VIEW / "mask.png", mask, 8)
     dataset = data.Dataset(broken)
-    loaded = dataset.load([str(p) for p, _ in dataset.samples].index(str(broken / VIEW)))["mask"]
+    loaded = dataset.load([p for p, _ in dataset.samples].index(str(broken / VIEW)))["mask"]
     expected = mask.copy()
     expected[4, 4:8, 0] = (0.0, 1.0, 1.0, 1.0)
     np.testing.assert_array_equal(loaded, expected)
+
+
+def test_validate_false_defers_problems_to_load(broken):
+    io.write_png(broken / VIEW / "specular.png", np.zeros((8, 8, 1)))
+    with pytest.raises(InputError, match="size 8 x 8"):
+        data.Dataset(broken)
+    dataset = data.Dataset(broken, validate=False)
+    assert len(dataset) == TRAIN_VIEWS
+    index = [p for p, _ in dataset.samples].index(str(broken / VIEW))
+    with pytest.raises(InputError, match=re.escape(f"{broken / VIEW}/specular.png: decoded shape")):
+        dataset.load(index)
+
+
+def test_unlisted_subject_is_ignored_with_a_warning(broken, caplog):
+    shutil.copytree(broken / "train" / "s0", broken / "train" / "extra")
+    caplog.set_level(logging.WARNING, logger="train.data")
+    dataset = data.Dataset(broken)
+    assert len(dataset) == TRAIN_VIEWS
+    assert any("extra is not listed" in r.getMessage() for r in caplog.records)
+
+
+def test_iterate_rolls_over_and_defaults_to_the_jax_process(base):
+    root, _ = base
+    dataset = data.Dataset(root)
+    assert dataset.epoch_batches(2) == dataset.epoch_batches(2, shard=(0, 1))  # one process
+    # A resume point at the end of an epoch starts the next one.
+    epoch, position, batch = next(data.iterate(dataset, 2, 4, start_epoch=1, start_position=3))
+    first_of_epoch_2 = next(iter(dataset.batches(2, seed=4, epoch=2)))
+    assert (epoch, position) == (2, 0)
+    assert list(batch["path"]) == list(first_of_epoch_2["path"])

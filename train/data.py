@@ -93,7 +93,7 @@ _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> channels; 3 (palette) is refused
 
 
-def _png_header(path: Path) -> ImageHeader:
+def _png_header(path: str) -> ImageHeader:
     try:
         with open(path, "rb") as f:
             head = f.read(33)
@@ -120,12 +120,12 @@ def _png_header(path: Path) -> ImageHeader:
     return ImageHeader(height, width, _PNG_CHANNELS[colour_type], f"png{bit_depth}")
 
 
-def _exr_header(path: Path) -> ImageHeader:
+def _exr_header(path: str) -> ImageHeader:
     import OpenEXR  # only EXR files need it
 
     try:
         # The header is only valid while the file is open: read what we need inside.
-        with OpenEXR.File(str(path), header_only=True) as exr:
+        with OpenEXR.File(path, header_only=True) as exr:
             header = exr.header()
             (x_min, y_min), (x_max, y_max) = header["dataWindow"]
             channels = len(header["channels"])
@@ -149,8 +149,8 @@ def read_header(path: str | os.PathLike) -> ImageHeader:
     Raises:
         InputError: naming the file, for a missing, unreadable, truncated or unsupported file.
     """
-    path = Path(path)
-    suffix = path.suffix.lower()
+    path = os.fspath(path)
+    suffix = os.path.splitext(path)[1].lower()
     if suffix == ".png":
         return _png_header(path)
     if suffix == ".exr":
@@ -273,46 +273,48 @@ def read_meta(root: str | os.PathLike) -> dict[str, Any]:
 
 
 class Sample(NamedTuple):
-    """One view of one subject.
+    """One view of one subject (plain strings: pathlib is slow for thousands of samples).
 
     Attributes:
         path: the VIEW folder.
         files: map name -> the file found for it (PNG preferred when both exist).
     """
 
-    path: Path
-    files: dict[str, Path]
+    path: str
+    files: dict[str, str]
 
 
-def _find_files(view: Path, stems: Mapping[str, str]) -> tuple[dict[str, Path], list[str]]:
-    """The file of each map stem (e.g. "guidance/pnor") in a view folder; one listdir per folder."""
-    listings: dict[Path, set[str]] = {}
+def _find_files(
+    view: str, stems: Mapping[str, tuple[str, str]]
+) -> tuple[dict[str, str], list[str]]:
+    """The file of each map (stem ("guidance", "pnor")) in a view folder; one listdir per folder."""
+    listings: dict[str, set[str]] = {}
     files, missing = {}, []
-    for name, stem in stems.items():
-        folder = (view / stem).parent
-        if folder not in listings:
+    for name, (subfolder, base) in stems.items():
+        if subfolder not in listings:
             try:
-                listings[folder] = set(os.listdir(folder))
+                listings[subfolder] = set(os.listdir(os.path.join(view, subfolder)))
             except OSError:
-                listings[folder] = set()
-        base = Path(stem).name
-        found = next((base + ext for ext in EXTENSIONS if base + ext in listings[folder]), None)
+                listings[subfolder] = set()
+        found = next((base + ext for ext in EXTENSIONS if base + ext in listings[subfolder]), None)
         if found is None:
             missing.append(name)
         else:
-            files[name] = folder / found
+            files[name] = os.path.join(view, subfolder, found)
     return files, missing
 
 
-def _stem(relative: str) -> str:
-    """ "guidance/pnor.png" -> "guidance/pnor"."""
-    return str(Path(relative).with_suffix(""))
+def _stem(relative: str) -> tuple[str, str]:
+    """ "guidance/pnor.png" -> ("guidance", "pnor"); "image.png" -> ("", "image")."""
+    folder, file = os.path.split(relative)
+    return folder, os.path.splitext(file)[0]
 
 
-def _decode(path: Path) -> np.ndarray:
+def _decode(path: str) -> np.ndarray:
     """Decode a PNG or EXR into float32 [H, W, C]; any failure is an InputError naming the file."""
     try:
-        array = io.read_exr(path) if path.suffix.lower() == ".exr" else io.read_image(path)
+        exr = path.lower().endswith(".exr")
+        array = io.read_exr(path) if exr else io.read_image(path)
     except InputError:
         raise
     except Exception as e:  # a decoder error of any kind means a bad file
@@ -321,7 +323,7 @@ def _decode(path: Path) -> np.ndarray:
     return array[..., None] if array.ndim == 2 else array
 
 
-def _check_pixels(path: Path, array: np.ndarray, resolution: int, channels: int) -> np.ndarray:
+def _check_pixels(path: str, array: np.ndarray, resolution: int, channels: int) -> np.ndarray:
     """Shape, finiteness and [0, 1] range of a decoded map; returns it (EXR overshoot clipped)."""
     expected = (resolution, resolution, channels)
     if array.shape != expected:
@@ -334,7 +336,7 @@ def _check_pixels(path: Path, array: np.ndarray, resolution: int, channels: int)
     return np.clip(array, 0.0, 1.0)
 
 
-def _binary_mask(path: Path, mask: np.ndarray) -> np.ndarray:
+def _binary_mask(path: str, mask: np.ndarray) -> np.ndarray:
     """A {0, 1} mask from a decoded one; refuses a map that is not mostly 0 and 1."""
     soft = np.minimum(mask, 1.0 - mask) > MASK_SOFT_DISTANCE
     fraction = float(soft.mean())
@@ -401,22 +403,23 @@ class Dataset:
         self.with_relit = with_relit
         # Map name -> channels, and map name -> file stem inside a view folder.
         self.channels: dict[str, int] = dict(BASE_MAPS)
-        stems = {name: name for name in BASE_MAPS}
+        stems = {name: ("", name) for name in BASE_MAPS}
         for name in self.components:
             if name != "image":
                 self.channels[name] = guidance.COMPONENTS[name]
                 stems[name] = _stem(guidance.path_in_view(name))
         if with_relit:
             self.channels.update(RELIT_MAPS)
-            stems.update({name: name for name in RELIT_MAPS})
+            stems.update({name: ("", name) for name in RELIT_MAPS})
         self._stems = stems
         if workers is not None and (not _is_int(workers) or workers < 1):
             raise InputError(f"workers must be a positive integer, got {workers!r}")
         self.workers = workers or min(8, os.cpu_count() or 1)
 
         self._bad_lock = threading.Lock()
-        self._reported: set[Path] = set()
+        self._reported: set[str] = set()
         self._bad_indices: set[int] = set()
+        self._pool_lock = threading.Lock()
         self._pools: tuple[concurrent.futures.ThreadPoolExecutor, ...] | None = None
         self._closed = False
         self.samples: list[Sample] = self._collect(validate)
@@ -431,13 +434,13 @@ class Dataset:
             )
         return guidance.check_names(components, "components")
 
-    def _bad(self, path: Path, error: InputError) -> None:
+    def _bad(self, path: str | Path, error: InputError) -> None:
         """Raise `error`, or with skip_bad log it (once per path) and return."""
         if not self.skip_bad:
             raise error
         with self._bad_lock:
-            first = path not in self._reported
-            self._reported.add(path)
+            first = str(path) not in self._reported
+            self._reported.add(str(path))
         if first:
             log.warning("skipping bad sample %s: %s", path, error)
 
@@ -460,7 +463,7 @@ class Dataset:
                     meta_path,
                     self.split,
                 )
-        views: list[Path] = []
+        views: list[str] = []
         for subject in listed:
             subject_dir = split_dir / subject
             if not subject_dir.is_dir():
@@ -471,32 +474,41 @@ class Dataset:
                     ),
                 )
                 continue
-            found = sorted(p for p in subject_dir.iterdir() if p.is_dir())
+            with os.scandir(subject_dir) as entries:
+                found = sorted(entry.path for entry in entries if entry.is_dir())
             if not found:
                 log.warning("%s holds no view folders", subject_dir)
             views.extend(found)
 
-        samples = []
-        for view in views:
+        def inspect(view: str) -> Sample | InputError:
             files, missing = _find_files(view, self._stems)
             try:
                 if missing:
-                    first = self._stems[missing[0]]
+                    first = os.path.join(view, *self._stems[missing[0]])
                     more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
-                    raise InputError(f"{view / first}.png: missing (no .png or .exr){more}")
+                    raise InputError(f"{first}.png: missing (no .png or .exr){more}")
                 if validate:
                     self._check_headers(files)
             except InputError as e:
-                self._bad(view, e)
-                continue
-            samples.append(Sample(view, files))
+                return e
+            return Sample(view, files)
+
+        # Threads overlap the file system's latency; results (and log lines) stay in order.
+        with concurrent.futures.ThreadPoolExecutor(max(8, self.workers)) as pool:
+            inspected = list(pool.map(inspect, views))
+        samples = []
+        for view, result in zip(views, inspected):
+            if isinstance(result, InputError):
+                self._bad(view, result)
+            else:
+                samples.append(result)
         if not samples:
             raise InputError(f"no samples in {split_dir}")
         if len(samples) < len(views):
             log.warning("using %d of %d samples in %s", len(samples), len(views), split_dir)
         return samples
 
-    def _check_headers(self, files: Mapping[str, Path]) -> None:
+    def _check_headers(self, files: Mapping[str, str]) -> None:
         for name, path in files.items():
             header = read_header(path)
             size = (header.height, header.width)
@@ -545,7 +557,7 @@ class Dataset:
             path = sample.files[name]
             array = _check_pixels(path, _decode(path), self.resolution, channels)
             out[name] = _binary_mask(path, array) if name == "mask" else array
-        out["path"] = str(sample.path)
+        out["path"] = sample.path
         return out
 
     def _load_or_substitute(self, index: int) -> dict[str, Any]:
@@ -647,14 +659,15 @@ class Dataset:
         return batch
 
     def _executors(self) -> tuple[concurrent.futures.ThreadPoolExecutor, ...]:
-        if self._closed:
-            raise RuntimeError(f"{self!r} is closed")
-        if self._pools is None:
-            self._pools = (
-                concurrent.futures.ThreadPoolExecutor(self.workers, "hafmat-data-load"),
-                concurrent.futures.ThreadPoolExecutor(1, "hafmat-data-stack"),
-            )
-        return self._pools
+        with self._pool_lock:
+            if self._closed:
+                raise RuntimeError(f"{self!r} is closed")
+            if self._pools is None:
+                self._pools = (
+                    concurrent.futures.ThreadPoolExecutor(self.workers, "hafmat-data-load"),
+                    concurrent.futures.ThreadPoolExecutor(1, "hafmat-data-stack"),
+                )
+            return self._pools
 
     def _submit(self, planned: _Planned) -> tuple[concurrent.futures.Future, list]:
         load_pool, stack_pool = self._executors()
@@ -733,11 +746,11 @@ class Dataset:
 
     def close(self) -> None:
         """Stop the prefetch threads, cancelling pending loads (`load` still works)."""
-        self._closed = True
-        if self._pools is not None:
-            for pool in self._pools:
-                pool.shutdown(wait=True, cancel_futures=True)
-            self._pools = None
+        with self._pool_lock:
+            self._closed = True
+            pools, self._pools = self._pools, None
+        for pool in pools or ():
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def __enter__(self) -> Dataset:
         return self
