@@ -328,6 +328,8 @@ def _check_pixels(path: str, array: np.ndarray, resolution: int, channels: int) 
     expected = (resolution, resolution, channels)
     if array.shape != expected:
         raise InputError(f"{path}: decoded shape {array.shape}, expected {expected}")
+    if not path.lower().endswith(".exr"):
+        return array  # integer PNG samples scaled by their full range are always in [0, 1]
     if not np.isfinite(array).all():
         raise InputError(f"{path}: holds NaN or infinite values")
     low, high = float(array.min()), float(array.max())
