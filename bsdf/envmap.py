@@ -211,7 +211,7 @@ def envmap_lights(env, num, key, yaw=0.0, *, detach_pdf=True):
     An all-black map falls back to uniform sampling (every light then carries 0).
 
     Args:
-        env: [H, 2H, 3] linear radiance, >= 0 (negative pixels are not sampled).
+        env: [H, 2H, 3] linear radiance, >= 0 (the sampling weights use max(env, 0)).
         num: K, the number of lights (a static Python int under jit).
         key: a jax.random key; the same key gives the same lights.
         yaw: radians; the map turns about +y so that phi becomes phi + yaw (may be traced).
@@ -323,5 +323,7 @@ def sh9_irradiance(coeffs, normal):
     coeffs = jnp.asarray(coeffs)
     if coeffs.shape != (9, 3):
         raise ValueError(f"coeffs must have shape (9, 3), got {coeffs.shape}")
+    if jnp.ndim(normal) < 1 or jnp.shape(normal)[-1] != 3:
+        raise ValueError(f"normal must have shape [..., 3], got {jnp.shape(normal)}")
     gains = jnp.asarray(_COSINE_BAND_GAINS, dtype=_float_dtype(coeffs.dtype))
     return sh9_basis(normal) @ (gains[:, None] * coeffs)

@@ -140,6 +140,8 @@ def test_bad_inputs_raise_value_errors():
         envmap.envmap_directions(0, 8)
     with pytest.raises(ValueError, match="coeffs"):
         envmap.sh9_irradiance(jnp.ones((4, 3)), jnp.array([0.0, 0.0, 1.0]))
+    with pytest.raises(ValueError, match="normal"):
+        envmap.sh9_irradiance(jnp.ones((9, 3)), jnp.ones((5, 2)))
 
 
 # --------------------------------------------------------------------------------------------------
