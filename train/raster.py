@@ -46,7 +46,7 @@ def to_pixels(points: np.ndarray, height: int, width: int) -> np.ndarray:
     return np.stack([column, row], axis=-1)
 
 
-def _candidates(corners, depths, first, box, width):
+def _candidates(corners, depths, first, box, height, width):
     """Triangle hits of one box size (columns, rows): pixel, depth, triangle index, weights."""
     offsets_col, offsets_row = np.meshgrid(np.arange(box[0]), np.arange(box[1]), indexing="xy")
     columns = first[:, None, 0] + offsets_col.reshape(1, -1)  # [T, box]
@@ -61,7 +61,8 @@ def _candidates(corners, depths, first, box, width):
 
     inverse_area = 1.0 / area[:, None]
     weights = np.stack([edge(b, c), edge(c, a), edge(a, b)], axis=-1) * inverse_area[..., None]
-    inside = weights.min(axis=-1) >= -1e-9
+    # Power-of-two boxes overhang the image where a triangle is clipped by its border.
+    inside = (weights.min(axis=-1) >= -1e-9) & (columns < width) & (rows < height)
     depth = np.einsum("tbk,tk->tb", weights, depths)
     triangle = np.broadcast_to(np.arange(len(corners))[:, None], inside.shape)
     return (
@@ -110,7 +111,7 @@ def rasterize(vertices: np.ndarray, triangles: np.ndarray, height: int, width: i
         chosen = order[starts[k] : starts[k + 1] if k + 1 < len(starts) else len(order)]
         box = (1 << int(key // 64), 1 << int(key % 64))
         pixel, hit_depth, local, weights = _candidates(
-            corners[chosen], depths[chosen], first[chosen], box, width
+            corners[chosen], depths[chosen], first[chosen], box, height, width
         )
         hits.append((pixel, hit_depth, chosen[local], weights))
     triangle = np.full(height * width, -1, np.int64)
