@@ -26,7 +26,16 @@ BICUBIC_A = -0.75
 
 
 def _uniform(key, shape, bound, dtype):
-    return jax.random.uniform(key, shape, dtype, minval=-bound, maxval=bound)
+    """Uniform samples in [-bound, bound).
+
+    Drawn as a flat vector whose length is rounded up to a power of two, then cut to size: the
+    random-bits program then compiles once per size bucket instead of once per layer shape (each
+    compile costs about a second on CPU; a network has dozens of distinct shapes).
+    """
+    size = math.prod(shape)
+    bucket = 1 << max(size - 1, 0).bit_length()
+    flat = jax.random.uniform(key, (bucket,), dtype, minval=-bound, maxval=bound)
+    return flat[:size].reshape(shape)
 
 
 def _kaiming_uniform_bound(fan_in):
