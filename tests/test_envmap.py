@@ -159,6 +159,11 @@ def test_lights_are_deterministic_per_key_and_differ_across_keys(x64):
     np.testing.assert_array_equal(first.radiance, again.radiance)
     assert not np.allclose(first.direction, other.direction)
     assert first.direction.shape == first.radiance.shape == (SAMPLER_NUM, 3)
+    # vmap over keys gives each key's lights.
+    keys = jnp.stack([jax.random.key(3), jax.random.key(4)])
+    batched = jax.jit(jax.vmap(lambda key: envmap.envmap_lights(env, SAMPLER_NUM, key)))(keys)
+    np.testing.assert_allclose(batched.direction[0], first.direction, atol=1e-14)
+    np.testing.assert_allclose(batched.radiance[1], other.radiance, rtol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(first.direction, axis=-1), 1.0, atol=1e-14)
     assert np.all(np.isfinite(first.radiance)) and np.all(np.asarray(first.radiance) >= 0.0)
 
