@@ -1,0 +1,149 @@
+"""Synthetic-data generator benchmark (issue 4): samples per second of `hafmat synth`.
+
+For each resolution, a warm-up generation (1 subject x 1 view) pays for loading the assets and for
+jit compilation; then `train.synth.generate` writes `--subjects` x `--views` samples (all maps, all
+seven renders, PNG writing included) and the wall time gives samples/s. A per-stage breakdown of one
+view (rasterising, maps and priors, rendering, writing) follows, from direct calls of the stages.
+
+Run from the repository root:
+
+    .venv/bin/python -m bench.synth                         # 256² and 512²
+    .venv/bin/python -m bench.synth --sizes 128 --subjects 2 --views 2 --json /tmp/synth.json
+"""
+
+import argparse
+import os
+import pathlib
+import sys
+import tempfile
+import time
+
+_BENCH_DIR = pathlib.Path(__file__).resolve().parent
+if sys.path and pathlib.Path(sys.path[0] or ".").resolve() == _BENCH_DIR:
+    sys.path[0] = str(_BENCH_DIR.parent)
+
+import numpy as np  # noqa: E402
+
+from bench import _common  # noqa: E402
+from hafmat_jax import relight  # noqa: E402
+from train import body, raster, synth, synth_maps  # noqa: E402
+
+
+def stage_times(size, repeats):
+    """Median milliseconds of each stage of one view at `size`² (after a warm-up view)."""
+    with tempfile.TemporaryDirectory() as folder:
+        root = pathlib.Path(folder)
+        meta = {"envmaps": synth.write_envmaps(root)}
+        lights = relight.lights_from_meta(root, meta)
+        subject = synth.sample_subject(0, 0)
+        built = synth.build_subject(subject)
+        maps, _ = synth.make_view(subject, built, 0, 0, size, lights)
+        assets = body.load_assets()
+        rng = np.random.default_rng(0)
+        camera = synth.frame_camera(built.posed, 20.0, rng)
+        points = camera.points(built.posed)
+        normals = camera.directions(body.vertex_normals(built.posed, assets.triangles))
+        fragments = raster.rasterize(points, assets.triangles, size, size)
+        mask = fragments.triangle >= 0
+        gt = {name: maps[name] for name in synth.GT_MAPS}
+        environment = synth.photo_hdris()[0]
+        photo_lights = synth._photo_lights(environment[1], synth.ENV_SAMPLES, _key(), 0.0)
+        background = synth._background(environment[2], 1.0, 0.0, size)
+
+        stages = {
+            "skin + normals (a view does 2)": lambda: body.vertex_normals(
+                synth._posed_body(subject.shape, subject.pose)[2], assets.triangles
+            ),
+            "rasterise (a view does 2)": lambda: raster.rasterize(
+                points, assets.triangles, size, size
+            ),
+            "GT maps": lambda: synth_maps.material_maps(
+                assets, built.fields, built.look, fragments, normals
+            ),
+            "DensePose + HM + AFHR": lambda: (
+                synth_maps.densepose_map(fragments),
+                synth_maps.hm_prior(gt, mask, rng),
+                synth_maps.afhr_prior(gt, mask, rng),
+            ),
+            "render photo + 6 relit": lambda: synth.render_view(
+                gt, mask, photo_lights, lights, background
+            ),
+            "write 24 PNGs": lambda: synth._write_maps(root / "bench_view", maps),
+        }
+        rows = []
+        for name, function in stages.items():
+            timing = _common.time_call(function, repeats=repeats, warmup=1)
+            rows.append({"stage": name, "size": size, "ms": timing["median_ms"]})
+        return rows, float(mask.mean())
+
+
+def _key():
+    import jax
+
+    return jax.random.key(0)
+
+
+def throughput(size, subjects, views):
+    """Samples per second of a whole `generate` call at `size`² after a warm-up generation."""
+    with tempfile.TemporaryDirectory() as folder:
+        root = pathlib.Path(folder)
+        synth.generate(root / "warmup", subjects=1, views=1, resolution=size, progress=False)
+        start = time.perf_counter()
+        synth.generate(
+            root / "data", subjects=subjects, views=views, resolution=size, progress=False
+        )
+        seconds = time.perf_counter() - start
+        megabytes = sum(p.stat().st_size for p in (root / "data").rglob("*") if p.is_file()) / 1e6
+    samples = subjects * views
+    return {
+        "size": size,
+        "samples": samples,
+        "seconds": seconds,
+        "samples_per_s": samples / seconds,
+        "MB_per_sample": megabytes / samples,
+    }
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512])
+    parser.add_argument("--subjects", type=int, default=4)
+    parser.add_argument("--views", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3, help="repeats of each stage timing")
+    parser.add_argument("--json", help="also write the numbers here")
+    args = parser.parse_args(argv)
+
+    info = _common.machine()
+    info["load_average_at_start"] = os.getloadavg()
+    print(f"machine: {info['cpu']}, {info['cores']} cores, jax {info['jax']}, {info['date_utc']}")
+    print(f"load average at start: {info['load_average_at_start']}")
+    results = {"machine": info, "throughput": [], "stages": []}
+    for size in args.sizes:
+        results["throughput"].append(throughput(size, args.subjects, args.views))
+    print(
+        _common.format_table(
+            results["throughput"],
+            [
+                ("size", "size"),
+                ("samples", "samples"),
+                ("seconds", "wall s"),
+                ("samples_per_s", "samples/s"),
+                ("MB_per_sample", "MB/sample"),
+            ],
+        )
+    )
+    for size in args.sizes:
+        rows, coverage = stage_times(size, args.repeats)
+        results["stages"] += rows
+        print(
+            f"\none view at {size}² (body covers {coverage:.0%} of the frame), median of repeats:"
+        )
+        print(_common.format_table(rows, [("stage", "stage"), ("ms", "ms")]))
+    info["load_average_at_end"] = os.getloadavg()
+    print(f"\nload average at end: {info['load_average_at_end']}")
+    if args.json:
+        _common.write_json(args.json, results)
+
+
+if __name__ == "__main__":
+    main()
