@@ -465,7 +465,7 @@ def test_sh_irradiance_gradients(x64):
     rng = np.random.default_rng(1)
     coeffs = jnp.asarray(rng.normal(size=(9, 3)))
     normal = jnp.asarray(_fibonacci_sphere(5))
-    check_grads(envmap.sh9_irradiance, (coeffs, normal), order=2, modes=("fwd", "rev"))
+    check_grads(_sh9_irradiance, (coeffs, normal), order=2, modes=("fwd", "rev"))
 
 
 def _small_scene():
