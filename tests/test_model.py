@@ -1,0 +1,222 @@
+"""The network: promised vs. made shapes (stax-style), ranges, determinism, gradients, errors.
+
+Only the tiny preset runs for real (128², and 256² for the gradient test); small and paper are
+checked through `jax.eval_shape`, which traces without compiling or computing.
+"""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bsdf.render import srgb_to_linear
+from hafmat_jax import config, guidance, model
+from hafmat_jax.errors import InputError
+
+
+def _inputs(cfg, batch=1, size=128, seed=0):
+    """Random inputs in [0, 1] with a disk mask (so the foreground is not the whole image)."""
+    rng = np.random.default_rng(seed)
+    specs = model.input_specs(cfg, batch, size, size)
+    inputs = {name: rng.random(spec.shape).astype(np.float32) for name, spec in specs.items()}
+    rows, cols = np.mgrid[:size, :size]
+    disk = ((rows - size / 2) ** 2 + (cols - size / 2) ** 2 < (0.4 * size) ** 2).astype(np.float32)
+    inputs["mask"] = np.broadcast_to(disk[None, :, :, None], (batch, size, size, 1)).copy()
+    return inputs
+
+
+def _shapes(tree):
+    return jax.tree_util.tree_map(lambda x: (tuple(x.shape), jnp.dtype(x.dtype)), tree)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = config.preset("tiny")
+    params = model.init_params(jax.random.key(0), cfg)
+    inputs = _inputs(cfg, batch=2)
+    return cfg, params, inputs, model.apply(params, inputs, cfg)
+
+
+CASES = [(preset, ablation) for preset in config.PRESETS for ablation in config.ABLATIONS]
+
+
+@pytest.mark.parametrize(("preset", "ablation"), CASES)
+def test_apply_makes_the_shapes_promised(preset, ablation):
+    cfg = config.ablation(config.preset(preset), ablation)
+    cfg = dataclasses.replace(cfg, remat=ablation == "wo_hm")  # remat must not change shapes
+    params = jax.eval_shape(functools.partial(model.init_params, cfg=cfg), jax.random.key(0))
+    size = cfg.resolution
+    inputs = model.input_specs(cfg, 1, size, size)
+    made = jax.eval_shape(functools.partial(model.apply, cfg=cfg), params, inputs)
+    assert _shapes(made) == _shapes(model.output_specs(cfg, 1, size, size))
+    # The param tree holds exactly the parts the variant uses.
+    assert ("dino" in params) == cfg.use_dino
+    assert ("guidance_encoder" in params) == cfg.use_guidance
+    fused = cfg.use_guidance and cfg.use_maffm
+    for decoder in params["decoders"].values():
+        assert ("deep_fusion" in decoder) == fused
+        assert ("medium_fusion" in decoder) == ("shallow_fusion" in decoder) == fused
+    if cfg.use_guidance:
+        first = params["guidance_encoder"]["block1"]["conv"]["w"]
+        assert first.shape[2] == guidance.channels(cfg.components)
+
+
+def test_non_square_inputs_are_accepted():
+    cfg = config.preset("tiny")
+    params = jax.eval_shape(functools.partial(model.init_params, cfg=cfg), jax.random.key(0))
+    inputs = model.input_specs(cfg, 3, 256, 128)
+    made = jax.eval_shape(functools.partial(model.apply, cfg=cfg), params, inputs)
+    assert _shapes(made) == _shapes(model.output_specs(cfg, 3, 256, 128))
+
+
+def test_tiny_runs_for_real_with_the_promised_shapes(tiny):
+    cfg, _, _, output = tiny
+    assert _shapes(output) == _shapes(model.output_specs(cfg, 2, 128, 128))
+    for leaf in jax.tree_util.tree_leaves(output):
+        assert bool(jnp.all(jnp.isfinite(leaf)))
+
+
+def test_maps_are_in_range_and_normals_unit(tiny):
+    _, _, _, output = tiny
+    for name, value in output.maps.items():
+        assert float(value.min()) >= 0.0 and float(value.max()) <= 1.0, name
+    decoded = 2.0 * np.asarray(output.maps["normal"], np.float64) - 1.0
+    np.testing.assert_allclose(np.linalg.norm(decoded, axis=-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(output.materials.normal, axis=-1), 1.0, atol=1e-5)
+
+
+def test_materials_are_the_decoded_maps(tiny):
+    _, _, _, output = tiny
+    np.testing.assert_allclose(
+        output.materials.diffuse, srgb_to_linear(output.maps["diffuse"]), rtol=1e-6
+    )
+    for name in ("roughness", "specular", "sss"):
+        np.testing.assert_array_equal(getattr(output.materials, name), output.maps[name])
+
+
+def test_fusion_weights_keys_shapes_and_normalisation(tiny):
+    _, _, _, output = tiny
+    expected = {f"{d}/{s}" for d in ("normal", "diffuse", "ssr") for s in ("shallow", "medium")}
+    assert set(output.fusion_weights) == expected
+    for name, weights in output.fusion_weights.items():
+        size = 64 if name.endswith("shallow") else 8
+        assert weights.shape == (2, size, size, 2), name
+        assert float(weights.min()) >= 0.0
+        np.testing.assert_allclose(np.asarray(weights).sum(-1), 1.0, atol=1e-6)
+
+
+def test_determinism(tiny):
+    cfg, params, inputs, output = tiny
+    again = model.init_params(jax.random.key(0), cfg)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(again), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    other = model.init_params(jax.random.key(1), cfg)
+    w0 = params["decoders"]["normal"]["head"]["w"]
+    assert not np.array_equal(w0, other["decoders"]["normal"]["head"]["w"])
+    # Each decoder draws its own weights.
+    assert not np.array_equal(w0, params["decoders"]["diffuse"]["head"]["w"])
+    rerun = model.apply(params, inputs, cfg)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(output), jax.tree_util.tree_leaves(rerun), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_apply_is_one_jitted_program(tiny):
+    cfg, params, inputs, output = tiny
+    compiled = model.apply.lower(params, inputs, cfg).compile()
+    for a, b in zip(
+        jax.tree_util.tree_leaves(output),
+        jax.tree_util.tree_leaves(compiled(params, inputs)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_outputs_depend_on_the_inputs(tiny):
+    cfg, params, inputs, output = tiny
+    changed = dict(inputs, pnor=1.0 - inputs["pnor"])
+    other = model.apply(params, changed, cfg)
+    assert not np.allclose(other.maps["normal"], output.maps["normal"])
+
+
+def test_gradients_are_finite_nonzero_and_zero_for_dino():
+    # 256² so the bottleneck has 2x2 tokens: with a single token eq. 8's attention weights are
+    # identically 1 and the decoder's own deep features (and everything feeding only them) get no
+    # gradient. Two channels per GroupNorm group so the conv biases before GN are not cancelled.
+    cfg = dataclasses.replace(config.preset("tiny"), gn_groups=4)
+    params = model.init_params(jax.random.key(2), cfg)
+    inputs = _inputs(cfg, batch=1, size=256, seed=1)
+
+    def loss(params):
+        maps = model.apply(params, inputs, cfg).maps
+        return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values())
+
+    grads = jax.grad(loss)(params)
+    flat = {
+        "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path): leaf
+        for path, leaf in jax.tree_util.tree_flatten_with_path(grads)[0]
+    }
+    for name, grad in flat.items():
+        assert bool(jnp.all(jnp.isfinite(grad))), name
+        if name.startswith("dino/"):
+            assert not bool(jnp.any(grad != 0)), name
+        elif name.endswith("deep_fusion/k/b"):
+            # q.(k + b) shifts every score of a query equally: softmax cancels it exactly.
+            continue
+        else:
+            assert bool(jnp.any(grad != 0)), name
+    assert any(name.startswith("dino/") for name in flat)
+
+
+def test_missing_component_is_named(tiny):
+    cfg, params, inputs, _ = tiny
+    inputs = dict(inputs)
+    del inputs["hm_specular"]
+    with pytest.raises(InputError, match="'hm_specular'"):
+        model.apply(params, inputs, cfg)
+
+
+def test_wrong_channels_are_named(tiny):
+    cfg, params, inputs, _ = tiny
+    with pytest.raises(InputError, match=r"'densepose'.*\[B, H, W, 3\]"):
+        model.apply(params, dict(inputs, densepose=inputs["densepose"][..., :2]), cfg)
+    with pytest.raises(InputError, match=r"'mask'.*\[B, H, W, 1\]"):
+        model.apply(params, dict(inputs, mask=np.repeat(inputs["mask"], 3, -1)), cfg)
+
+
+def test_wrong_sizes_are_rejected(tiny):
+    cfg, params, inputs, _ = tiny
+    cropped = {name: value[:, :96, :96] for name, value in inputs.items()}
+    with pytest.raises(InputError, match="96x96 is not a positive multiple of 128"):
+        model.apply(params, cropped, cfg)
+    small_map = np.zeros((2, 64, 64, 1), np.float32)
+    with pytest.raises(InputError, match="'afhr_roughness'"):
+        model.apply(params, dict(inputs, afhr_roughness=small_map), cfg)
+
+
+def test_params_of_another_variant_are_rejected(tiny):
+    cfg, params, inputs, _ = tiny
+    wo_guid = config.ablation(cfg, "wo_guid")
+    with pytest.raises(InputError, match="unexpected 'guidance_encoder'"):
+        jax.eval_shape(functools.partial(model.apply, cfg=wo_guid), params, inputs)
+
+
+def test_param_count_is_reasonable():
+    counts = {}
+    for preset in config.PRESETS:
+        cfg = config.preset(preset)
+        shapes = jax.eval_shape(functools.partial(model.init_params, cfg=cfg), jax.random.key(0))
+        total = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(shapes))
+        dino = jax.tree_util.tree_leaves(shapes.get("dino", {}))
+        counts[preset] = (total, sum(int(np.prod(leaf.shape)) for leaf in dino))
+    # ViT-B/14 is 86.6M parameters; the HAFMat part of the paper preset is a few hundred million.
+    assert 86e6 < counts["paper"][1] < 87e6
+    assert 50e6 < counts["paper"][0] - counts["paper"][1] < 400e6
+    assert counts["small"][0] < counts["paper"][0] / 30
+    assert counts["tiny"][0] < 1e6
