@@ -229,7 +229,7 @@ def sample_pose(rng: np.random.Generator) -> dict[str, float]:
         "neck_twist": rng.uniform(-25, 25),
     }
     for side in ("L", "R"):
-        pose[f"shoulder_raise.{side}"] = rng.uniform(-15, 45)
+        pose[f"shoulder_raise.{side}"] = rng.uniform(-25, 35)
         pose[f"shoulder_swing.{side}"] = rng.uniform(-25, 45)
         pose[f"elbow.{side}"] = rng.uniform(0, 80)
         pose[f"hip_swing.{side}"] = rng.uniform(-20, 35)
