@@ -1,0 +1,472 @@
+"""BSDF benchmark (issue 2 item 6): `bsdf.render` in JAX against NumPy and torch eager on the CPU.
+
+A size x size Materials image (a sphere-like normal field, smooth random maps, a mask) is rendered
+under the 37-light training rig (point lights) and under K environment lights (directional lights
+importance-sampled from a vendored HDRI), forward and forward + backward (the gradient of a masked
+L1 loss against a target image with respect to all five maps).
+
+Peers implement the DESIGN §4 formulas here, independently of `bsdf/`, once, over an array namespace
+(`NumpyOps`, `TorchOps`), summing lights in chunks like `bsdf.render`. NumPy has no autodiff, so its
+forward + backward is n/a; torch uses autograd with `torch.utils.checkpoint` per chunk (memory does
+not grow with K, like `jax.checkpoint` in `bsdf.render`). Before timing, each peer's forward (and
+torch's gradients) are compared with JAX and the max abs differences printed.
+
+Run from the repository root:
+
+    .venv/bin/python -m bench.bsdf                      # 512 x 512, 5 repeats (several minutes)
+    .venv/bin/python -m bench.bsdf --size 128 --repeats 2 --json /tmp/bsdf.json   # quick
+"""
+
+import argparse
+import functools
+import math
+import pathlib
+import sys
+
+# `python bench/bsdf.py` would put bench/ first on sys.path, and this file would shadow the `bsdf`
+# package: run from the repository root instead.
+_BENCH_DIR = pathlib.Path(__file__).resolve().parent
+if sys.path and pathlib.Path(sys.path[0] or ".").resolve() == _BENCH_DIR:
+    sys.path[0] = str(_BENCH_DIR.parent)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import bsdf  # noqa: E402
+from bench import _common  # noqa: E402
+from hafmat_jax import io  # noqa: E402
+
+REPO = _BENCH_DIR.parent
+MAP_NAMES = ("normal", "diffuse", "roughness", "specular", "sss")
+DEFAULT_ENVMAP = REPO / "assets" / "hdri" / "blender" / "courtyard.exr"
+
+# FLOPs of one pixel-light evaluation of DESIGN §4 + eq. 12, counted by hand. Each +, -, *, /, max,
+# min, sqrt and compare-select counts 1; (1 - x)^5 is 1 sub + 3 mul; a 3-vector dot is 5, a
+# normalisation 5 (|v|^2) + 2 (rsqrt) + 3 (scale). Only light-dependent work is counted: per-pixel
+# terms (n.wo and its Schlick weight, alpha^2, alpha_g^2, Lambda(no), 1 - s) are hoistable.
+FLOPS_PER_PIXEL_LIGHT = {
+    "point light incidence: P - p, |.|^2, rsqrt, wi, 1/d^2, E": 17,
+    "ni = max(n.wi, 0)": 6,
+    "h = normalize(wi + wo)": 13,
+    "ho = max(h.wo, 0)": 6,
+    "nh = max(n.h, 0)": 6,
+    "(1 - ni)^5, (1 - ho)^5": 8,
+    "ho^2": 1,
+    "F_D90": 2,
+    "F_D(ni), F_D(no)": 6,
+    "base = d/pi F_D F_D": 5,
+    "F_SS90": 1,
+    "F_SS(ni), F_SS(no)": 6,
+    "fsss": 11,
+    "(1 - sss) base + sss fsss": 9,
+    "diffuse * no": 3,
+    "F_m": 2,
+    "D_m": 5,
+    "G_m (Lambda(ni), product, reciprocal)": 12,
+    "spec = F D G / (4 max(ni, 1e-4))": 5,
+    "f_r = diffuse + spec": 3,
+    "visibility select": 3,
+    "shade = f_r ni E": 6,
+    "sum over lights": 3,
+}
+POINT_LIGHT_INCIDENCE_FLOPS = 17
+# Backward ~ 2x forward (the usual rule for elementwise code), so fwd+bwd ~ 3x; the extra forward of
+# rematerialisation (jax.checkpoint / torch checkpoint) is overhead and not counted as useful work.
+FWD_BWD_FLOP_FACTOR = 3.0
+
+
+def flops_per_pixel_light(point_lights):
+    total = sum(FLOPS_PER_PIXEL_LIGHT.values())
+    return total if point_lights else total - POINT_LIGHT_INCIDENCE_FLOPS
+
+
+# ------------------------------------------------------------------------------------------ inputs
+
+
+def make_scene(size, seed=0):
+    """Plausible random maps on a sphere-like body: float32 numpy dict of [H, W, C] arrays.
+
+    The normal field is a sphere of radius 0.9 (outside: facing the camera) with a small smooth
+    perturbation, kept facing the camera (n_z > 0.05) so every pixel is lit by some lights.
+    """
+    rng = np.random.default_rng(seed)
+    positions = np.asarray(bsdf.pixel_positions(size, size))
+    x, y = positions[..., 0], positions[..., 1]
+    radius = 0.9
+    inside = (x * x + y * y) < radius * radius
+    z = np.sqrt(np.maximum(radius * radius - x * x - y * y, 0.0))
+    normal = np.where(inside[..., None], np.stack([x, y, z], -1), [0.0, 0.0, 1.0])
+
+    def smooth(channels, low, high):
+        coarse = rng.random((8, 8, channels))
+        repeat = -(-size // 8)
+        field = np.kron(coarse, np.ones((repeat, repeat, 1)))[:size, :size]
+        field = field + 0.1 * rng.standard_normal((size, size, channels))
+        return low + (high - low) * np.clip(field, 0.0, 1.0)
+
+    normal = normal + 0.15 * (smooth(3, -1.0, 1.0))
+    normal[..., 2] = np.maximum(normal[..., 2], 0.05)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    maps = {
+        "normal": normal,
+        "diffuse": smooth(3, 0.05, 0.8),
+        "roughness": smooth(1, 0.2, 0.9),
+        "specular": smooth(1, 0.02, 0.3),
+        "sss": smooth(1, 0.0, 1.0),
+    }
+    maps = {name: value.astype(np.float32) for name, value in maps.items()}
+    mask = inside[..., None].astype(np.float32)
+    target = (0.5 * rng.random((size, size, 3))).astype(np.float32)
+    return maps, mask, target
+
+
+def make_lights(num_env_lights, envmap=DEFAULT_ENVMAP):
+    """{'rig37': PointLights, 'env<K>': DirectionalLights} as float32 numpy arrays."""
+    rig = bsdf.hemisphere_rig()
+    env = io.read_exr(envmap)
+    env_lights = bsdf.envmap_lights(jnp.asarray(env), num_env_lights, jax.random.key(0))
+    as_numpy = [np.asarray(a, np.float32) for a in (*rig, *env_lights)]
+    return {
+        "rig37": ("point", as_numpy[0], as_numpy[1]),
+        f"env{num_env_lights}": ("directional", as_numpy[2], as_numpy[3]),
+    }
+
+
+# ------------------------------------------------------------------------------------ JAX (bsdf)
+
+
+def jax_functions(kind):
+    """Jitted (forward, forward+backward) of bsdf.render for a light kind."""
+    light_type = bsdf.PointLights if kind == "point" else bsdf.DirectionalLights
+
+    def render(maps, first, second):
+        return bsdf.render(bsdf.Materials(**maps), light_type(first, second))
+
+    def loss(maps, first, second, mask, target):
+        return jnp.sum(jnp.abs(render(maps, first, second) - target) * mask) / jnp.sum(mask)
+
+    return jax.jit(render), jax.jit(jax.value_and_grad(loss))
+
+
+# ---------------------------------------------------------------------- peers: NumPy and torch
+
+
+class NumpyOps:
+    """The few array operations the peer shader needs, for NumPy."""
+
+    name = "numpy"
+
+    @staticmethod
+    def asarray(x):
+        return np.asarray(x, np.float32)
+
+    maximum = staticmethod(np.maximum)  # (array, scalar)
+    sqrt = staticmethod(np.sqrt)
+    where = staticmethod(np.where)
+
+    @staticmethod
+    def clip01(x):
+        return np.clip(x, 0.0, 1.0)
+
+    @staticmethod
+    def sum0(x):
+        return x.sum(axis=0)
+
+    @staticmethod
+    def dot(a, b):
+        return (a * b).sum(axis=-1, keepdims=True)
+
+
+class TorchOps:
+    """The same operations for torch (float32, CPU)."""
+
+    name = "torch"
+
+    def __init__(self):
+        import torch
+        import torch.utils.checkpoint
+
+        self.torch = torch
+
+    def asarray(self, x):
+        return self.torch.from_numpy(np.array(x, np.float32))  # a writable copy
+
+    def maximum(self, x, floor):
+        return self.torch.clamp(x, min=floor)
+
+    def sqrt(self, x):
+        return self.torch.sqrt(x)
+
+    def where(self, condition, x, y):
+        return self.torch.where(condition, x, self.torch.zeros_like(x) + y)
+
+    def clip01(self, x):
+        return self.torch.clamp(x, 0.0, 1.0)
+
+    def sum0(self, x):
+        return x.sum(dim=0)
+
+    def dot(self, a, b):
+        return (a * b).sum(dim=-1, keepdim=True)
+
+
+def peer_shade_chunk(ops, maps, positions, kind, first, second):
+    """DESIGN §4 + eq. 12 for a chunk of c lights, summed: [H, W, 3].
+
+    Args:
+        ops: NumpyOps or TorchOps.
+        maps: dict of [H, W, C] arrays (unit normal, linear diffuse, roughness, specular, sss).
+        positions: [H, W, 3] pixel positions (point lights only).
+        kind: "point" or "directional".
+        first: [c, 1, 1, 3] light positions or directions.
+        second: [c, 1, 1, 3] intensities or radiances.
+    """
+    n, d, r = maps["normal"], maps["diffuse"], maps["roughness"]
+    s, sss = maps["specular"], maps["sss"]
+    if kind == "point":
+        to_light = first - positions
+        squared = ops.dot(to_light, to_light)
+        inverse = 1.0 / ops.sqrt(ops.maximum(squared, 1e-20))
+        wi, irradiance = to_light * inverse, second * (inverse * inverse)
+    else:
+        wi, irradiance = first, second
+    n_wi = ops.dot(n, wi)
+    n_wo = n[..., 2:3]  # wo = (0, 0, 1)
+    visible = (n_wi > 0.0) & (n_wo > 0.0)
+    ni, no = ops.clip01(n_wi), ops.clip01(n_wo)
+    h = wi + ops.asarray([0.0, 0.0, 1.0])
+    h = h / ops.sqrt(ops.maximum(ops.dot(h, h), 1e-20))
+    ho, nh = ops.clip01(h[..., 2:3]), ops.clip01(ops.dot(n, h))
+
+    def schlick(x):
+        return (1.0 - x) ** 5
+
+    ho2 = ho * ho
+    f_d90, f_ss90 = 0.5 + 2.0 * r * ho2, r * ho2
+    base = d / math.pi * (1.0 + (f_d90 - 1.0) * schlick(ni)) * (1.0 + (f_d90 - 1.0) * schlick(no))
+    f_ss = (1.0 + (f_ss90 - 1.0) * schlick(ni)) * (1.0 + (f_ss90 - 1.0) * schlick(no))
+    fsss = 1.25 * d / math.pi * (f_ss * (1.0 / ops.maximum(ni + no, 1e-4) - 0.5) + 0.5)
+    fresnel = s + (1.0 - s) * schlick(ho)
+    alpha2 = ops.maximum(r * r, 1e-4) ** 2
+    distribution = alpha2 / (math.pi * (nh * nh * (alpha2 - 1.0) + 1.0) ** 2)
+    alpha_g2 = ops.maximum(((r + 1.0) / 2.0) ** 2, 1e-4) ** 2
+
+    def smith_lambda(x):
+        return (ops.sqrt(1.0 + alpha_g2 * (1.0 - x * x) / ops.maximum(x * x, 1e-8)) - 1.0) / 2.0
+
+    geometry = 1.0 / (1.0 + smith_lambda(ni)) / (1.0 + smith_lambda(no))
+    spec = fresnel * distribution * geometry / (4.0 * ops.maximum(ni, 1e-4))
+    f_r = ((1.0 - sss) * base + sss * fsss) * no + spec
+    return ops.sum0(ops.where(visible, f_r * ni * irradiance, 0.0))
+
+
+def peer_render(ops, maps, positions, kind, first, second, chunk=8, checkpoint=False):
+    """Sum of `peer_shade_chunk` over the lights, `chunk` at a time: [H, W, 3]."""
+    total = None
+    for start in range(0, first.shape[0], chunk):
+        light_chunk = [a[start : start + chunk, None, None, :] for a in (first, second)]
+        if checkpoint:
+            part = ops.torch.utils.checkpoint.checkpoint(
+                peer_shade_chunk, ops, maps, positions, kind, *light_chunk, use_reentrant=False
+            )
+        else:
+            part = peer_shade_chunk(ops, maps, positions, kind, *light_chunk)
+        total = part if total is None else total + part
+    return total
+
+
+def torch_forward(ops, scene, kind, first, second, chunk):
+    """Peer forward in torch without autograd: [H, W, 3] tensor."""
+    maps = {name: scene[name] for name in MAP_NAMES}
+    with ops.torch.no_grad():
+        return peer_render(ops, maps, scene["positions"], kind, first, second, chunk)
+
+
+def torch_forward_backward(ops, scene, kind, first, second, chunk):
+    """Masked L1 loss and its gradients w.r.t. the five maps (torch autograd, checkpointed)."""
+    leaves = {name: scene[name].clone().requires_grad_(True) for name in MAP_NAMES}
+    image = peer_render(ops, leaves, scene["positions"], kind, first, second, chunk, True)
+    mask = scene["mask"]
+    loss = ((image - scene["target"]).abs() * mask).sum() / mask.sum()
+    loss.backward()
+    return loss.detach(), {name: leaf.grad for name, leaf in leaves.items()}
+
+
+def block_call(function, *args):
+    """`function(*args)`, blocking until JAX has computed the result."""
+    return jax.block_until_ready(function(*args))
+
+
+# ------------------------------------------------------------------------------------------ main
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--size", type=int, default=512, help="image height = width (512)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed repeats per cell (5)")
+    parser.add_argument("--env-lights", type=int, default=1024, help="environment lights K (1024)")
+    parser.add_argument("--envmap", type=pathlib.Path, default=DEFAULT_ENVMAP)
+    parser.add_argument("--chunk", type=int, default=8, help="lights per chunk, all impls (8)")
+    parser.add_argument("--cases", default="rig37,env", help="comma list of rig37, env (both)")
+    parser.add_argument("--no-torch", action="store_true", help="skip torch even if installed")
+    parser.add_argument(
+        "--torch-threads", type=int, default=None, help="torch intra-op threads (the core count)"
+    )
+    parser.add_argument("--json", type=pathlib.Path, help="also write the results here")
+    return parser.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    cores = _common.usable_cores()
+    torch_ops = None
+    if not args.no_torch:
+        try:
+            torch_ops = TorchOps()
+            torch_ops.torch.set_num_threads(args.torch_threads or cores)
+        except ImportError:
+            torch_ops = None
+    machine = _common.machine()
+    print(f"machine: {machine['cpu']}, {cores} cores, {machine['date_utc']}")
+    print(
+        f"jax {machine['jax']} ({machine['jax_backend']}), numpy {machine['numpy']} "
+        f"(BLAS {machine['numpy_blas']}, OPENBLAS_CORETYPE={machine['OPENBLAS_CORETYPE']}), "
+        f"torch {machine.get('torch')}"
+    )
+    matmul = _common.matmul_gflops()
+    print(f"float32 matmul bound (jnp.dot 2048^2): {matmul['gflops']:.1f} GFLOP/s")
+    print(
+        f"FLOPs per pixel-light evaluation (hand count, DESIGN §4): point "
+        f"{flops_per_pixel_light(True)}, directional {flops_per_pixel_light(False)}; "
+        f"fwd+bwd counted as {FWD_BWD_FLOP_FACTOR:g}x"
+    )
+
+    maps, mask, target = make_scene(args.size)
+    positions = np.asarray(bsdf.pixel_positions(args.size, args.size), np.float32)
+    jax_maps = {k: jnp.asarray(v) for k, v in maps.items()}
+    jax_mask, jax_target = jnp.asarray(mask), jnp.asarray(target)
+    torch_scene = None
+    if torch_ops is not None:
+        torch_scene = {k: torch_ops.asarray(v) for k, v in maps.items()}
+        torch_scene.update(
+            positions=torch_ops.asarray(positions),
+            mask=torch_ops.asarray(mask),
+            target=torch_ops.asarray(target),
+        )
+    rows, checks = [], []
+    wanted = set(args.cases.split(","))
+    for case, (kind, first, second) in make_lights(args.env_lights, args.envmap).items():
+        if ("rig37" if kind == "point" else "env") not in wanted:
+            continue
+        num_lights = first.shape[0]
+        evaluations = args.size * args.size * num_lights
+        flops = flops_per_pixel_light(kind == "point") * evaluations
+        forward, forward_backward = jax_functions(kind)
+        light_args = (jnp.asarray(first), jnp.asarray(second))
+        reference = np.asarray(forward(jax_maps, *light_args))
+        reference_loss, reference_grads = forward_backward(
+            jax_maps, *light_args, jax_mask, jax_target
+        )
+
+        numpy_forward = functools.partial(
+            peer_render, NumpyOps, maps, positions, kind, first, second, args.chunk
+        )
+        check = {"case": case, "jax_max": float(np.abs(reference).max())}
+        check["numpy_fwd_max_abs_diff"] = float(np.abs(numpy_forward() - reference).max())
+        timings = {
+            ("jax", "fwd"): functools.partial(block_call, forward, jax_maps, *light_args),
+            ("jax", "fwd+bwd"): functools.partial(
+                block_call, forward_backward, jax_maps, *light_args, jax_mask, jax_target
+            ),
+            ("numpy", "fwd"): numpy_forward,
+            ("numpy", "fwd+bwd"): None,
+        }
+        if torch_ops is not None:
+            lights = (torch_ops.asarray(first), torch_ops.asarray(second))
+            timings[("torch", "fwd")] = functools.partial(
+                torch_forward, torch_ops, torch_scene, kind, *lights, args.chunk
+            )
+            timings[("torch", "fwd+bwd")] = functools.partial(
+                torch_forward_backward, torch_ops, torch_scene, kind, *lights, args.chunk
+            )
+            torch_image = timings[("torch", "fwd")]().numpy()
+            check["torch_fwd_max_abs_diff"] = float(np.abs(torch_image - reference).max())
+            torch_loss, torch_grads = timings[("torch", "fwd+bwd")]()
+            check["torch_loss_abs_diff"] = abs(float(torch_loss) - float(reference_loss))
+            check["torch_grad_max_rel_diff"] = max(
+                float(np.abs(torch_grads[k].numpy() - np.asarray(g)).max())
+                / max(float(np.abs(np.asarray(g)).max()), 1e-30)
+                for k, g in reference_grads.items()
+            )
+        checks.append(check)
+        print(
+            "check",
+            ", ".join(f"{k}={_common._format_cell(v)}" for k, v in check.items()),
+            flush=True,
+        )
+
+        measured = {}
+        for (impl, mode), function in timings.items():
+            if function is None:
+                measured[(impl, mode)] = None
+                continue
+            # JAX's first call compiles; peers warm caches. The 1024-light NumPy/torch cells are
+            # slow, so they take fewer repeats.
+            repeats = args.repeats if impl == "jax" or num_lights < 100 else min(args.repeats, 3)
+            measured[(impl, mode)] = _common.time_call(function, repeats=repeats, warmup=1)
+            timing = measured[(impl, mode)]
+            print(
+                f"  {case} {impl} {mode}: {timing['median_ms']:.1f} ms "
+                f"(cpu {timing['cpu_median_ms']:.1f} ms)",
+                flush=True,
+            )
+        for (impl, mode), timing in measured.items():
+            row = {"case": case, "mode": mode, "impl": impl, "lights": num_lights}
+            row["ms"] = None if timing is None else timing["median_ms"]
+            row["cpu_ms"] = None if timing is None else timing["cpu_median_ms"]
+            for peer in ("jax", "numpy", "torch"):
+                peer_timing = measured.get((peer, mode))
+                row[f"x_{peer}"] = (
+                    None
+                    if timing is None or peer_timing is None
+                    else peer_timing["median_ms"] / timing["median_ms"]
+                )
+            if timing is not None:
+                seconds = timing["median_ms"] * 1e-3
+                useful = flops * (FWD_BWD_FLOP_FACTOR if mode == "fwd+bwd" else 1.0)
+                row["evals_per_s"] = evaluations / seconds
+                row["gflops"] = useful / seconds / 1e9
+                row["bound_fraction"] = row["gflops"] / matmul["gflops"]
+            rows.append(row)
+
+    columns = [
+        ("case", "case"), ("mode", "mode"), ("impl", "impl"), ("ms", "ms"), ("cpu_ms", "cpu ms"),
+        ("evals_per_s", "pixel-light evals/s"), ("x_jax", "vs jax"), ("x_numpy", "vs numpy"),
+        ("x_torch", "vs torch"), ("gflops", "GFLOP/s"), ("bound_fraction", "of matmul bound"),
+    ]  # fmt: skip
+    print()
+    print(
+        f"size {args.size}x{args.size}, median of {args.repeats} after warm-up "
+        f"(1024-light peers: up to 3); 'vs X' = X's ms / this ms (> 1: faster than X)"
+    )
+    print(_common.format_table(rows, columns))
+    if args.json:
+        payload = {
+            "benchmark": "bsdf",
+            "machine": machine,
+            "matmul": matmul,
+            "args": {
+                k: str(v) if isinstance(v, pathlib.Path) else v for k, v in vars(args).items()
+            },
+            "flops_per_pixel_light": FLOPS_PER_PIXEL_LIGHT,
+            "fwd_bwd_flop_factor": FWD_BWD_FLOP_FACTOR,
+            "checks": checks,
+            "rows": rows,
+        }
+        _common.write_json(args.json, payload)
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
