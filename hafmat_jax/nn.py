@@ -299,7 +299,7 @@ def mha_init(key, dim, kv_dim=None, dtype=jnp.float32):
 
 
 def mha(params, query, key_value, heads=8):
-    """Multi-head attention, ``torch.nn.MultiheadAttention(batch_first=True)`` semantics (eq. 8).
+    """Multi-head attention, ``torch.nn.MultiheadAttention(batch_first=True)`` semantics.
 
     ``softmax(Q K^T / sqrt(d_head)) V`` per head, with separate in-projections of the query and the
     key/value input, then the out-projection. No residual (the caller decides).
@@ -407,16 +407,20 @@ def _resample_axis(x, axis, out_size, taps_fn):
         out_size == in_size
     ):  # every mode is then the identity (cubic weights are exactly 0, 1, 0, 0)
         return x
-    dtype = np.dtype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else np.dtype(np.float32)
+    # torch computes coordinates in float64 for float64 tensors, else in float32
+    dtype = np.dtype(np.float64 if x.dtype == jnp.float64 else np.float32)
     indices, weights = taps_fn(in_size, out_size, dtype)
     num_taps = indices.shape[1]
     axis = axis % x.ndim
-    gathered = jnp.take(x, jnp.asarray(indices.reshape(-1)), axis=axis)
+    if num_taps > 1 and not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.float32)
+    # the indices are in range by construction; "clip" avoids the masking of the default "fill"
+    gathered = jnp.take(x, jnp.asarray(indices.reshape(-1)), axis=axis, mode="clip")
     if num_taps == 1:
         return gathered
     gathered = gathered.reshape(*x.shape[:axis], out_size, num_taps, *x.shape[axis + 1 :])
     weight_shape = (out_size, num_taps) + (1,) * (x.ndim - axis - 1)
-    weights = jnp.asarray(weights.reshape(weight_shape), dtype=x.dtype)
+    weights = jnp.asarray(weights.reshape(weight_shape), dtype=gathered.dtype)
     return (gathered * weights).sum(axis=axis + 1)
 
 
