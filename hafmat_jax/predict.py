@@ -187,6 +187,7 @@ def predict_photo(
     image: np.ndarray,
     mask: np.ndarray,
     guidance_maps: Mapping[str, np.ndarray] | None = None,
+    resolution: int | None = None,
 ) -> dict[str, np.ndarray]:
     """The five maps (stored encodings) of one photo, at the photo's size.
 
@@ -196,11 +197,12 @@ def predict_photo(
       image: [H, W, 3] sRGB photo in [0, 1].
       mask: [H, W, 1] foreground mask.
       guidance_maps: {component: [H, W, C]} for the components `cfg` needs besides the photo.
+      resolution: the longer side inside the model (a multiple of 128; default cfg.resolution).
 
     Returns:
       {"normal": [H, W, 3], "diffuse": [H, W, 3], "roughness": [H, W, 1], ...} in [0, 1].
     """
-    layout = plan_layout(image.shape[0], image.shape[1], cfg.resolution)
+    layout = plan_layout(image.shape[0], image.shape[1], resolution or cfg.resolution)
     inputs = {
         "image": to_canvas(image, layout)[None],
         "mask": to_canvas(mask, layout, order=0)[None],

@@ -101,8 +101,8 @@ def lights_from_meta(root: str | pathlib.Path, meta: Mapping) -> dict[str, objec
 
 
 @functools.partial(jax.jit, static_argnames=("brdf",))
-def render_srgb(materials: bsdf.Materials, mask: jnp.ndarray, lights, brdf=bsdf.hafmat_bsdf):
-    """Render shader-ready materials under `lights` to masked sRGB in [0, 1].
+def render_linear(materials: bsdf.Materials, mask: jnp.ndarray, lights, brdf=bsdf.hafmat_bsdf):
+    """Render shader-ready materials under `lights`: masked linear radiance.
 
     Args:
       materials: Materials with [B, H, W, C] leaves (unit normals, linear albedo).
@@ -111,7 +111,65 @@ def render_srgb(materials: bsdf.Materials, mask: jnp.ndarray, lights, brdf=bsdf.
       brdf: the BSDF (static).
 
     Returns:
-      [B, H, W, 3] sRGB-encoded, clamped to [0, 1], zero outside the mask.
+      [B, H, W, 3] linear radiance, zero outside the mask.
     """
-    radiance = bsdf.render(materials, lights, brdf=brdf)
-    return bsdf.linear_to_srgb(radiance * mask)
+    return bsdf.render(materials, lights, brdf=brdf) * mask
+
+
+def render_srgb(materials: bsdf.Materials, mask: jnp.ndarray, lights, brdf=bsdf.hafmat_bsdf):
+    """`render_linear`, sRGB-encoded and clamped to [0, 1]: [B, H, W, 3]."""
+    return bsdf.linear_to_srgb(render_linear(materials, mask, lights, brdf))
+
+
+def relight_files(
+    materials: bsdf.Materials,
+    mask: np.ndarray,
+    out,
+    *,
+    envmap=None,
+    yaw: float = 0.0,
+    exposure: float = 1.0,
+    samples: int = DEFAULT_ENV_SAMPLES,
+    seed: int = 0,
+    turntable: int = 0,
+) -> list[pathlib.Path]:
+    """Relight materials and write sRGB PNG + linear EXR (one pair, or one per turntable frame).
+
+    Args:
+      materials: Materials with [1, H, W, C] leaves.
+      mask: [H, W, 1].
+      out: the PNG path; the EXR gets the same stem. Turntable frames are OUT_NNN.png / .exr.
+      envmap: an equirect .exr, or None for the Table 1 point light.
+      yaw: environment rotation in degrees (the first frame of a turntable).
+      exposure: environment radiance scale.
+      samples: environment light samples.
+      seed: sampling key.
+      turntable: number of frames turning the environment through 360 degrees (0: one image).
+
+    Returns:
+      The PNG paths written.
+    """
+    out = pathlib.Path(out)
+    if out.suffix.lower() != ".png":
+        raise InputError(f"--out {out}: must be a .png path (an .exr is written beside it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    env = None if envmap is None else io.read_exr(envmap)[..., :3]
+    if env is not None and env.shape[1] != 2 * env.shape[0]:
+        raise InputError(f"{envmap}: an equirect map is H x 2H, got {env.shape[0]}x{env.shape[1]}")
+    frames = max(turntable, 1)
+    mask = jnp.asarray(mask, jnp.float32)[None]
+    written = []
+    for frame in range(frames):
+        if env is None:
+            lights = bsdf.eval_point_light()
+        else:
+            angle = yaw + 360.0 * frame / frames
+            lights = environment_lights(
+                env, samples=samples, seed=seed, yaw_deg=angle, exposure=exposure
+            )
+        linear = np.asarray(render_linear(materials, mask, lights))[0]
+        path = out if not turntable else out.with_name(f"{out.stem}_{frame:03d}.png")
+        io.write_png(path, np.asarray(bsdf.linear_to_srgb(linear)))
+        io.write_exr(path.with_suffix(".exr"), linear)
+        written.append(path)
+    return written

@@ -53,6 +53,116 @@ def _convert_vgg(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="dataset folder (DESIGN §6 layout)")
+    p.add_argument("--checkpoint", required=True, help="run folder (or one checkpoint folder)")
+    p.add_argument("--split", default="test", help="dataset split (default test)")
+    p.add_argument("--json", default=None, help="also write the table as JSON (and CSV beside it)")
+    p.add_argument("--batch", type=int, default=1, help="images per forward pass")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from train import evaluate, experiments
+
+    if args.batch < 1:
+        raise InputError(f"--batch must be >= 1, got {args.batch}")
+    params, cfg, meta = experiments.load_model(args.checkpoint)
+    row = experiments.evaluate_model(
+        params, cfg, args.data, args.split, batch_size=args.batch, progress=not args.no_progress
+    )
+    name = f"HAFMat {meta.get('preset') or cfg.name}" + (
+        f" ({meta['ablation']})" if meta.get("ablation") else ""
+    )
+    print(evaluate.format_table({name: row}, f"Table 1 ({args.data}, {args.split})"))
+    if args.json:
+        print("wrote " + ", ".join(evaluate.write_results(args.json, {name: row})))
+    return 0
+
+
+def _ablate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="dataset folder (DESIGN §6 layout)")
+    p.add_argument("--out", required=True, help="folder for one run per config")
+    p.add_argument("--steps", type=int, default=1000, help="training steps per config")
+    p.add_argument("--preset", default="small", help="model preset (default small)")
+    p.add_argument("--seed", type=int, default=0, help="the same seed for every config")
+    p.add_argument("--json", default=None, help="also write Table 2 as JSON (and CSV)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _ablate(args: argparse.Namespace) -> int:
+    from train import evaluate, experiments
+
+    if args.steps < 1:
+        raise InputError(f"--steps must be >= 1, got {args.steps}")
+    rows = experiments.ablate(
+        args.data, args.out, steps=args.steps, preset=args.preset, seed=args.seed,
+        progress=not args.no_progress,
+    )  # fmt: skip
+    print(evaluate.format_table(rows, f"Table 2 ({args.preset}, {args.steps} steps)"))
+    json_path = args.json or f"{args.out}/table2.json"
+    print("wrote " + ", ".join(evaluate.write_results(json_path, rows)))
+    return 0
+
+
+def _predict_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("image", help="a photo (PNG or JPEG, any size)")
+    p.add_argument("--checkpoint", required=True, help="run folder (or one checkpoint folder)")
+    p.add_argument("--out", required=True, help="folder for the maps, EXRs and the sheet")
+    p.add_argument("--mask", default=None, help="foreground mask (else alpha, else whole frame)")
+    p.add_argument("--guidance", default=None, help="folder of guidance maps (NAME.png)")
+    p.add_argument("--resolution", type=int, default=None, help="model-side size (x128)")
+
+
+def _predict(args: argparse.Namespace) -> int:
+    import warnings
+
+    from hafmat_jax import predict
+    from train import experiments
+
+    params, cfg, _ = experiments.load_model(args.checkpoint)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        image, mask = predict.photo_and_mask(args.image, args.mask)
+    for warning in caught:
+        print(f"warning: {warning.message}", file=sys.stderr)
+    guidance_maps = predict.load_guidance(args.guidance, cfg, image.shape[:2])
+    maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, args.resolution)
+    written = predict.write_prediction(args.out, image, mask, maps)
+    print(f"wrote {len(written)} files to {args.out} (sheet: {args.out}/sheet.png)")
+    return 0
+
+
+def _relight_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("materials", metavar="MATERIALS_DIR", help="maps as predict or a dataset writes")
+    p.add_argument("--out", required=True, help="output PNG (an EXR of the same name is written)")
+    light = p.add_mutually_exclusive_group(required=True)
+    light.add_argument("--envmap", default=None, help="equirect environment map (.exr)")
+    light.add_argument("--point", action="store_true", help="the Table 1 point light")
+    p.add_argument("--yaw", type=float, default=0.0, help="environment rotation, degrees")
+    p.add_argument("--exposure", type=float, default=1.0, help="environment radiance scale")
+    p.add_argument("--samples", type=int, default=1024, help="environment light samples")
+    p.add_argument("--turntable", type=int, default=0, help="write N frames turning the envmap")
+
+
+def _relight(args: argparse.Namespace) -> int:
+    from hafmat_jax import predict
+    from hafmat_jax.relight import relight_files
+
+    if args.turntable < 0 or args.samples < 1:
+        raise InputError("--turntable must be >= 0 and --samples >= 1")
+    if args.turntable and args.point:
+        raise InputError("--turntable turns an --envmap; it has no meaning with --point")
+    maps, mask = predict.read_material_maps(args.materials)
+    written = relight_files(
+        predict.materials_of({k: v[None] for k, v in maps.items()}), mask, args.out,
+        envmap=args.envmap, yaw=args.yaw, exposure=args.exposure, samples=args.samples,
+        turntable=args.turntable,
+    )  # fmt: skip
+    print(f"wrote {written[0]}" + (f" and {len(written) - 1} more" if len(written) > 1 else ""))
+    return 0
+
+
 def _delegate(module: str) -> tuple[Callable, Callable]:
     """A sub-command whose flags and handler live in `module` (`add_arguments(p)`, `run(args)`)."""
 
@@ -66,15 +176,25 @@ def _delegate(module: str) -> tuple[Callable, Callable]:
 
 
 COMMANDS: list[Command] = [
+    ("demo", *_delegate("train.demo")),
     ("synth", *_delegate("train.synth")),
     ("train", *_delegate("train.loop")),
+    ("eval", _eval_args, _eval),
+    ("ablate", _ablate_args, _ablate),
+    ("predict", _predict_args, _predict),
+    ("relight", _relight_args, _relight),
     ("convert-dinov2", _convert_dinov2_args, _convert_dinov2),
     ("convert-vgg", _convert_vgg_args, _convert_vgg),
 ]
 
 HELP = {
+    "demo": "the whole pipeline on a small synthetic set and a real photo, in a few minutes",
     "synth": "write a synthetic human dataset (DESIGN §6 layout) from the vendored assets",
     "train": "train HAFMat on a dataset (data parallel over local devices)",
+    "eval": "print Table 1 (masked PSNR of maps and relit images) of a checkpoint",
+    "ablate": "train the full config and the six ablations, print Table 2",
+    "predict": "estimate the five material maps of a photo",
+    "relight": "render material maps under an environment map or the point light",
     "convert-dinov2": "convert DinoV2 ViT-B/14 safetensors weights (torch hub or HF names)",
     "convert-vgg": "convert torchvision VGG16 safetensors weights for the perceptual loss",
 }

@@ -1,0 +1,138 @@
+"""`hafmat demo`: the README's main job, end to end on a CPU in a few minutes.
+
+1. synthesise a small dataset from the vendored body and HDRIs (`hafmat synth`),
+2. train the small preset on it (`hafmat train`), with image-only guidance (the w/o P-Guid config of
+   Table 2) so the model applies to a real photo, for which no SMPL fit or prior maps exist,
+3. print Table 1 on its test split (`hafmat eval`),
+4. predict the materials of scikit-image's astronaut photo (a real person) (`hafmat predict`),
+5. relight them under two vendored HDRIs (`hafmat relight`),
+6. write a figure of it all (demo.png).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+import numpy as np
+
+from hafmat_jax import figures, io, predict
+from hafmat_jax.errors import InputError
+from hafmat_jax.relight import environment_lights, render_srgb
+from train import evaluate, experiments, synth
+
+ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
+#: The two HDRIs the astronaut is relit under.
+RELIGHT_HDRIS = ("hdri/pmndrs/sunset.exr", "hdri/blender/studio.exr")
+DEFAULTS = {"subjects": 10, "views": 2, "resolution": 128, "steps": 300, "seed": 0}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of `hafmat demo` (all optional: the defaults are the README's main job)."""
+    parser.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    parser.add_argument("--steps", type=int, default=DEFAULTS["steps"], help="training steps")
+    parser.add_argument("--subjects", type=int, default=DEFAULTS["subjects"], help="subjects")
+    parser.add_argument("--views", type=int, default=DEFAULTS["views"], help="views per subject")
+    parser.add_argument(
+        "--resolution", type=int, default=DEFAULTS["resolution"], help="image size (x128)"
+    )
+    parser.add_argument("--seed", type=int, default=DEFAULTS["seed"], help="random seed")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of `hafmat demo`."""
+    demo(
+        args.out, steps=args.steps, subjects=args.subjects, views=args.views,
+        resolution=args.resolution, seed=args.seed, progress=not args.no_progress,
+    )  # fmt: skip
+    return 0
+
+
+def demo(
+    out="demo_out",
+    *,
+    steps: int = 300,
+    subjects: int = 10,
+    views: int = 2,
+    resolution: int = 128,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, pathlib.Path]:
+    """Run the whole demo; returns the paths of what it wrote, by name."""
+    if steps < 1:
+        raise InputError(f"--steps must be >= 1, got {steps}")
+    if resolution % 128:
+        raise InputError(f"--resolution {resolution} is not a multiple of 128")
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, pathlib.Path] = {}
+    data_dir, run_dir = out / "data", out / "run"
+
+    with experiments.timed(f"synthesising {subjects} subjects x {views} views -> {data_dir}"):
+        synth.generate(
+            data_dir, subjects=subjects, views=views, resolution=resolution, seed=seed,
+            progress=progress,
+        )  # fmt: skip
+        written["data_preview"] = synth.preview_sheet(data_dir, out / "data_preview.png", count=4)
+        print(f"[demo] wrote {written['data_preview']}", file=sys.stderr)
+
+    with experiments.timed(
+        f"training the small preset (w/o P-Guid) for {steps} steps -> {run_dir}"
+    ):
+        flags = ["--preset", "small", "--ablation", "wo_pguid", "--steps", str(steps)]
+        flags += ["--seed", str(seed), "--checkpoint-every", str(steps), "--eval-every", "0"]
+        flags += ["--log-every", "10", *([] if progress else ["--no-progress"])]
+        if experiments.loop.latest_checkpoint(run_dir) is not None:
+            flags.append("--resume")
+        experiments.train_run(data_dir, run_dir, *flags)
+    params, cfg, _ = experiments.load_model(run_dir)
+
+    with experiments.timed("evaluating on the test split (Table 1)"):
+        row = experiments.evaluate_model(params, cfg, data_dir, progress=progress)
+        table = evaluate.format_table({"HAFMat small, w/o P-Guid": row}, "Table 1 (synthetic test)")
+        print(table)
+        written["table1"] = out / "table1.json"
+        evaluate.write_results(written["table1"], {"HAFMat small, w/o P-Guid": row})
+
+    with experiments.timed("predicting the materials of the astronaut photo"):
+        from skimage import data as skimage_data
+
+        photo_path = out / "astronaut.png"
+        io.write_png(photo_path, skimage_data.astronaut() / 255.0)
+        image, mask = predict.photo_and_mask(photo_path)
+        maps = predict.predict_photo(params, cfg, image, mask, resolution=resolution)
+        predict.write_prediction(out / "astronaut", image, mask, maps)
+        written["astronaut"] = out / "astronaut"
+
+    with experiments.timed("relighting the astronaut under two vendored HDRIs"):
+        relit = {}
+        materials = predict.materials_of({k: v[None] for k, v in maps.items()})
+        for relative in RELIGHT_HDRIS:
+            env = io.read_exr(ASSETS / relative)[..., :3]
+            env = env / max(float(np.mean(env)), 1e-6) * 0.6  # a comparable exposure for both
+            lights = environment_lights(env, samples=512, seed=seed)
+            name = pathlib.Path(relative).stem
+            relit[name] = np.asarray(render_srgb(materials, mask[None], lights))[0]
+            written[f"relit_{name}"] = out / f"astronaut_relit_{name}.png"
+            io.write_png(written[f"relit_{name}"], relit[name])
+
+    written["figure"] = out / "demo.png"
+    io.write_png(written["figure"], demo_figure(image, maps, relit, out / "data_preview.png"))
+    for name, path in written.items():
+        print(f"[demo] {name}: {path}", file=sys.stderr)
+    return written
+
+
+def demo_figure(image, maps, relit, preview_path) -> np.ndarray:
+    """The astronaut, its five maps and relit images above the data preview."""
+    top = figures.contact_sheet(
+        [[image, maps["normal"], maps["diffuse"], maps["roughness"], maps["specular"], maps["sss"],
+          *relit.values()]],
+        ["astronaut", "N", "D", "R", "S", "SSS", *(f"relit {n}" for n in relit)],
+    )  # fmt: skip
+    preview = io.read_image(preview_path)
+    width = max(top.shape[1], preview.shape[1])
+    pad = lambda a: np.pad(a, ((0, 0), (0, width - a.shape[1]), (0, 0)), constant_values=0.12)  # noqa: E731
+    return np.concatenate([pad(top), pad(preview[..., :3])], axis=0)

@@ -1,0 +1,160 @@
+"""What the user runs end to end: evaluate a checkpoint, train the Table 2 ablations, the demo.
+
+These glue the layers below (data, loop, evaluate, hafmat_jax.predict); the command line in
+`train/cli.py` only parses flags and calls them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import pathlib
+import sys
+import time
+from collections.abc import Sequence
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from hafmat_jax import config as config_lib
+from hafmat_jax import guidance, model, weights
+from hafmat_jax.errors import InputError
+from hafmat_jax.relight import lights_from_meta
+from train import data, evaluate, loop
+
+#: Table 2 row names, in the paper's order.
+ABLATION_LABELS = {
+    "wo_guid": "w/o Guid",
+    "wo_pguid": "w/o P-Guid",
+    "wo_maffm": "w/o MAFFM",
+    "wo_dino": "w/o DinoV2",
+    "wo_hm": "w/o HM",
+    "wo_afhr": "w/o AFHR",
+    "full": "HAFMat (full)",
+}
+
+
+def load_model(path) -> tuple[dict, config_lib.ModelConfig, dict]:
+    """Params, config and metadata of a run folder's latest checkpoint (or a checkpoint folder).
+
+    Raises:
+      InputError: no checkpoint there, or its files do not match its config.
+    """
+    checkpoint = loop.latest_checkpoint(path)
+    if checkpoint is None:
+        raise InputError(f"--checkpoint {path}: no checkpoint found (expected RUN/checkpoints/)")
+    meta = loop.read_meta(checkpoint)
+    cfg = config_lib.from_dict(meta["config"])
+    template = jax.eval_shape(lambda key: model.init_params(key, cfg), jax.random.key(0))
+    params = weights.load_params(checkpoint / "params.safetensors", like=template)
+    return params, cfg, meta
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _predict_maps(params, inputs, cfg):
+    return model.apply(params, inputs, cfg).maps
+
+
+def evaluate_model(
+    params,
+    cfg: config_lib.ModelConfig,
+    data_dir,
+    split: str = "test",
+    *,
+    batch_size: int = 1,
+    progress: bool = True,
+) -> dict[str, float]:
+    """The Table 1 row of a model on a dataset split (DESIGN §8)."""
+    components = tuple(c for c in guidance.components_for(cfg) if c != "image")
+    dataset = data.Dataset(data_dir, split, components=components, with_relit=True)
+    if len(dataset) == 0:
+        raise InputError(f"{data_dir}/{split}: no samples")
+    lights = lights_from_meta(data_dir, dataset.meta)
+    input_names = ("image", "mask", *components)
+
+    def predict(batch):
+        inputs = {name: np.asarray(batch[name]) for name in input_names}
+        return jax.device_get(_predict_maps(params, inputs, cfg))
+
+    with dataset:
+        batches = dataset.batches(batch_size, seed=0, drop_last=False, prefetch=2, shard=(0, 1))
+        bar = tqdm(
+            batches, total=dataset.epoch_batches(batch_size, drop_last=False, shard=(0, 1)),
+            desc=f"eval {split}", unit="batch", disable=not progress, dynamic_ncols=True,
+        )  # fmt: skip
+        valid_batches = (_valid_only(batch) for batch in bar)
+        summary, _ = evaluate.evaluate(predict, valid_batches, lights)
+    return summary
+
+
+def _valid_only(batch: dict) -> dict:
+    """Drop the padding rows of a last, partial batch (`valid` is False there)."""
+    valid = np.asarray(batch.get("valid", np.ones(len(batch["mask"]), bool)), bool)
+    if valid.all():
+        return batch
+    return {k: (v[valid] if isinstance(v, np.ndarray) else v) for k, v in batch.items()}
+
+
+def train_args(data_dir, out, *extra: str) -> argparse.Namespace:
+    """The parsed `hafmat train` flags for a programmatic run."""
+    parser = argparse.ArgumentParser(prog="hafmat train")
+    loop.add_arguments(parser)
+    return parser.parse_args(["--data", str(data_dir), "--out", str(out), *extra])
+
+
+def train_run(data_dir, out, *extra: str) -> pathlib.Path:
+    """Train as `hafmat train --data DATA --out OUT EXTRA...` would; returns the run folder."""
+    args = train_args(data_dir, out, *extra)
+    loop._check_args(args)
+    code = loop.Trainer(args).train()
+    if code != 0:
+        raise InputError(f"training in {out} stopped with exit code {code}")
+    return pathlib.Path(out)
+
+
+def ablate(
+    data_dir,
+    out_dir,
+    *,
+    steps: int,
+    preset: str = "small",
+    seed: int = 0,
+    names: Sequence[str] = config_lib.ABLATIONS,
+    extra: Sequence[str] = (),
+    progress: bool = True,
+) -> dict[str, dict[str, float]]:
+    """Train the full config and each ablation with the same seed, data and steps; Table 2 rows."""
+    out_dir = pathlib.Path(out_dir)
+    rows = {}
+    for name in names:
+        run = out_dir / name
+        print(f"[ablate] training {ABLATION_LABELS.get(name, name)} -> {run}", file=sys.stderr)
+        flags = ["--preset", preset, "--steps", str(steps), "--seed", str(seed), *extra]
+        if name != "full":
+            flags += ["--ablation", name]
+        if loop.latest_checkpoint(run) is not None:
+            flags.append("--resume")
+        train_run(data_dir, run, *flags, *([] if progress else ["--no-progress"]))
+        params, cfg, _ = load_model(run)
+        rows[ABLATION_LABELS.get(name, name)] = evaluate_model(
+            params, cfg, data_dir, progress=progress
+        )
+    return rows
+
+
+def timed(label: str):
+    """A context manager printing how long a demo stage took."""
+
+    class _Timer:
+        def __enter__(self):
+            self.start = time.perf_counter()
+            print(f"[demo] {label} ...", file=sys.stderr, flush=True)
+            return self
+
+        def __exit__(self, *exc):
+            if exc[0] is None:
+                elapsed = time.perf_counter() - self.start
+                print(f"[demo] {label}: done in {elapsed:.1f} s", file=sys.stderr, flush=True)
+
+    return _Timer()
