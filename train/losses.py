@@ -1,0 +1,268 @@
+"""The training loss of the paper: L_total = L_material + L_relit (eq. 9-11).
+
+Maps are compared in their stored encodings (DESIGN §3): normal (n+1)/2, diffuse sRGB, roughness,
+specular and sss linear. Every L1 is masked: it is the mean absolute difference over the foreground
+pixels (mask > 0, weighted by the mask) and channels of the whole batch, so a global batch gives the
+same loss however it is split across devices.
+
+L_relit renders ground truth and prediction under the M = 37 point lights of the hemisphere rig with
+`bsdf` and compares the sRGB images with an L1 and a VGG16 perceptual term. The VGG term on 37
+full-resolution renders would dominate the step, so it uses `LossConfig.vgg_lights` lights drawn at
+random each step (default 4; the L1 always uses all 37). Without VGG weights the VGG term is off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+import bsdf
+from bsdf import vec
+from train import vgg
+
+MAP_NAMES: tuple[str, ...] = ("normal", "diffuse", "roughness", "specular", "sss")
+"""The five material maps, in eq. 10 order (L_n, L_d, L_r, L_s, L_sss)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Settings of eq. 9-11 (hashable: it is static under jit).
+
+    Attributes:
+        num_lights: M of eq. 11, the point lights of the hemisphere rig.
+        light_radius: the rig radius R (DESIGN §4).
+        vgg_lights: how many of the M lights, drawn at random per step, the VGG term renders.
+        vgg_weight: weight of the VGG term inside the per-light loss of eq. 11 (L1 + w * VGG).
+    """
+
+    num_lights: int = 37
+    light_radius: float = 3.0
+    vgg_lights: int = 4
+    vgg_weight: float = 1.0
+
+    def __post_init__(self):
+        if self.num_lights < 1:
+            raise ValueError(f"num_lights must be >= 1, got {self.num_lights}")
+        if not 0 <= self.vgg_lights <= self.num_lights:
+            raise ValueError(f"vgg_lights must be in [0, {self.num_lights}], got {self.vgg_lights}")
+
+
+def masked_l1(prediction: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean absolute difference over the masked pixels and the channels.
+
+    Args:
+        prediction: [B, H, W, C].
+        target: [B, H, W, C].
+        mask: [B, H, W, 1] foreground weights in [0, 1].
+
+    Returns:
+        [] scalar; 0 for an empty mask.
+    """
+    channels = prediction.shape[-1]
+    total = jnp.sum(jnp.abs(prediction - target) * mask)
+    return vec.safe_div(total, jnp.sum(mask) * channels)
+
+
+def material_loss(
+    predicted: dict[str, jax.Array], target: dict[str, jax.Array], mask: jax.Array
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """L_material = L_n + L_d + L_r + L_s + L_sss, each a masked L1 in stored encodings (eq. 10).
+
+    Args:
+        predicted: {"normal": [B, H, W, 3], "diffuse": [B, H, W, 3], "roughness": [B, H, W, 1],
+            "specular": [B, H, W, 1], "sss": [B, H, W, 1]} in stored encodings.
+        target: the ground-truth maps, same names, shapes and encodings.
+        mask: [B, H, W, 1].
+
+    Returns:
+        (L_material [], {map name: its masked L1 []}).
+    """
+    terms = {
+        name: masked_l1(predicted[name].astype(mask.dtype), target[name].astype(mask.dtype), mask)
+        for name in MAP_NAMES
+    }
+    return sum(terms.values()), terms
+
+
+def materials(maps: dict[str, jax.Array]) -> bsdf.Materials:
+    """Shader-ready materials from maps in stored encodings (unit normals, linear albedo).
+
+    Args:
+        maps: the five maps as in `material_loss`.
+
+    Returns:
+        bsdf.Materials with leaves [B, H, W, C].
+    """
+    return bsdf.materials_from_encoded(*(maps[name] for name in MAP_NAMES))
+
+
+def relit_image(m: bsdf.Materials, lights: bsdf.PointLights, mask: jax.Array) -> jax.Array:
+    """R(materials, light) of eq. 11: the masked sRGB render under the given lights.
+
+    Args:
+        m: bsdf.Materials, leaves [B, H, W, C].
+        lights: the lights (their contributions are summed).
+        mask: [B, H, W, 1].
+
+    Returns:
+        [B, H, W, 3] sRGB in [0, 1], zero outside the mask.
+    """
+    return bsdf.linear_to_srgb(bsdf.render(m, lights)) * mask
+
+
+def relit_l1(
+    predicted: bsdf.Materials, target: bsdf.Materials, mask: jax.Array, rig: bsdf.PointLights
+) -> jax.Array:
+    """The L1 part of eq. 11: (1/M) sum_i masked L1(R(gt, light_i), R(pred, light_i)).
+
+    The lights are visited one at a time with `lax.scan`. `bsdf.render` rematerialises the BSDF in
+    the backward pass, so what is kept per light is a few [B, H, W, 3] images, not the shader's
+    intermediates; the ground-truth renders (no gradient) are made once up front.
+
+    Args:
+        predicted: bsdf.Materials of the prediction, leaves [B, H, W, C].
+        target: bsdf.Materials of the ground truth.
+        mask: [B, H, W, 1].
+        rig: the M point lights, [M, 3] leaves.
+
+    Returns:
+        [] scalar.
+    """
+
+    def single(light) -> bsdf.PointLights:
+        return bsdf.PointLights(light[0][None], light[1][None])
+
+    lights = (rig.position, rig.intensity)
+    target_images = lax.map(lambda light: relit_image(target, single(light), mask), lights)
+    target_images = lax.stop_gradient(target_images)
+
+    def add_light(total, light_and_target):
+        light, target_image = light_and_target
+        l1 = masked_l1(relit_image(predicted, single(light), mask), target_image, mask)
+        return total + l1, None
+
+    total, _ = lax.scan(add_light, jnp.zeros((), mask.dtype), (lights, target_images))
+    return total / rig.position.shape[0]
+
+
+def perceptual_loss(vgg_params: dict, predicted: jax.Array, target: jax.Array) -> jax.Array:
+    """The VGG term of eq. 11: mean over relu1_2/2_2/3_3/4_3 of the mean |phi(pred) - phi(gt)|.
+
+    Args:
+        vgg_params: VGG16 trunk weights (train.vgg).
+        predicted: [N, H, W, 3] sRGB renders of the prediction.
+        target: [N, H, W, 3] sRGB renders of the ground truth.
+
+    Returns:
+        [] scalar.
+    """
+    both = vgg.features(vgg_params, jnp.concatenate([predicted, target], axis=0))
+    count = predicted.shape[0]
+    per_layer = [jnp.mean(jnp.abs(f[:count] - f[count:])) for f in both.values()]
+    return sum(per_layer) / len(per_layer)
+
+
+def relit_vgg(
+    vgg_params: dict,
+    predicted: bsdf.Materials,
+    target: bsdf.Materials,
+    mask: jax.Array,
+    rig: bsdf.PointLights,
+    key: jax.Array,
+    num: int,
+) -> jax.Array:
+    """The VGG part of eq. 11, estimated on `num` rig lights drawn without replacement.
+
+    Args:
+        vgg_params: VGG16 trunk weights.
+        predicted: bsdf.Materials of the prediction, leaves [B, H, W, C].
+        target: bsdf.Materials of the ground truth.
+        mask: [B, H, W, 1].
+        rig: the M point lights.
+        key: PRNG key choosing the lights.
+        num: how many lights (1 <= num <= M).
+
+    Returns:
+        [] scalar: the mean of the perceptual loss over the chosen lights (an unbiased estimate of
+        the mean over all M).
+    """
+    chosen = jax.random.choice(key, rig.position.shape[0], (num,), replace=False)
+
+    def render_one(position, intensity):
+        one = bsdf.PointLights(position[None], intensity[None])
+        return relit_image(predicted, one, mask), relit_image(target, one, mask)
+
+    pred_images, target_images = jax.vmap(render_one)(rig.position[chosen], rig.intensity[chosen])
+    size = pred_images.shape[-3:]
+    # [num, B, H, W, 3] -> [num * B, H, W, 3]: one VGG pass over every (light, image) pair.
+    return perceptual_loss(
+        vgg_params, pred_images.reshape(-1, *size), target_images.reshape(-1, *size)
+    )
+
+
+def relit_loss(
+    predicted: dict[str, jax.Array],
+    target: dict[str, jax.Array],
+    mask: jax.Array,
+    key: jax.Array,
+    config: LossConfig,
+    vgg_params: dict | None = None,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """L_relit = (1/M) sum_i l(R(gt, light_i), R(pred, light_i)), l = L1 + w VGG (eq. 11).
+
+    Args:
+        predicted: the five predicted maps in stored encodings ([B, H, W, C] each).
+        target: the five ground-truth maps.
+        mask: [B, H, W, 1].
+        key: PRNG key for the VGG lights.
+        config: LossConfig.
+        vgg_params: VGG16 weights, or None to switch the VGG term off.
+
+    Returns:
+        (L_relit [], {"relit_l1": [], "relit_vgg": []}); relit_vgg is 0 when the term is off.
+    """
+    rig = bsdf.hemisphere_rig(config.num_lights, config.light_radius)
+    rig = jax.tree_util.tree_map(lambda x: jnp.asarray(x, mask.dtype), rig)
+    pred_m = materials({k: v.astype(mask.dtype) for k, v in predicted.items()})
+    # Ground truth is data: no gradient flows into it (and none is needed).
+    target_m = jax.lax.stop_gradient(
+        materials({k: target[k].astype(mask.dtype) for k in MAP_NAMES})
+    )
+    l1 = relit_l1(pred_m, target_m, mask, rig)
+    if vgg_params is None or config.vgg_lights == 0 or config.vgg_weight == 0:
+        perceptual = jnp.zeros((), mask.dtype)
+    else:
+        perceptual = relit_vgg(vgg_params, pred_m, target_m, mask, rig, key, config.vgg_lights)
+    return l1 + config.vgg_weight * perceptual, {"relit_l1": l1, "relit_vgg": perceptual}
+
+
+def total_loss(
+    predicted: dict[str, jax.Array],
+    batch: dict[str, jax.Array],
+    key: jax.Array,
+    config: LossConfig,
+    vgg_params: dict | None = None,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """L_total = L_material + L_relit (eq. 9).
+
+    Args:
+        predicted: the five predicted maps in stored encodings.
+        batch: holds "mask" [B, H, W, 1] and the five ground-truth maps under the same names.
+        key: PRNG key (the VGG lights).
+        config: LossConfig.
+        vgg_params: VGG16 weights or None (VGG term off).
+
+    Returns:
+        (L_total [], metrics): metrics has "loss", "material", "relit", "relit_l1", "relit_vgg"
+        and one "material_NAME" per map.
+    """
+    mask = batch["mask"]
+    material, per_map = material_loss(predicted, batch, mask)
+    relit, relit_terms = relit_loss(predicted, batch, mask, key, config, vgg_params)
+    loss = material + relit
+    metrics = {"loss": loss, "material": material, "relit": relit, **relit_terms}
+    metrics.update({f"material_{name}": value for name, value in per_map.items()})
+    return loss, metrics
