@@ -12,6 +12,9 @@ Param tree (``init_params`` and both converters make exactly this)::
     blocks: [{norm1, attn: {q, k, v, out}, ls1: [dim], norm2, mlp: {fc1, fc2}, ls2: [dim]}] * depth
 
 ``mask_token`` is kept only so that converted files are complete; inference never uses it.
+Weights converted from torch hub names run through this same (HF) forward pass: at grids other
+than the base grid it differs slightly from the hub model's own code, which resizes the position
+embeddings with a scale factor and a 0.1 offset instead of an exact output size.
 """
 
 import dataclasses
