@@ -232,6 +232,11 @@ def _check_inputs(params: dict, inputs: dict, cfg: ModelConfig):
         if wanted != (part in params):
             state = "lack" if wanted else "have an unexpected"
             raise InputError(f"params: {state} {part!r} for config {cfg.name!r}")
+    fused = cfg.use_guidance and cfg.use_maffm
+    for name in DECODER_CHANNELS:
+        if fused != ("deep_fusion" in params["decoders"][name]):
+            state = "lack" if fused else "have unexpected"
+            raise InputError(f"params: {state} fusion modules in decoder {name!r} for {cfg.name!r}")
     return image, mask
 
 

@@ -146,4 +146,4 @@ def test_fusion_gradients(x64, which):
         def f(params, g, x):
             return fusion.attention_fusion(params, x, g, 2)
 
-    check_grads(f, (params, g, x), order=1, modes=["rev"], eps=1e-5, atol=1e-5, rtol=1e-5)
+    check_grads(jax.jit(f), (params, g, x), order=1, modes=["rev"], eps=1e-5, atol=1e-5, rtol=1e-5)

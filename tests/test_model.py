@@ -205,6 +205,9 @@ def test_params_of_another_variant_are_rejected(tiny):
     wo_guid = config.ablation(cfg, "wo_guid")
     with pytest.raises(InputError, match="unexpected 'guidance_encoder'"):
         jax.eval_shape(functools.partial(model.apply, cfg=wo_guid), params, inputs)
+    wo_maffm = config.ablation(cfg, "wo_maffm")
+    with pytest.raises(InputError, match="unexpected fusion modules in decoder 'normal'"):
+        jax.eval_shape(functools.partial(model.apply, cfg=wo_maffm), params, inputs)
 
 
 def test_param_count_is_reasonable():

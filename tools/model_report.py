@@ -216,7 +216,10 @@ def main():
         lines += [
             "",
             "The forward pass has nothing to recompute, so remat only changes the value_and_grad "
-            "rows (when measured with `--grad`).",
+            "rows (when measured with `--grad`). Those differentiate `sum of map means` with "
+            "respect to every param, the frozen DinoV2 included (its gradient is zero but is still "
+            "an output), so their output column holds a full param-sized gradient; training "
+            "differentiates only the trainable params.",
             "",
         ]
     lines += NOTES
