@@ -122,7 +122,7 @@ def point_light_incidence(position, intensity, points):
         `intensity / |P - p|^2` (both zero where the point coincides with the light).
     """
     wi, inverse_square = vec.safe_normalize_and_inverse_square(position - points)
-    return wi, intensity * inverse_square
+    return wi, intensity * vec.broadcast_channels(inverse_square, intensity.shape[-1])
 
 
 def directional_light_incidence(direction, radiance):

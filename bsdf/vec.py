@@ -26,6 +26,12 @@ def dot(a, b):
     Returns:
         [..., 1] array.
     """
+    a = jnp.asarray(a)
+    b = jnp.asarray(b)
+    if a.shape[-1:] == b.shape[-1:] == (3,):
+        # Written out: XLA fuses it into the surrounding elementwise code, where a reduction over a
+        # 3-wide minor axis would become its own (slow, materialised) kernel.
+        return a[..., 0:1] * b[..., 0:1] + a[..., 1:2] * b[..., 1:2] + a[..., 2:3] * b[..., 2:3]
     return jnp.sum(a * b, axis=-1, keepdims=True)
 
 
@@ -132,3 +138,23 @@ def safe_pow(x, exponent):
     """
     positive = x > 0.0
     return jnp.where(positive, jnp.power(jnp.where(positive, x, 1.0), exponent), 0.0)
+
+
+def broadcast_channels(x, channels):
+    """Repeat a `[..., 1]` array along its last axis (a grey value applied to every channel).
+
+    Written as a concatenation rather than an implicit broadcast: its transpose in the backward
+    pass is slicing, which XLA fuses into the surrounding code, where an implicit broadcast's
+    transpose is a reduction over a narrow minor axis that becomes its own slow kernel on CPU.
+
+    Args:
+        x: [..., 1] array.
+        channels: the number of channels C (a Python int).
+
+    Returns:
+        [..., C] array.
+    """
+    x = jnp.asarray(x)
+    if channels == 1:
+        return x
+    return jnp.concatenate([x] * channels, axis=-1)

@@ -1,0 +1,333 @@
+"""The paper's Disney BSDF (eq. 13-24), one small function per term, composed at the end.
+
+Our exact reading is DESIGN §4: F0 of the specular Fresnel is the specular albedo `s`; D is standard
+GGX with the paper's clamp `alpha = max(1e-4, r^2)`; the masking-shadowing term uses the remapped
+roughness `(r + 1)/2`. `hafmat_bsdf` is the paper's form (every lobe carries a trailing `|n.wo|`);
+`disney_bsdf` is the standard reciprocal BRDF, so `hafmat_bsdf = disney_bsdf * max(n.wo, 0)`.
+
+The term functions take cosines (`[..., 1]`, already clamped to [0, 1]) rather than vectors, so the
+composition computes each dot product once. Directions below the horizon (n.wi <= 0 or n.wo <= 0)
+give exactly 0; the masking is a `jnp.where` over finite intermediates, so gradients stay finite.
+"""
+
+import math
+
+import jax.numpy as jnp
+
+from bsdf import vec
+
+# The clamps printed in the paper (eq. 21-24) and the denominators' floors of DESIGN §4.
+ALPHA_FLOOR = 1e-4
+LAMBDA_COSINE_SQUARED_FLOOR = 1e-8
+COSINE_FLOOR = 1e-4
+SUBSURFACE_COSINE_SUM_FLOOR = 1e-4
+
+_INV_PI = 1.0 / math.pi
+
+
+def schlick_weight(cosine):
+    """`(1 - x)^5`, the Schlick weight shared by eq. 15, 19 and 20 (as multiplications).
+
+    Args:
+        cosine: [..., 1] cosine in [0, 1].
+
+    Returns:
+        [..., 1] weight in [0, 1].
+    """
+    one_minus = 1.0 - cosine
+    squared = one_minus * one_minus
+    return squared * squared * one_minus
+
+
+def half_vector_cosines(cos_in_signed, cos_out_signed, cos_in_out):
+    """`h.wo` and `n.h` for `h = (wi + wo)/|wi + wo|` (eq. 17), from dot products alone.
+
+    For unit wi, wo: `|wi + wo|^2 = 2 + 2 wi.wo`, `h.wo = (1 + wi.wo)/|wi + wo|` and
+    `n.h = (n.wi + n.wo)/|wi + wo|`; both are 0 where wi = -wo (h undefined).
+
+    Args:
+        cos_in_signed: [..., 1] n.wi (unclamped).
+        cos_out_signed: [..., 1] n.wo (unclamped).
+        cos_in_out: [..., 1] wi.wo.
+
+    Returns:
+        (cos_half_out, cos_normal_half): [..., 1] each, clamped to [0, 1].
+    """
+    inverse_length = vec.safe_rsqrt(2.0 + 2.0 * cos_in_out)
+    cos_half_out = jnp.clip((1.0 + cos_in_out) * inverse_length, 0.0, 1.0)
+    cos_normal_half = jnp.clip((cos_in_signed + cos_out_signed) * inverse_length, 0.0, 1.0)
+    return cos_half_out, cos_normal_half
+
+
+def diffuse_fresnel_90(roughness, cos_half_out):
+    """`F_D90 = 0.5 + 2 r (h.wo)^2` (eq. 16).
+
+    Args:
+        roughness: [..., 1] roughness r.
+        cos_half_out: [..., 1] `max(h.wo, 0)`.
+
+    Returns:
+        [..., 1].
+    """
+    return 0.5 + 2.0 * roughness * (cos_half_out * cos_half_out)
+
+
+def diffuse_fresnel(fresnel_90, cosine):
+    """`F_D(w) = 1 + (F_D90 - 1)(1 - |n.w|)^5` (eq. 15).
+
+    Args:
+        fresnel_90: [..., 1] F_D90 of eq. 16.
+        cosine: [..., 1] `|n.w|` clamped to [0, 1].
+
+    Returns:
+        [..., 1].
+    """
+    return 1.0 + (fresnel_90 - 1.0) * schlick_weight(cosine)
+
+
+def base_diffuse(fresnel_in, fresnel_out):
+    """`F_baseDiff / d = F_D(wi) F_D(wo) / pi` (eq. 14 per unit albedo, without `|n.wo|`).
+
+    The albedo d and the trailing `|n.wo|` are common to both diffuse lobes of eq. 13, so the
+    composition applies them once.
+
+    Args:
+        fresnel_in: [..., 1] F_D(wi).
+        fresnel_out: [..., 1] F_D(wo).
+
+    Returns:
+        [..., 1].
+    """
+    return _INV_PI * fresnel_in * fresnel_out
+
+
+def subsurface_fresnel_90(roughness, cos_half_out):
+    """`F_SS90 = r (h.wo)^2` (eq. 19).
+
+    Args:
+        roughness: [..., 1] roughness r.
+        cos_half_out: [..., 1] `max(h.wo, 0)`.
+
+    Returns:
+        [..., 1].
+    """
+    return roughness * (cos_half_out * cos_half_out)
+
+
+def subsurface_fresnel(fresnel_90, cosine):
+    """`F_SS(w) = 1 + (F_SS90 - 1)(1 - |n.w|)^5` (eq. 19).
+
+    Args:
+        fresnel_90: [..., 1] F_SS90.
+        cosine: [..., 1] `|n.w|` clamped to [0, 1].
+
+    Returns:
+        [..., 1].
+    """
+    return 1.0 + (fresnel_90 - 1.0) * schlick_weight(cosine)
+
+
+def subsurface(fresnel_in, fresnel_out, cos_in, cos_out):
+    """Lommel-Seeliger fake subsurface `f_sss / d` (eq. 18 per unit albedo, without `|n.wo|`).
+
+    `1.25/pi (F_SS(wi) F_SS(wo) (1/max(ni + no, 1e-4) - 0.5) + 0.5)`.
+
+    Args:
+        fresnel_in: [..., 1] F_SS(wi).
+        fresnel_out: [..., 1] F_SS(wo).
+        cos_in: [..., 1] ni.
+        cos_out: [..., 1] no.
+
+    Returns:
+        [..., 1].
+    """
+    inverse_sum = 1.0 / jnp.maximum(cos_in + cos_out, SUBSURFACE_COSINE_SUM_FLOOR)
+    return (1.25 * _INV_PI) * (fresnel_in * fresnel_out * (inverse_sum - 0.5) + 0.5)
+
+
+def specular_fresnel(specular, cos_half_out):
+    """Schlick Fresnel `F_m = s + (1 - s)(1 - h.wo)^5` with F0 = specular albedo s (eq. 20).
+
+    Args:
+        specular: [..., 1] specular albedo s.
+        cos_half_out: [..., 1] `max(h.wo, 0)`.
+
+    Returns:
+        [..., 1].
+    """
+    return specular + (1.0 - specular) * schlick_weight(cos_half_out)
+
+
+def ggx_alpha(roughness):
+    """`alpha = max(1e-4, r^2)`, the clamp of eq. 21 and 24.
+
+    Args:
+        roughness: [..., 1] roughness (the remapped one for eq. 24).
+
+    Returns:
+        [..., 1].
+    """
+    return jnp.maximum(ALPHA_FLOOR, roughness * roughness)
+
+
+def ggx_distribution(roughness, cos_normal_half):
+    """GGX normal distribution `D_m = alpha^2 / (pi ((n.h)^2 (alpha^2 - 1) + 1)^2)` (eq. 21).
+
+    Args:
+        roughness: [..., 1] roughness r.
+        cos_normal_half: [..., 1] `n.h` clamped to [0, 1].
+
+    Returns:
+        [..., 1].
+    """
+    alpha_squared = jnp.square(ggx_alpha(roughness))
+    # >= alpha^2 > 0 because n.h <= 1, so no floor is needed.
+    denominator = cos_normal_half * cos_normal_half * (alpha_squared - 1.0) + 1.0
+    return alpha_squared * _INV_PI / (denominator * denominator)
+
+
+def remapped_roughness(roughness):
+    """`r_g = (r + 1)/2`, used only by the masking-shadowing term (eq. 22).
+
+    Args:
+        roughness: [..., 1] roughness r.
+
+    Returns:
+        [..., 1].
+    """
+    return 0.5 * (roughness + 1.0)
+
+
+def smith_lambda(alpha_squared, cosine):
+    """`Lambda(w) = (sqrt(1 + alpha_g^2 (1 - x^2)/max(x^2, 1e-8)) - 1)/2`, x = n.w (eq. 24).
+
+    Args:
+        alpha_squared: [..., 1] `alpha_g^2` of the remapped roughness.
+        cosine: [..., 1] x clamped to [0, 1] (so the square root's argument is >= 1).
+
+    Returns:
+        [..., 1].
+    """
+    cos_squared = cosine * cosine
+    tan_squared = (1.0 - cos_squared) / jnp.maximum(cos_squared, LAMBDA_COSINE_SQUARED_FLOOR)
+    return 0.5 * (jnp.sqrt(1.0 + alpha_squared * tan_squared) - 1.0)
+
+
+def smith_masking(roughness, cos_in, cos_out):
+    """`G_m = G(wi) G(wo)`, `G(w) = 1/(1 + Lambda(w))` with the remapped roughness (eq. 22-24).
+
+    Args:
+        roughness: [..., 1] roughness r (remapped here).
+        cos_in: [..., 1] ni.
+        cos_out: [..., 1] no.
+
+    Returns:
+        [..., 1].
+    """
+    alpha_squared = jnp.square(ggx_alpha(remapped_roughness(roughness)))
+    lambda_in = smith_lambda(alpha_squared, cos_in)
+    lambda_out = smith_lambda(alpha_squared, cos_out)
+    return 1.0 / ((1.0 + lambda_in) * (1.0 + lambda_out))
+
+
+def _lobes(m, wi, wo):
+    """Shared part of both BSDF forms.
+
+    Args:
+        m: Materials with leaves [..., C].
+        wi: [..., 3] unit direction toward the light.
+        wo: [..., 3] unit direction toward the camera.
+
+    Returns:
+        (visible, cos_in, cos_out, diffuse_weight, microfacet), all [..., 1]: both directions
+        above the horizon (bool), ni, no, the diffuse mix of eq. 13 per unit albedo without
+        `|n.wo|`, and the specular numerator `F_m D_m G_m`.
+    """
+    cos_in_signed = vec.dot(m.normal, wi)
+    cos_out_signed = vec.dot(m.normal, wo)
+    visible = (cos_in_signed > 0.0) & (cos_out_signed > 0.0)
+    # The upper clamp only removes rounding above 1 (and guards non-unit normals): it keeps every
+    # Schlick weight in [0, 1], the GGX denominator positive and Lambda's square root >= 1.
+    cos_in = jnp.clip(cos_in_signed, 0.0, 1.0)
+    cos_out = jnp.clip(cos_out_signed, 0.0, 1.0)
+    cos_half_out, cos_normal_half = half_vector_cosines(
+        cos_in_signed, cos_out_signed, vec.dot(wi, wo)
+    )
+
+    roughness = m.roughness
+    diffuse_90 = diffuse_fresnel_90(roughness, cos_half_out)
+    base = base_diffuse(diffuse_fresnel(diffuse_90, cos_in), diffuse_fresnel(diffuse_90, cos_out))
+    subsurface_90 = subsurface_fresnel_90(roughness, cos_half_out)
+    fake_subsurface = subsurface(
+        subsurface_fresnel(subsurface_90, cos_in),
+        subsurface_fresnel(subsurface_90, cos_out),
+        cos_in,
+        cos_out,
+    )
+    diffuse_weight = base + m.sss * (fake_subsurface - base)  # ((1 - sss) base + sss f_sss) / d
+    microfacet = (
+        specular_fresnel(m.specular, cos_half_out)
+        * ggx_distribution(roughness, cos_normal_half)
+        * smith_masking(roughness, cos_in, cos_out)
+    )
+    return visible, cos_in, cos_out, diffuse_weight, microfacet
+
+
+def _compose(diffuse, visible, diffuse_weight, specular):
+    """`d * diffuse_weight + specular` where visible, else 0 (eq. 13's sum of lobes).
+
+    Args:
+        diffuse: [..., 3] linear albedo d.
+        visible: [..., 1] bool.
+        diffuse_weight: [..., 1] diffuse lobes per unit albedo.
+        specular: [..., 1] specular lobe (grey: added to every channel).
+
+    Returns:
+        [..., 3].
+    """
+    diffuse_weight = jnp.where(visible, diffuse_weight, 0.0)
+    specular = jnp.where(visible, specular, 0.0)
+    channels = diffuse.shape[-1]
+    return diffuse * vec.broadcast_channels(diffuse_weight, channels) + vec.broadcast_channels(
+        specular, channels
+    )
+
+
+def hafmat_bsdf(m, wi, wo):
+    """The paper's BSDF `f_r` (eq. 13), in the form of DESIGN §4 (every lobe times `|n.wo|`).
+
+    `f_r = ((1 - sss) F_baseDiff + sss f_sss) no + F_m D_m G_m / (4 max(ni, 1e-4))`; zero where
+    n.wi <= 0 or n.wo <= 0. `shade` multiplies by `ni E` (eq. 12).
+
+    Args:
+        m: Materials with leaves [..., C] (unit normal, linear albedo).
+        wi: [..., 3] unit direction toward the light.
+        wo: [..., 3] unit direction toward the camera.
+
+    Returns:
+        [..., 3] reflectance (broadcast shape of the inputs).
+    """
+    visible, cos_in, cos_out, diffuse_weight, microfacet = _lobes(m, wi, wo)
+    specular = microfacet / (4.0 * jnp.maximum(cos_in, COSINE_FLOOR))
+    return _compose(m.diffuse, visible, diffuse_weight * cos_out, specular)
+
+
+def disney_bsdf(m, wi, wo):
+    """The standard, reciprocal Disney BRDF with the same terms (DESIGN §4, note 3).
+
+    `f = (1 - sss) F_baseDiff + sss f_sss + F_m D_m G_m / (4 max(ni, 1e-4) max(no, 1e-4))`, with
+    eq. 14 and 18 taken without their trailing `|n.wo|`; zero where n.wi <= 0 or n.wo <= 0.
+
+    Args:
+        m: Materials with leaves [..., C] (unit normal, linear albedo).
+        wi: [..., 3] unit direction toward the light.
+        wo: [..., 3] unit direction toward the camera.
+
+    Returns:
+        [..., 3] reflectance (broadcast shape of the inputs).
+    """
+    visible, cos_in, cos_out, diffuse_weight, microfacet = _lobes(m, wi, wo)
+    specular = microfacet / (
+        4.0 * jnp.maximum(cos_in, COSINE_FLOOR) * jnp.maximum(cos_out, COSINE_FLOOR)
+    )
+    return _compose(m.diffuse, visible, diffuse_weight, specular)

@@ -1,0 +1,226 @@
+"""Materials, shading (eq. 12), rendering under many lights, and the sRGB transfer curve.
+
+Conventions (DESIGN §3): orthographic camera, `wo = (0, 0, 1)` at every pixel; pixel (i, j) of an
+H x W image sits at `(2(j + 0.5)/W - 1, 1 - 2(i + 0.5)/H, 0)`. `render` sums lights inside a
+`lax.scan`, each light rematerialised in the backward pass, so neither the forward nor the backward
+pass holds per-light intermediates for more than one chunk of lights, whatever the light count.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from bsdf import lights as lights_lib
+from bsdf import vec
+from bsdf.disney import hafmat_bsdf
+
+VIEW_DIRECTION = (0.0, 0.0, 1.0)
+
+SRGB_LINEAR_KNEE = 0.0031308
+SRGB_ENCODED_KNEE = 0.04045
+
+
+class Materials(NamedTuple):
+    """Shader-ready material maps (a pytree; leaves broadcast against each other).
+
+    Attributes:
+        normal: [..., 3] unit camera-space normal.
+        diffuse: [..., 3] linear diffuse albedo.
+        roughness: [..., 1].
+        specular: [..., 1] specular albedo (the Fresnel F0).
+        sss: [..., 1] subsurface weight.
+    """
+
+    normal: jnp.ndarray
+    diffuse: jnp.ndarray
+    roughness: jnp.ndarray
+    specular: jnp.ndarray
+    sss: jnp.ndarray
+
+
+_MATERIAL_CHANNELS = {"normal": 3, "diffuse": 3, "roughness": 1, "specular": 1, "sss": 1}
+
+
+def srgb_to_linear(x):
+    """The IEC 61966-2-1 sRGB decoding curve (piecewise: linear toe, 2.4 power).
+
+    Args:
+        x: array of sRGB-encoded values (nominally in [0, 1]).
+
+    Returns:
+        array of the same shape, linear.
+    """
+    x = jnp.asarray(x)
+    power = vec.safe_pow((x + 0.055) / 1.055, 2.4)
+    return jnp.where(x <= SRGB_ENCODED_KNEE, x / 12.92, power)
+
+
+def linear_to_srgb(x):
+    """The IEC 61966-2-1 sRGB encoding curve; clamps to [0, 1] first.
+
+    Args:
+        x: array of linear values.
+
+    Returns:
+        array of the same shape in [0, 1], sRGB-encoded.
+    """
+    x = jnp.clip(jnp.asarray(x), 0.0, 1.0)
+    power = 1.055 * vec.safe_pow(x, 1.0 / 2.4) - 0.055
+    return jnp.where(x <= SRGB_LINEAR_KNEE, 12.92 * x, power)
+
+
+def materials_from_encoded(normal, diffuse, roughness, specular, sss):
+    """Stored encodings (DESIGN §3) to shader-ready Materials.
+
+    Args:
+        normal: [..., 3] normal encoded as `(n + 1)/2`; decoded as `safe_normalize(2x - 1)`.
+        diffuse: [..., 3] sRGB-encoded albedo; decoded to linear.
+        roughness: [..., 1], linear (unchanged).
+        specular: [..., 1], linear (unchanged).
+        sss: [..., 1], linear (unchanged).
+
+    Returns:
+        Materials with unit normals and linear albedo.
+    """
+    maps = {"normal": normal, "diffuse": diffuse, "roughness": roughness}
+    maps.update(specular=specular, sss=sss)
+    maps = {name: jnp.asarray(value) for name, value in maps.items()}
+    for name, value in maps.items():
+        channels = _MATERIAL_CHANNELS[name]
+        if value.ndim == 0 or value.shape[-1] != channels:
+            raise ValueError(
+                f"{name} must have {channels} channel(s) on its last axis, got shape {value.shape}"
+            )
+    return Materials(
+        normal=vec.safe_normalize(2.0 * maps["normal"] - 1.0),
+        diffuse=srgb_to_linear(maps["diffuse"]),
+        roughness=maps["roughness"],
+        specular=maps["specular"],
+        sss=maps["sss"],
+    )
+
+
+def _check_positive_int(value, name):
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+def pixel_positions(height, width):
+    """Camera-space centres of an image's pixels (DESIGN §3); the image spans [-1, 1]^2 at z = 0.
+
+    Args:
+        height: H, number of rows.
+        width: W, number of columns.
+
+    Returns:
+        [H, W, 3] array: `(2(j + 0.5)/W - 1, 1 - 2(i + 0.5)/H, 0)` at row i, column j.
+    """
+    _check_positive_int(height, "height")
+    _check_positive_int(width, "width")
+    x = 2.0 * (jnp.arange(width) + 0.5) / width - 1.0
+    y = 1.0 - 2.0 * (jnp.arange(height) + 0.5) / height
+    x_grid, y_grid = jnp.meshgrid(x, y)  # [H, W] each: x varies along columns, y along rows
+    return jnp.stack([x_grid, y_grid, jnp.zeros_like(x_grid)], axis=-1)
+
+
+def shade(m, wi, wo, irradiance, brdf=hafmat_bsdf):
+    """Reflected radiance from one light: `f_r(wi, wo) max(n.wi, 0) E` (eq. 12).
+
+    Args:
+        m: Materials with leaves [..., C].
+        wi: [..., 3] unit direction toward the light.
+        wo: [..., 3] unit direction toward the camera.
+        irradiance: [..., 3] (or [..., 1]) irradiance E of the light at the shaded point.
+        brdf: `brdf(m, wi, wo) -> [..., 3]`, `hafmat_bsdf` or `disney_bsdf`.
+
+    Returns:
+        [..., 3] linear radiance.
+    """
+    reflectance = brdf(m, wi, wo)
+    cosine = vec.broadcast_channels(vec.clamped_dot(m.normal, wi), reflectance.shape[-1])
+    return reflectance * cosine * irradiance
+
+
+def _light_arrays(lights):
+    if isinstance(lights, lights_lib.PointLights):
+        arrays = (jnp.asarray(lights.position), jnp.asarray(lights.intensity))
+    elif isinstance(lights, lights_lib.DirectionalLights):
+        arrays = (jnp.asarray(lights.direction), jnp.asarray(lights.radiance))
+    else:
+        raise ValueError(
+            f"lights must be PointLights or DirectionalLights, got {type(lights).__name__}"
+        )
+    for array, field in zip(arrays, lights._fields):
+        if array.ndim != 2 or array.shape[-1] != 3:
+            raise ValueError(f"lights.{field} must have shape [K, 3], got {array.shape}")
+    if arrays[0].shape[0] != arrays[1].shape[0]:
+        raise ValueError(
+            f"lights.{lights._fields[0]} and lights.{lights._fields[1]} disagree on the number "
+            f"of lights: {arrays[0].shape[0]} vs {arrays[1].shape[0]}"
+        )
+    return arrays
+
+
+def render(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
+    """Linear radiance of the materials under a set of lights, seen by the orthographic camera.
+
+    Sums eq. 12 over the K lights in a `lax.scan` whose body evaluates `chunk` lights (the scan is
+    unrolled `chunk` times; K need not be a multiple of it), so memory does not grow with K. Each
+    light is evaluated on its own, not broadcast along a light axis: that keeps the backward pass
+    free of reductions over lights, and it is rematerialised, so no per-light intermediate is kept.
+
+    Args:
+        m: Materials with leaves [..., H, W, C].
+        lights: PointLights or DirectionalLights with K lights.
+        positions: [..., H, W, 3] camera-space points, only used by PointLights; defaults to
+            `pixel_positions(H, W)`.
+        brdf: `brdf(m, wi, wo) -> [..., 3]`, `hafmat_bsdf` (default) or `disney_bsdf`.
+        chunk: number of lights per scan iteration (a positive int): the scan's unroll. On CPU,
+            1 is fastest for forward + backward (unrolled lights fuse into larger kernels that
+            recompute more in the backward pass) and no slower for the forward pass alone.
+
+    Returns:
+        [..., H, W, 3] linear radiance (the broadcast batch shape of the material maps).
+    """
+    _check_positive_int(chunk, "chunk")
+    first, second = _light_arrays(lights)
+    normal = jnp.asarray(m.normal)
+    if normal.ndim < 3:
+        raise ValueError(f"m.normal must have shape [..., H, W, 3], got {normal.shape}")
+    dtype = jnp.result_type(*jax.tree_util.tree_leaves(m))
+    view = jnp.asarray(VIEW_DIRECTION, dtype=dtype)
+    is_point = isinstance(lights, lights_lib.PointLights)
+    if is_point and positions is None:
+        positions = pixel_positions(normal.shape[-3], normal.shape[-2]).astype(dtype)
+
+    def light_radiance(light):
+        if is_point:
+            wi, irradiance = lights_lib.point_light_incidence(*light, positions)
+        else:
+            wi, irradiance = lights_lib.directional_light_incidence(*light)
+        return shade(m, wi, view, irradiance, brdf)
+
+    # Rematerialised in the backward pass, so the only per-light residual is the light itself.
+    light_radiance = jax.checkpoint(light_radiance)
+    one_light = tuple(jax.ShapeDtypeStruct(a.shape[1:], a.dtype) for a in (first, second))
+    output = jax.eval_shape(light_radiance, one_light)
+    total, _ = lax.scan(
+        lambda acc, light: (acc + light_radiance(light), None),
+        jnp.zeros(output.shape, output.dtype),
+        (first, second),
+        unroll=chunk,
+    )
+    return total
+
+
+__all__ = [
+    "Materials",
+    "linear_to_srgb",
+    "materials_from_encoded",
+    "pixel_positions",
+    "render",
+    "shade",
+    "srgb_to_linear",
+]
