@@ -223,3 +223,18 @@ def test_param_count_is_reasonable():
     assert 50e6 < counts["paper"][0] - counts["paper"][1] < 400e6
     assert counts["small"][0] < counts["paper"][0] / 30
     assert counts["tiny"][0] < 1e6
+
+
+def test_remat_block_has_the_same_value_and_gradient():
+    params = model.conv_block_init(jax.random.key(4), 3, 8)
+    x = jnp.asarray(np.random.default_rng(3).standard_normal((1, 8, 8, 3)), jnp.float32)
+
+    def loss(params, x, remat):
+        return jnp.sum(model.conv_block(params, x, 2, 4, remat) ** 2)
+
+    plain = jax.value_and_grad(loss, argnums=(0, 1))(params, x, False)
+    checkpointed = jax.value_and_grad(loss, argnums=(0, 1))(params, x, True)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(checkpointed), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
