@@ -19,6 +19,7 @@ import pathlib
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
 
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets" / "body"
 MAKEHUMAN = ASSETS / "makehuman"
@@ -85,6 +86,9 @@ class BodyAssets:
         bones: tuple of Bone, parents before children.
         weights: [V, B] float32 skin weights, rows summing to 1.
         vertex_part: [V] index into COARSE_PARTS of each vertex (largest skin weight).
+        skin_matrix: the weights as a float64 sparse matrix (most entries are 0), for skinning.
+        joint_matrix: [2B, V] sparse averaging matrix: rows 0..B-1 give the bone heads, B..2B-1
+            the tails, as means of the vertices each rig strategy names.
     """
 
     vertices: np.ndarray
@@ -95,6 +99,8 @@ class BodyAssets:
     bones: tuple
     weights: np.ndarray
     vertex_part: np.ndarray
+    skin_matrix: scipy.sparse.csr_matrix
+    joint_matrix: scipy.sparse.csr_matrix
 
     def bone_index(self, name: str) -> int:
         """Index of the bone called `name`."""
@@ -223,6 +229,14 @@ def load_assets() -> BodyAssets:
     weights[total[:, 0] == 0, 0] = 1.0
     weights /= np.maximum(weights.sum(1, keepdims=True), 1e-12)
     bone_part = np.asarray([COARSE_PARTS.index(_coarse_part(b.name)) for b in bones])
+    ends = [b.head_vertices for b in bones] + [b.tail_vertices for b in bones]
+    joint_matrix = scipy.sparse.csr_matrix(
+        (
+            np.concatenate([np.full(len(e), 1.0 / len(e)) for e in ends]),
+            (np.repeat(np.arange(len(ends)), [len(e) for e in ends]), np.concatenate(ends)),
+        ),
+        shape=(len(ends), num_vertices),
+    )
     return BodyAssets(
         vertices=vertices,
         triangles=faces,
@@ -232,6 +246,8 @@ def load_assets() -> BodyAssets:
         bones=bones,
         weights=weights,
         vertex_part=bone_part[np.argmax(weights, axis=1)],
+        skin_matrix=scipy.sparse.csr_matrix(weights.astype(np.float64)),
+        joint_matrix=joint_matrix,
     )
 
 
@@ -316,9 +332,8 @@ def joint_positions(assets: BodyAssets, vertices: np.ndarray) -> tuple[np.ndarra
     Returns:
         heads [B, 3], tails [B, 3].
     """
-    heads = np.stack([vertices[b.head_vertices].mean(0) for b in assets.bones])
-    tails = np.stack([vertices[b.tail_vertices].mean(0) for b in assets.bones])
-    return heads, tails
+    ends = assets.joint_matrix @ vertices
+    return ends[: len(assets.bones)], ends[len(assets.bones) :]
 
 
 def axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -348,6 +363,9 @@ def bone_transforms(
     """
     transforms = np.zeros((len(assets.bones), 3, 4))
     for b, bone in enumerate(assets.bones):
+        if bone.name not in rotations and bone.parent >= 0:
+            transforms[b] = transforms[bone.parent]  # an unrotated bone follows its parent
+            continue
         rotation = rotations.get(bone.name, np.eye(3))
         local = np.concatenate([rotation, (heads[b] - rotation @ heads[b])[:, None]], axis=1)
         if bone.parent < 0:
@@ -370,7 +388,7 @@ def skin(assets: BodyAssets, vertices: np.ndarray, transforms: np.ndarray) -> np
     Returns:
         [V, 3] posed positions.
     """
-    blended = (assets.weights @ transforms.reshape(len(transforms), 12)).reshape(-1, 3, 4)
+    blended = (assets.skin_matrix @ transforms.reshape(len(transforms), 12)).reshape(-1, 3, 4)
     return np.einsum("vij,vj->vi", blended[:, :, :3], vertices) + blended[:, :, 3]
 
 

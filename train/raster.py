@@ -149,6 +149,26 @@ def interpolate(fragments: Fragments, corner_values: np.ndarray) -> np.ndarray:
         [H, W, C] interpolated values (0 where no triangle covers the pixel).
     """
     covered = fragments.triangle >= 0
-    values = corner_values[np.maximum(fragments.triangle, 0)]  # [H, W, 3, C]
-    out = np.einsum("hwk,hwkc->hwc", fragments.barycentric, values)
-    return np.where(covered[..., None], out, 0.0)
+    # Only covered pixels are gathered: the body is a small part of the frame.
+    values = corner_values[fragments.triangle[covered]]  # [N, 3, C]
+    out = np.zeros((*covered.shape, corner_values.shape[-1]))
+    out[covered] = np.einsum("nk,nkc->nc", fragments.barycentric[covered], values)
+    return out
+
+
+def interpolate_vertices(
+    fragments: Fragments, triangles: np.ndarray, vertex_values: np.ndarray
+) -> np.ndarray:
+    """Barycentric interpolation of per-vertex attributes at the covered pixels only.
+
+    Args:
+        fragments: the rasteriser's output.
+        triangles: [F, 3] the vertex indices the mesh was rasterised with.
+        vertex_values: [V, C] attribute of each vertex.
+
+    Returns:
+        [N, C] values at the N covered pixels, in row-major pixel order (`image[triangle >= 0]`).
+    """
+    covered = fragments.triangle >= 0
+    values = vertex_values[triangles[fragments.triangle[covered]]]  # [N, 3, C]
+    return np.einsum("nk,nkc->nc", fragments.barycentric[covered], values)

@@ -511,9 +511,10 @@ def make_view(
     _, _, fit_posed = _posed_body(_jitter_shape(subject.shape, fit_rng), fit_pose)
     fit_normals = camera.directions(body.vertex_normals(fit_posed, assets.triangles))
     fit_fragments = raster.rasterize(camera.points(fit_posed), assets.triangles, size, size)
-    fit_normal = synth_maps.unit(raster.interpolate(fit_fragments, fit_normals[assets.triangles]))
     fit_mask = fit_fragments.triangle >= 0
-    pnor = np.where(fit_mask[..., None], (fit_normal + 1) / 2, 0.0)
+    fit_normal = np.zeros((size, size, 3))
+    fit_normal[fit_mask] = raster.interpolate_vertices(fit_fragments, assets.triangles, fit_normals)
+    pnor = np.where(fit_mask[..., None], (synth_maps.unit(fit_normal) + 1) / 2, 0.0)
 
     guidance = {"pnor": pnor, "densepose": synth_maps.densepose_map(fragments)}
     guidance.update(synth_maps.hm_prior(gt, mask, rng))

@@ -318,15 +318,17 @@ def material_maps(
     covered = fragments.triangle >= 0
     triangles = assets.triangles
 
-    def corners(values):
-        return values[triangles]
+    def at_pixels(vertex_values):
+        return raster.interpolate_vertices(fragments, triangles, vertex_values)
 
-    rest = raster.interpolate(fragments, corners(fields["rest"]))[covered]
-    region = raster.interpolate(fragments, corners(fields["region"]))[covered].argmax(axis=1)
-    arm = raster.interpolate(fragments, corners(fields["arm"][:, None]))[covered, 0]
-    leg = raster.interpolate(fragments, corners(fields["leg"][:, None]))[covered, 0]
+    rest = at_pixels(fields["rest"])
+    region = at_pixels(fields["region"]).argmax(axis=1)
+    limbs = at_pixels(np.stack([fields["arm"], fields["leg"]], axis=1))
+    arm, leg = limbs[:, 0], limbs[:, 1]
     uv = raster.interpolate(fragments, assets.triangle_uv)[covered]
-    normal = unit(raster.interpolate(fragments, corners(vertex_normals)))
+    normal = np.zeros((height, width, 3))
+    normal[covered] = at_pixels(vertex_normals)
+    normal = unit(normal)
     eye = assets.triangle_is_eye[np.maximum(fragments.triangle, 0)][covered]
 
     torso, _, is_arm, is_leg = (region == k for k in range(4))
@@ -451,14 +453,9 @@ def densepose_map(fragments: raster.Fragments) -> np.ndarray:
 
 def _masked_blur(image: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur that averages only body pixels (no dark halo at the silhouette). [H, W, C]."""
-    weight = scipy.ndimage.gaussian_filter(mask.astype(np.float64), sigma)
-    out = np.stack(
-        [
-            scipy.ndimage.gaussian_filter(image[..., c] * mask, sigma)
-            for c in range(image.shape[-1])
-        ],
-        axis=-1,
-    )
+    weight = scipy.ndimage.gaussian_filter(mask.astype(np.float64), sigma, truncate=3.0)
+    # All channels in one call: sigma 0 along the channel axis.
+    out = scipy.ndimage.gaussian_filter(image * mask[..., None], (sigma, sigma, 0), truncate=3.0)
     return out / np.maximum(weight, 1e-6)[..., None]
 
 
@@ -479,14 +476,18 @@ def hm_prior(maps: dict, mask: np.ndarray, rng: np.random.Generator) -> dict[str
     """
     size = mask.shape[0]
     sigma = size * rng.uniform(0.008, 0.016)
-    out = {}
-    for name, value in maps.items():
-        blurred = _masked_blur(value, mask, sigma)
-        noisy = blurred + rng.normal(0, 0.015, blurred.shape)
+    names = list(maps)
+    stacked = np.concatenate([maps[name] for name in names], axis=-1)  # one blur for all maps
+    blurred = _masked_blur(stacked, mask, sigma)
+    noisy = blurred + rng.normal(0, 0.015, blurred.shape)
+    out, start = {}, 0
+    for name in names:
+        value = noisy[..., start : start + maps[name].shape[-1]]
+        start += maps[name].shape[-1]
         if name == "normal":
-            out["hm_normal"] = _normalised_normal_map(noisy, mask)
+            out["hm_normal"] = _normalised_normal_map(value, mask)
         else:
-            out[f"hm_{name}"] = np.where(mask[..., None], np.clip(noisy, 0, 1), 0.0)
+            out[f"hm_{name}"] = np.where(mask[..., None], np.clip(value, 0, 1), 0.0)
     return out
 
 
