@@ -41,7 +41,10 @@ NOTES = [
     "- GroupNorm uses min(32, C) groups. Where a group holds one channel (every block of the tiny "
     "preset, the 8- and 16-wide blocks of small) the conv bias before it is cancelled by the "
     "normalisation and receives no gradient; the biases are kept for torch parity.",
-    "- The small and tiny presets' widths are too narrow for 32 groups, hence min(32, C).",
+    "- `remat` wraps each (conv, GN, ReLU) block and each MAFFM in `jax.checkpoint`. On the CPU "
+    "backend it barely lowers XLA's temp allocation (table above). A variant that checkpointed "
+    "each whole decoder step (upsample + concat + block) measured worse (5.55 GiB temp, 2,694 "
+    "GFLOPs) and was not kept. Whether remat pays on GPU needs measuring there.",
     "",
 ]
 
