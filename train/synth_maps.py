@@ -453,7 +453,7 @@ def densepose_map(fragments: raster.Fragments) -> np.ndarray:
 
 def _masked_blur(image: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur that averages only body pixels (no dark halo at the silhouette). [H, W, C]."""
-    weight = scipy.ndimage.gaussian_filter(mask.astype(np.float64), sigma, truncate=3.0)
+    weight = scipy.ndimage.gaussian_filter(mask.astype(np.float32), sigma, truncate=3.0)
     # All channels in one call: sigma 0 along the channel axis.
     out = scipy.ndimage.gaussian_filter(image * mask[..., None], (sigma, sigma, 0), truncate=3.0)
     return out / np.maximum(weight, 1e-6)[..., None]
@@ -477,9 +477,9 @@ def hm_prior(maps: dict, mask: np.ndarray, rng: np.random.Generator) -> dict[str
     size = mask.shape[0]
     sigma = size * rng.uniform(0.008, 0.016)
     names = list(maps)
-    stacked = np.concatenate([maps[name] for name in names], axis=-1)  # one blur for all maps
-    blurred = _masked_blur(stacked, mask, sigma)
-    noisy = blurred + rng.normal(0, 0.015, blurred.shape)
+    stacked = np.concatenate([maps[name] for name in names], axis=-1).astype(np.float32)
+    blurred = _masked_blur(stacked, mask, sigma)  # one blur for all five maps
+    noisy = blurred + 0.015 * rng.standard_normal(blurred.shape, dtype=np.float32)
     out, start = {}, 0
     for name in names:
         value = noisy[..., start : start + maps[name].shape[-1]]
