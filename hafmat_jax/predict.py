@@ -80,8 +80,10 @@ def from_canvas(canvas: np.ndarray, layout: Layout, order: int = 1) -> np.ndarra
     ).astype(np.float32)
 
 
-def photo_and_mask(image_path, mask_path=None) -> tuple[np.ndarray, np.ndarray]:
+def photo_and_mask(image_path, mask_path=None, warn=None) -> tuple[np.ndarray, np.ndarray]:
     """Read a photo (PNG/JPEG) and its mask: `mask_path`, else the alpha channel, else all ones.
+
+    `warn(message)` is told when the whole frame is used (default: `warnings.warn`).
 
     Returns:
       (image [H, W, 3] sRGB in [0, 1], mask [H, W, 1] in {0, 1}).
@@ -90,6 +92,11 @@ def photo_and_mask(image_path, mask_path=None) -> tuple[np.ndarray, np.ndarray]:
     if raw.shape[-1] not in (1, 3, 4):
         raise InputError(
             f"{image_path}: expected a grey, RGB or RGBA image, got {raw.shape[-1]} channels"
+        )
+    if min(raw.shape[:2]) < MIN_SIZE:
+        raise InputError(
+            f"{image_path}: image is {raw.shape[0]}x{raw.shape[1]}; "
+            f"at least {MIN_SIZE}x{MIN_SIZE} is needed"
         )
     image = np.repeat(raw, 3, axis=-1) if raw.shape[-1] == 1 else raw[..., :3]
     if mask_path is not None:
@@ -102,10 +109,8 @@ def photo_and_mask(image_path, mask_path=None) -> tuple[np.ndarray, np.ndarray]:
     elif raw.shape[-1] == 4:
         mask = (raw[..., 3:4] > 0.5).astype(np.float32)
     else:
-        warnings.warn(
-            f"{image_path}: no --mask and no alpha channel; using the whole frame as the person",
-            stacklevel=2,
-        )
+        message = f"{image_path}: no --mask and no alpha channel; the whole frame is the person"
+        (warn or functools.partial(warnings.warn, stacklevel=2))(message)
         mask = np.ones((*image.shape[:2], 1), np.float32)
     if mask.sum() == 0:
         raise InputError(f"{mask_path or image_path}: the mask is empty")
@@ -230,10 +235,15 @@ def preview_relit(maps: Mapping[str, np.ndarray], mask: np.ndarray, lights=None)
 
 
 def linear_maps(maps: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Stored encodings -> linear float maps for EXR: unit normals, linear albedo, scalars as-is."""
+    """Stored encodings -> float maps for EXR: linear albedo instead of sRGB; the rest as stored.
+
+    Normals stay (n+1)/2 (a linear encoding, the usual one for normal maps; EXR readers here clamp
+    negative pixels, DESIGN §3), re-normalised to unit length.
+    """
     materials = materials_of(maps)
     return {
-        "normal": np.asarray(materials.normal), "diffuse": np.asarray(materials.diffuse),
+        "normal": (np.asarray(materials.normal) + 1.0) / 2.0,
+        "diffuse": np.asarray(materials.diffuse),
         "roughness": np.asarray(maps["roughness"]), "specular": np.asarray(maps["specular"]),
         "sss": np.asarray(maps["sss"]),
     }  # fmt: skip
@@ -246,7 +256,7 @@ def write_prediction(
     maps: Mapping[str, np.ndarray],
     extra_rows: Mapping[str, np.ndarray] | None = None,
 ) -> list[pathlib.Path]:
-    """Write the five maps as PNG (stored encodings) and EXR (linear), the mask, a contact sheet.
+    """Write the maps as PNG (stored encodings) and EXR (float, linear albedo), mask and sheet.
 
     Returns:
       The paths written.

@@ -26,3 +26,13 @@ def x64():
 @pytest.fixture(scope="session")
 def fixtures_dir():
     return FIXTURES
+
+
+@pytest.fixture(scope="session")
+def synth_dataset(tmp_path_factory):
+    """One tiny synthetic dataset (128², 3 subjects x 2 views) shared by the tests that read one."""
+    from train import synth
+
+    root = tmp_path_factory.mktemp("synth") / "data"
+    synth.generate(root, subjects=3, views=2, resolution=128, seed=3, progress=False)
+    return root

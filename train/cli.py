@@ -27,6 +27,11 @@ class _Parser(argparse.ArgumentParser):
 Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 
 
+def print_warning(message: str) -> None:
+    """A warning for the user: one `warning:` line on stderr."""
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def _convert_dinov2_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="DinoV2 ViT-B/14 weights (.safetensors, torch hub or HF names)")
     p.add_argument("output", help="converted params (.safetensors, hafmat_jax names)")
@@ -115,17 +120,11 @@ def _predict_args(p: argparse.ArgumentParser) -> None:
 
 
 def _predict(args: argparse.Namespace) -> int:
-    import warnings
-
     from hafmat_jax import predict
     from train import experiments
 
     params, cfg, _ = experiments.load_model(args.checkpoint)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        image, mask = predict.photo_and_mask(args.image, args.mask)
-    for warning in caught:
-        print(f"warning: {warning.message}", file=sys.stderr)
+    image, mask = predict.photo_and_mask(args.image, args.mask, warn=print_warning)
     guidance_maps = predict.load_guidance(args.guidance, cfg, image.shape[:2])
     maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, args.resolution)
     written = predict.write_prediction(args.out, image, mask, maps)

@@ -21,6 +21,7 @@ from hafmat_jax import figures, io, predict
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import environment_lights, render_srgb
 from train import evaluate, experiments, synth
+from train.cli import print_warning
 
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
 #: The two HDRIs the astronaut is relit under.
@@ -101,7 +102,7 @@ def demo(
 
         photo_path = out / "astronaut.png"
         io.write_png(photo_path, skimage_data.astronaut() / 255.0)
-        image, mask = predict.photo_and_mask(photo_path)
+        image, mask = predict.photo_and_mask(photo_path, warn=print_warning)
         maps = predict.predict_photo(params, cfg, image, mask, resolution=resolution)
         predict.write_prediction(out / "astronaut", image, mask, maps)
         written["astronaut"] = out / "astronaut"
