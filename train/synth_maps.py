@@ -82,7 +82,7 @@ PATTERN_PERIODS = {  # decimetres of the rest-pose body: (low, high)
     "denim": (0.12, 0.25),
     "knit": (0.12, 0.3),
 }
-PATTERN_BUMPS = {"plain": 0.004, "stripes": 0.002, "checks": 0.002, "denim": 0.006, "knit": 0.01}
+PATTERN_BUMPS = {"plain": 0.004, "stripes": 0.002, "checks": 0.002, "denim": 0.003, "knit": 0.006}
 
 
 def _garment(rng: np.random.Generator, kind: str) -> Garment:
