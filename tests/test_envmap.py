@@ -14,20 +14,18 @@ import pytest
 from conftest import ROOT
 from jax.test_util import check_grads
 
+import bsdf
 from bsdf import envmap
-from bsdf.disney import hafmat_bsdf
-from bsdf.lights import DirectionalLights
-from bsdf.render import Materials, render
 from hafmat_jax import io
 
 HDRI = ROOT / "assets" / "hdri"
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 # One compiled program per shape: the tests share map sizes and light counts to keep compiles few.
-_lights = jax.jit(envmap.envmap_lights, static_argnums=1, static_argnames="detach_pdf")
-_render = jax.jit(render, static_argnames=("brdf", "chunk"))
-_sh9_project = jax.jit(envmap.sh9_project)
-_sh9_irradiance = jax.jit(envmap.sh9_irradiance)
+_lights = jax.jit(bsdf.envmap_lights, static_argnums=1, static_argnames="detach_pdf")
+_render = jax.jit(bsdf.render, static_argnames=("brdf", "chunk"))
+_sh9_project = jax.jit(bsdf.sh9_project)
+_sh9_irradiance = jax.jit(bsdf.sh9_irradiance)
 
 
 def _downsample(env, rows):
@@ -64,7 +62,7 @@ def _materials(normal, diffuse, roughness, specular, sss):
     def channel(value, count):
         return jnp.broadcast_to(jnp.asarray(value, dtype=float), (*shape, count))
 
-    return Materials(
+    return bsdf.Materials(
         normal=jnp.asarray(normal, dtype=float),
         diffuse=channel(diffuse, 3),
         roughness=channel(roughness, 1),
@@ -76,9 +74,11 @@ def _materials(normal, diffuse, roughness, specular, sss):
 def _brute_force_lights(env):
     """Every pixel as a directional light along its centre, carrying L * solid angle."""
     height, width, _ = env.shape
-    direction = np.asarray(envmap.envmap_directions(height, width)).reshape(-1, 3)
-    solid_angle = np.asarray(envmap.envmap_solid_angles(height, width)).reshape(-1, 1)
-    return DirectionalLights(jnp.asarray(direction), jnp.asarray(env.reshape(-1, 3) * solid_angle))
+    direction = np.asarray(bsdf.envmap_directions(height, width)).reshape(-1, 3)
+    solid_angle = np.asarray(bsdf.envmap_solid_angles(height, width)).reshape(-1, 1)
+    return bsdf.DirectionalLights(
+        jnp.asarray(direction), jnp.asarray(env.reshape(-1, 3) * solid_angle)
+    )
 
 
 def _pixel_of(direction, height, width):
@@ -96,7 +96,7 @@ def _pixel_of(direction, height, width):
 
 def test_solid_angles_sum_to_four_pi(x64):
     for height in (8, 64, 256):
-        total = float(jnp.sum(envmap.envmap_solid_angles(height, 2 * height)))
+        total = float(jnp.sum(bsdf.envmap_solid_angles(height, 2 * height)))
         # sum_v sin(pi (v + 0.5)/H) = 1 / sin(pi / 2H) exactly, so the DESIGN §3 midpoint formula
         # sums to 2 pi^2 / (H sin(pi / 2H)) = 4 pi (1 + pi^2 / (24 H^2) + ...).
         closed_form = 2.0 * math.pi**2 / (height * math.sin(math.pi / (2 * height)))
@@ -107,7 +107,7 @@ def test_solid_angles_sum_to_four_pi(x64):
 
 def test_directions_are_unit_and_follow_the_convention(x64):
     height, width = 6, 12
-    directions = np.asarray(envmap.envmap_directions(height, width))
+    directions = np.asarray(bsdf.envmap_directions(height, width))
     assert directions.shape == (height, width, 3)
     np.testing.assert_allclose(np.linalg.norm(directions, axis=-1), 1.0, atol=1e-14)
     for row, column in [(0, 0), (2, 7), (5, 11), (3, 3)]:
@@ -131,17 +131,17 @@ def test_directions_are_unit_and_follow_the_convention(x64):
 
 def test_bad_inputs_raise_value_errors():
     with pytest.raises(ValueError, match="env"):
-        envmap.envmap_lights(jnp.ones((4, 4, 3)), 8, jax.random.key(0))
+        bsdf.envmap_lights(jnp.ones((4, 4, 3)), 8, jax.random.key(0))
     with pytest.raises(ValueError, match="env"):
-        envmap.sh9_project(jnp.ones((4, 8)))
+        bsdf.sh9_project(jnp.ones((4, 8)))
     with pytest.raises(ValueError, match="num"):
-        envmap.envmap_lights(jnp.ones((4, 8, 3)), 0, jax.random.key(0))
+        bsdf.envmap_lights(jnp.ones((4, 8, 3)), 0, jax.random.key(0))
     with pytest.raises(ValueError, match="height"):
-        envmap.envmap_directions(0, 8)
+        bsdf.envmap_directions(0, 8)
     with pytest.raises(ValueError, match="coeffs"):
-        envmap.sh9_irradiance(jnp.ones((4, 3)), jnp.array([0.0, 0.0, 1.0]))
+        bsdf.sh9_irradiance(jnp.ones((4, 3)), jnp.array([0.0, 0.0, 1.0]))
     with pytest.raises(ValueError, match="normal"):
-        envmap.sh9_irradiance(jnp.ones((9, 3)), jnp.ones((5, 2)))
+        bsdf.sh9_irradiance(jnp.ones((9, 3)), jnp.ones((5, 2)))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -161,7 +161,7 @@ def test_lights_are_deterministic_per_key_and_differ_across_keys(x64):
     assert first.direction.shape == first.radiance.shape == (SAMPLER_NUM, 3)
     # vmap over keys gives each key's lights.
     keys = jnp.stack([jax.random.key(3), jax.random.key(4)])
-    batched = jax.jit(jax.vmap(lambda key: envmap.envmap_lights(env, SAMPLER_NUM, key)))(keys)
+    batched = jax.jit(jax.vmap(lambda key: bsdf.envmap_lights(env, SAMPLER_NUM, key)))(keys)
     np.testing.assert_allclose(batched.direction[0], first.direction, atol=1e-14)
     np.testing.assert_allclose(batched.radiance[1], other.radiance, rtol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(first.direction, axis=-1), 1.0, atol=1e-14)
@@ -181,7 +181,7 @@ def test_stratified_sample_counts_track_the_pixel_probabilities(x64):
     # (a partial stratum at each end); i.i.d. sampling would scatter by sqrt(num p) instead.
     assert np.max(np.abs(counts - expected)) < 2.0
     # Each light carries L / (pdf num) with pdf = p / solid_angle.
-    solid_angle = np.asarray(envmap.envmap_solid_angles(rows, 2 * rows))
+    solid_angle = np.asarray(bsdf.envmap_solid_angles(rows, 2 * rows))
     pdf = weights / weights.sum() / solid_angle
     np.testing.assert_allclose(
         lights.radiance, env[row, column] / (pdf[row, column, None] * num), rtol=1e-10
@@ -197,7 +197,7 @@ def test_yaw_turns_the_samples_of_a_single_bright_pixel(x64):
     # Every sample lies in the only lit pixel and carries L * solid_angle / K.
     row, column = _pixel_of(np.asarray(lights.direction), rows, 2 * rows)
     assert np.all(row == 5) and np.all(column == 11)
-    solid_angle = float(envmap.envmap_solid_angles(rows, 2 * rows)[5, 11])
+    solid_angle = float(bsdf.envmap_solid_angles(rows, 2 * rows)[5, 11])
     np.testing.assert_allclose(lights.radiance, np.tile(env[5, 11] * solid_angle / num, (num, 1)))
     # A quarter turn moves phi by W/4 = 8 columns, and the directions rotate about +y exactly.
     turned = _lights(jnp.asarray(env), num, key, math.pi / 2)
@@ -248,7 +248,7 @@ def test_constant_map_lambertian_gives_albedo_times_radiance(x64):
     # 0.2% at K = 16384.
     env = jnp.full((CONSTANT_ROWS, 2 * CONSTANT_ROWS, 3), radiance)
     lights = _lights(env, CONSTANT_NUM, jax.random.key(0))
-    sampled = _render(m, lights, brdf=_lambertian, chunk=CONSTANT_NUM)
+    sampled = _render(m, lights, brdf=_lambertian)
     np.testing.assert_allclose(sampled, exact, rtol=5e-3)
     # The SH path: exact up to the projection's midpoint rule in theta, O(H^-2); 1.3e-5 measured at
     # H = 256 (the solid angles alone give pi^2 / (24 H^2) = 6.3e-6).
@@ -321,7 +321,7 @@ def test_constant_map_full_bsdf_matches_quadrature(x64):
     ]
     normals = np.array([p[0] for p in pixels])
     normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
-    m = Materials(
+    m = bsdf.Materials(
         normal=jnp.asarray(normals).reshape(1, 4, 3),
         diffuse=jnp.asarray([p[1] for p in pixels]).reshape(1, 4, 3),
         roughness=jnp.asarray([p[2] for p in pixels]).reshape(1, 4, 1),
@@ -337,13 +337,13 @@ def test_constant_map_full_bsdf_matches_quadrature(x64):
     # Dense brute force: every pixel of a 128 x 256 constant map as a light. Its error is the
     # midpoint rule's O(H^-2): measured 8e-4, 2.8e-4, 7e-5 relative at H = 64, 128, 256.
     env = np.full((128, 256, 3), radiance)
-    dense = _render(m, _brute_force_lights(env), brdf=hafmat_bsdf, chunk=CONSTANT_NUM)[0]
+    dense = _render(m, _brute_force_lights(env), brdf=bsdf.hafmat_bsdf)[0]
     np.testing.assert_allclose(dense, expected, rtol=5e-4)
     # Importance sampling (uniform over the sphere for a constant map): a stratified Monte Carlo
     # estimate; measured errors are below 0.5%.
     env = jnp.full((CONSTANT_ROWS, 2 * CONSTANT_ROWS, 3), radiance)
     lights = _lights(env, CONSTANT_NUM, jax.random.key(1))
-    sampled = _render(m, lights, brdf=hafmat_bsdf, chunk=CONSTANT_NUM)[0]
+    sampled = _render(m, lights, brdf=bsdf.hafmat_bsdf)[0]
     np.testing.assert_allclose(sampled, expected, rtol=1.5e-2)
 
 
@@ -357,7 +357,7 @@ def _padded(lights, num):
     direction = jnp.concatenate(
         [lights.direction, jnp.tile(jnp.asarray([[0.0, 0.0, 1.0]]), (pad, 1))]
     )
-    return DirectionalLights(direction, jnp.pad(lights.radiance, ((0, pad), (0, 0))))
+    return bsdf.DirectionalLights(direction, jnp.pad(lights.radiance, ((0, pad), (0, 0))))
 
 
 @pytest.mark.parametrize("name", ["blender/courtyard.exr", "pmndrs/park.exr"])
@@ -365,12 +365,12 @@ def test_sampled_rendering_of_a_real_hdri_converges_to_the_brute_force_sum(x64, 
     env = jnp.asarray(_hdri(name, 32))
     normal, inside = _sphere_of_normals(16)
     m = _materials(normal[None], (0.6, 0.45, 0.35), roughness=0.55, specular=0.3, sss=0.3)
-    reference = _render(m, _padded(_brute_force_lights(np.asarray(env)), 4096), chunk=512)
+    reference = _render(m, _padded(_brute_force_lights(np.asarray(env)), 4096))
     reference = np.asarray(reference)[0][inside]
     errors = []
     for num in (64, 512, 4096):
         lights = _padded(_lights(env, num, jax.random.key(0)), 4096)
-        estimate = np.asarray(_render(m, lights, chunk=512))[0][inside]
+        estimate = np.asarray(_render(m, lights))[0][inside]
         errors.append(np.linalg.norm(estimate - reference) / np.linalg.norm(reference))
     assert errors[0] > errors[1] > errors[2], errors
     # Measured (3 keys, 4 maps): 4-6% at K = 64, 0.5-1.1% at 512, 0.12-0.24% at 4096.
@@ -393,7 +393,7 @@ def test_cosine_band_gains_match_the_legendre_projection_of_the_clamped_cosine(x
     for index, band in enumerate([0, 1, 1, 1, 2, 2, 2, 2, 2]):
         coeffs = jnp.zeros((9, 3)).at[index].set(1.0)
         np.testing.assert_allclose(
-            envmap.sh9_irradiance(coeffs, normal),
+            bsdf.sh9_irradiance(coeffs, normal),
             gains[band] * basis[:, index : index + 1] * [1, 1, 1],
             atol=1e-12,
         )
@@ -401,15 +401,15 @@ def test_cosine_band_gains_match_the_legendre_projection_of_the_clamped_cosine(x
 
 def test_sh_basis_is_orthonormal(x64):
     # Brute-force inner products over a fine map: identity up to the O(H^-2) quadrature error.
-    basis = np.asarray(envmap.sh9_basis(envmap.envmap_directions(256, 512)))
-    solid_angle = np.asarray(envmap.envmap_solid_angles(256, 512))
+    basis = np.asarray(envmap.sh9_basis(bsdf.envmap_directions(256, 512)))
+    solid_angle = np.asarray(bsdf.envmap_solid_angles(256, 512))
     gram = np.einsum("hwk,hwl,hw->kl", basis, basis, solid_angle)
     np.testing.assert_allclose(gram, np.eye(9), atol=5e-5)
 
 
 def _band_limited_irradiance_error(height, coeffs, normals):
     gains = np.array([np.pi] + [2 * np.pi / 3] * 3 + [np.pi / 4] * 5)
-    env = np.asarray(envmap.sh9_basis(envmap.envmap_directions(height, 2 * height))) @ coeffs
+    env = np.asarray(envmap.sh9_basis(bsdf.envmap_directions(height, 2 * height))) @ coeffs
     irradiance = np.asarray(_sh9_irradiance(_sh9_project(jnp.asarray(env)), normals))
     exact = np.asarray(envmap.sh9_basis(normals)) @ (gains[:, None] * coeffs)
     return irradiance, exact
@@ -443,8 +443,8 @@ def test_sh_irradiance_is_exact_for_a_band_limited_map(x64):
 def test_sh_irradiance_of_a_real_hdri_matches_brute_force_convolution(x64, name, mean_tolerance):
     env = _hdri(name, 64)
     normals = _fibonacci_sphere(400)
-    directions = np.asarray(envmap.envmap_directions(64, 128))
-    solid_angle = np.asarray(envmap.envmap_solid_angles(64, 128))
+    directions = np.asarray(bsdf.envmap_directions(64, 128))
+    solid_angle = np.asarray(bsdf.envmap_solid_angles(64, 128))
     cosines = np.maximum(np.einsum("nk,hwk->nhw", normals, directions), 0.0)
     brute_force = np.einsum("nhw,hw,hwc->nc", cosines, solid_angle, env)
     sh = np.asarray(_sh9_irradiance(_sh9_project(jnp.asarray(env)), normals))
@@ -485,7 +485,7 @@ def test_rendering_gradient_with_respect_to_the_map_is_exact_without_detaching(x
 
     @jax.jit
     def image(env):
-        return render(m, envmap.envmap_lights(env, 16, key, detach_pdf=False), chunk=16)
+        return bsdf.render(m, bsdf.envmap_lights(env, 16, key, detach_pdf=False))
 
     check_grads(image, (env,), order=2, modes=("rev",))
 
@@ -494,15 +494,17 @@ def test_detached_gradient_reaches_only_the_sampled_pixels(x64):
     env, m = _small_scene()
     key = jax.random.key(5)
     lights = _lights(env, 16, key)
-    gradient = jax.jit(jax.grad(lambda env: jnp.sum(render(m, envmap.envmap_lights(env, 16, key)))))
+    gradient = jax.jit(
+        jax.grad(lambda env: jnp.sum(bsdf.render(m, bsdf.envmap_lights(env, 16, key))))
+    )
     gradient = np.asarray(gradient(env))
 
     # Reference: light k carries L_ij / (pdf_k K) with the pdf held fixed, so d/dL_ij of the image
     # sum is the sum over the lights drawn from pixel ij of (image per unit radiance) / (pdf_k K).
     @jax.vmap
     def unit_response(direction):
-        one = DirectionalLights(direction[None], jnp.ones((1, 3)))
-        return jnp.sum(render(m, one), axis=(0, 1))
+        one = bsdf.DirectionalLights(direction[None], jnp.ones((1, 3)))
+        return jnp.sum(bsdf.render(m, one), axis=(0, 1))
 
     response = np.asarray(jax.jit(unit_response)(lights.direction))
     row, column = _pixel_of(np.asarray(lights.direction), 4, 8)
