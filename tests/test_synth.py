@@ -306,13 +306,12 @@ def test_skinning_rest_is_identity_and_a_rotation_moves_only_its_limb():
 
 def test_background_looks_up_the_map_with_the_lights_yaw():
     """A bright spot in the map must appear where the sampled lights say it is."""
-    env = np.full((32, 64, 3), 0.01, np.float32)
-    env[15:17, 60:62] = 100.0  # a spot near phi = +150 deg on the horizon
+    env = np.full((128, 256, 3), 0.001, np.float32)
+    env[62:66, 240:244] = 100.0  # a spot near phi = +160 deg on the horizon
     yaw = np.radians(40.0)
-    lights = jax.jit(bsdf.envmap_lights, static_argnums=1)(
-        jnp.asarray(env), 64, jax.random.key(0), yaw
-    )
-    # The spot holds ~95% of the map's power, so nearly every importance-sampled light aims at it.
+    # The generator's own jitted sampler (same shapes: compiled once per session).
+    lights = synth._photo_lights(jnp.asarray(env), synth.ENV_SAMPLES, jax.random.key(0), yaw)
+    # The spot holds ~99% of the power, so nearly every importance-sampled light aims at it.
     brightest = np.asarray(lights.direction).mean(axis=0)
     brightest /= np.linalg.norm(brightest)
     phi = np.arctan2(brightest[0], brightest[2])

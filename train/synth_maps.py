@@ -451,11 +451,21 @@ def densepose_map(fragments: raster.Fragments) -> np.ndarray:
 # Priors
 
 
+def _smooth(image: np.ndarray, sigma: float) -> np.ndarray:
+    """A near-Gaussian blur of std `sigma` px over the first two axes: two box filters.
+
+    Box filters cost the same per pixel whatever their width (running sums), unlike a Gaussian
+    kernel; two passes of width w have variance 2 (w^2 - 1)/12 = sigma^2.
+    """
+    width = max(1, round(np.sqrt(6 * sigma * sigma + 1)))
+    size = (width, width) + (1,) * (image.ndim - 2)
+    return scipy.ndimage.uniform_filter(scipy.ndimage.uniform_filter(image, size), size)
+
+
 def _masked_blur(image: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian blur that averages only body pixels (no dark halo at the silhouette). [H, W, C]."""
-    weight = scipy.ndimage.gaussian_filter(mask.astype(np.float32), sigma, truncate=3.0)
-    # All channels in one call: sigma 0 along the channel axis.
-    out = scipy.ndimage.gaussian_filter(image * mask[..., None], (sigma, sigma, 0), truncate=3.0)
+    """Blur that averages only body pixels (no dark halo at the silhouette). [H, W, C]."""
+    weight = _smooth(mask.astype(np.float32), sigma)
+    out = _smooth((image * mask[..., None]).astype(np.float32), sigma)
     return out / np.maximum(weight, 1e-6)[..., None]
 
 
