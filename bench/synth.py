@@ -2,7 +2,10 @@
 
 For each resolution, a warm-up generation (1 subject x 1 view) pays for loading the assets and for
 jit compilation; then `train.synth.generate` writes `--subjects` x `--views` samples (all maps, all
-seven renders, PNG writing included) and the wall time gives samples/s. A per-stage breakdown of one
+seven renders, PNG writing included) and the wall time gives samples/s. The CPU time the process
+used (all threads) per sample is printed too: on a shared, oversubscribed machine the wall rate
+says more about the neighbours than about the generator, and `1 / (CPU s per sample)` is the rate
+one idle core would give. A per-stage breakdown of one
 view (rasterising, maps and priors, rendering, writing) follows, from direct calls of the stages.
 
 Run from the repository root:
@@ -83,16 +86,23 @@ def _key():
     return jax.random.key(0)
 
 
+def _cpu_seconds():
+    """User + system CPU time of this process, all threads (XLA's, the PNG writers')."""
+    times = os.times()
+    return times.user + times.system
+
+
 def throughput(size, subjects, views):
     """Samples per second of a whole `generate` call at `size`² after a warm-up generation."""
     with tempfile.TemporaryDirectory() as folder:
         root = pathlib.Path(folder)
         synth.generate(root / "warmup", subjects=1, views=1, resolution=size, progress=False)
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), _cpu_seconds()
         synth.generate(
             root / "data", subjects=subjects, views=views, resolution=size, progress=False
         )
         seconds = time.perf_counter() - start
+        cpu = _cpu_seconds() - cpu_start
         megabytes = sum(p.stat().st_size for p in (root / "data").rglob("*") if p.is_file()) / 1e6
     samples = subjects * views
     return {
@@ -100,6 +110,8 @@ def throughput(size, subjects, views):
         "samples": samples,
         "seconds": seconds,
         "samples_per_s": samples / seconds,
+        "cpu_s_per_sample": cpu / samples,
+        "cores_used": cpu / seconds,
         "MB_per_sample": megabytes / samples,
     }
 
@@ -128,6 +140,8 @@ def main(argv=None):
                 ("samples", "samples"),
                 ("seconds", "wall s"),
                 ("samples_per_s", "samples/s"),
+                ("cpu_s_per_sample", "CPU s/sample"),
+                ("cores_used", "cores busy"),
                 ("MB_per_sample", "MB/sample"),
             ],
         )
