@@ -1,0 +1,121 @@
+"""The jitted train step: data parallelism, frozen DinoV2, a gradient for every leaf, overfitting.
+
+Every test shares one tiny model, one StepConfig and (through make_train_step's cache) the compiled
+steps, so the whole file compiles the step twice: on 1 device and on 4 simulated CPU devices.
+"""
+
+import jax
+import numpy as np
+import pytest
+from _distributed_worker import (
+    BATCH,
+    SEED,
+    STEPS,
+    float64_params,
+    make_batch,
+    step_config,
+    tiny_config,
+)
+
+from hafmat_jax import model, weights
+from train import step
+
+OVERFIT_STEPS = 30
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """The tiny model's params in float64 (every test here runs under the x64 fixture)."""
+    cfg = tiny_config()
+    return cfg, float64_params(model.init_params(jax.random.key(SEED), cfg))
+
+
+def _host(tree) -> dict:
+    return weights.flatten_params(jax.tree_util.tree_map(np.asarray, tree))
+
+
+def _train(params, batch, devices, steps):
+    """`steps` steps on a mesh of `devices`; returns the state after the first and the last step."""
+    cfg = step_config(tiny_config())
+    mesh = step.make_mesh(devices)
+    state = step.replicate(step.init_state(params, cfg, jax.random.key(SEED)), mesh)
+    train_step = step.make_train_step(cfg, mesh)
+    sharded = step.shard_batch(batch, mesh, cfg.model)
+    first = None
+    for i in range(steps):
+        state, metrics = train_step(state, sharded)
+        if i == 0:  # the old state was donated: copy what the checks need to the host now
+            first = (_host(state.frozen), _host(state.opt_state[0].mu), metrics)
+    return first, state, sharded
+
+
+def test_four_devices_batch_one_equal_one_device_batch_four(tiny, x64):
+    _, params = tiny
+    assert len(jax.devices()) >= 4, "tests/conftest.py asks for 4 CPU devices"
+    batch = make_batch()
+    _, single, _ = _train(params, batch, jax.devices()[:1], STEPS)
+    _, parallel, sharded = _train(params, batch, jax.devices()[:4], STEPS)
+    assert len(sharded["image"].addressable_shards) == 4
+    assert sharded["image"].addressable_shards[0].data.shape[0] == BATCH // 4
+    single, parallel = _host(single.params), _host(parallel.params)
+    assert single.keys() == parallel.keys()
+    errors = {}
+    for name in single:
+        scale = max(float(np.abs(single[name]).max()), 1e-12)
+        errors[name] = float(np.abs(single[name] - parallel[name]).max()) / scale
+    worst = max(errors, key=errors.get)
+    assert errors[worst] <= 1e-5, (worst, errors[worst])
+    initial = _host(step.split_params(params)[0])
+    unchanged = [k for k in single if np.array_equal(single[k], initial[k])]
+    assert not unchanged  # every leaf trained
+
+
+def test_dino_is_frozen_and_not_in_the_optimiser_state(tiny, x64):
+    cfg, params = tiny
+    assert "dino" in params
+    state = step.init_state(params, step_config(cfg), jax.random.key(SEED))
+    assert "dino" not in state.params and "dino" in state.frozen
+    # No AdamW state for DinoV2 ("bottleneck/dino_proj" is a trainable projection, not DinoV2).
+    assert not any("dino" in name.split("/") for name in _host(state.opt_state))
+    (frozen, _, metrics), after, _ = _train(params, make_batch(), jax.devices()[:1], 1)
+    assert int(after.step) == 1
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    for name, value in _host({"dino": params["dino"]}).items():
+        np.testing.assert_array_equal(frozen[name], value, err_msg=name)
+
+
+def test_every_trainable_leaf_gets_a_finite_nonzero_gradient(tiny):
+    # At 256² the deep fusion attends over 2x2 tokens. At 128² it has a single key, so eq. 8's
+    # softmax is 1 whatever the query and the bottleneck path (feature block 8, DinoV2 projection)
+    # gets no gradient at all: a property of eq. 8 at that size, not of the step.
+    cfg, params = tiny
+    batch = make_batch(1, resolution=256, seed=3, dtype=np.float32)
+    trainable, frozen = step.split_params(params)
+    trainable = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), trainable)
+    frozen = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), frozen)
+    grad_fn = jax.jit(jax.grad(step.loss_and_metrics, has_aux=True), static_argnums=4)
+    gradients, _ = grad_fn(trainable, frozen, batch, jax.random.key(0), step_config(cfg))
+    gradients = _host(gradients)
+    assert gradients.keys() == _host(trainable).keys()
+    for name, gradient in gradients.items():
+        assert np.isfinite(gradient).all(), name
+        assert np.abs(gradient).max() > 0, f"{name} gets no gradient"
+
+
+def test_tiny_model_overfits_one_sample(tiny, x64):
+    _, params = tiny
+    one = make_batch(1, seed=7)
+    # One sample repeated to the shared batch size: reuses the compiled 1-device step.
+    batch = {k: np.repeat(v, BATCH, axis=0) for k, v in one.items()}
+    cfg = step_config(tiny_config())
+    mesh = step.make_mesh(jax.devices()[:1])
+    state = step.replicate(step.init_state(params, cfg, jax.random.key(SEED)), mesh)
+    train_step = step.make_train_step(cfg, mesh)
+    sharded = step.shard_batch(batch, mesh, cfg.model)
+    losses = []
+    for _ in range(OVERFIT_STEPS):
+        state, metrics = train_step(state, sharded)
+        losses.append(float(metrics["loss"]))
+        if losses[-1] <= 0.1 * losses[0]:
+            break
+    assert losses[-1] <= 0.1 * losses[0], losses
