@@ -16,7 +16,7 @@ import pytest
 import bsdf
 from hafmat_jax import io, relight
 from hafmat_jax.errors import InputError
-from train import body, data, raster, synth
+from train import body, data, raster, synth, synth_maps
 
 RESOLUTION = 128
 SUBJECTS = 3
@@ -323,3 +323,19 @@ def test_background_looks_up_the_map_with_the_lights_yaw():
     ray = np.asarray([positions[0] * half, positions[1] * half, -1.0])
     ray /= np.linalg.norm(ray)
     assert ray @ brightest > 0.98
+
+
+def test_densepose_parts_follow_the_body_sides():
+    """DensePose's left/right are the person's: MakeHuman's +x (the .L bones) is the body's left."""
+    index, uv = synth_maps.densepose_tables()
+    vertices = body.load_assets().vertices
+    centroid = vertices[body.load_assets().triangles].mean(axis=1)
+    left = {4, 5, 8, 10, 12, 14, 15, 17, 19, 21, 24}
+    right = {3, 6, 7, 9, 11, 13, 16, 18, 20, 22, 23}
+    assert set(np.unique(index)) == left | right | {1, 2}
+    for i in left:
+        assert np.all(centroid[index == i, 0] >= 0), i
+    for i in right:
+        assert np.all(centroid[index == i, 0] < 0.05), i  # a seam may straddle x = 0 a little
+    assert centroid[index == 2, 2].mean() > centroid[index == 1, 2].mean()  # front before back
+    assert uv.min() >= 0 and uv.max() <= 1

@@ -420,7 +420,8 @@ def densepose_tables() -> tuple[np.ndarray, np.ndarray]:
     for p, name in enumerate(body.COARSE_PARTS):
         back, front = body.DENSEPOSE_INDEX[name]
         chosen = part == p
-        second = centroid_x < 0 if name == "head" else normals[:, 2] >= 0
+        # The second index of a pair: the front, or for the head its left half (+x).
+        second = centroid_x >= 0 if name == "head" else normals[:, 2] >= 0
         index[chosen] = np.where(second[chosen], front, back)
     uv = assets.triangle_uv.copy()
     for i in np.unique(index):
