@@ -7,6 +7,7 @@ the determinism test adds two 1 x 1 generations.
 import argparse
 import hashlib
 import json
+import math
 
 import jax
 import jax.numpy as jnp
@@ -308,8 +309,8 @@ def test_background_looks_up_the_map_with_the_lights_yaw():
     """A bright spot in the map must appear where the sampled lights say it is."""
     env = np.full((128, 256, 3), 0.001, np.float32)
     env[62:66, 240:244] = 100.0  # a spot near phi = +160 deg on the horizon
-    yaw = np.radians(40.0)
-    # The generator's own jitted sampler (same shapes: compiled once per session).
+    yaw = math.radians(40.0)  # a Python float, as the generator passes it
+    # The generator's own jitted sampler (same shapes and types: compiled once per session).
     lights = synth._photo_lights(jnp.asarray(env), synth.ENV_SAMPLES, jax.random.key(0), yaw)
     # The spot holds ~99% of the power, so nearly every importance-sampled light aims at it.
     brightest = np.asarray(lights.direction).mean(axis=0)
