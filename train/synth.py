@@ -211,6 +211,7 @@ def _background(env: np.ndarray, exposure: float, yaw: float, size: int) -> np.n
 class Subject:
     """Everything random about one subject (its views add yaw, framing and lighting)."""
 
+    index: int  # position in the dataset; keys the random streams of its views
     name: str
     shape: body.Shape
     pose: dict  # angle name -> degrees
@@ -305,6 +306,7 @@ def sample_subject(seed: int, index: int) -> Subject:
     )
     melanin = float(np.clip(0.9 * ethnic[0] + 0.35 * ethnic[1] + rng.normal(0, 0.12), 0, 1))
     return Subject(
+        index=index,
         name=f"subject_{index:04d}",
         shape=shape,
         pose=sample_pose(rng),
@@ -494,7 +496,7 @@ def make_view(
         suffix, guidance under "guidance/"); info a JSON-able dict.
     """
     assets = body.load_assets()
-    rng = np.random.default_rng([seed, 1, int(subject.name.split("_")[-1]), view_index])
+    rng = np.random.default_rng([seed, 1, subject.index, view_index])
     posed, fields, look = built.posed, built.fields, built.look
 
     body_yaw = float(rng.uniform(-45, 45))
@@ -506,7 +508,7 @@ def make_view(
     gt = {name: _quantise(value) for name, value in gt.items()}
 
     # P-Nor: the same camera on a body with a slightly wrong shape and pose, without detail.
-    fit_rng = np.random.default_rng([seed, 3, int(subject.name.split("_")[-1]), view_index])
+    fit_rng = np.random.default_rng([seed, 3, subject.index, view_index])
     fit_pose = {k: v + fit_rng.normal(0, 4.0) for k, v in subject.pose.items()}
     _, _, fit_posed = _posed_body(_jitter_shape(subject.shape, fit_rng), fit_pose)
     fit_normals = camera.directions(body.vertex_normals(fit_posed, assets.triangles))
