@@ -17,6 +17,7 @@ import struct
 import warnings
 import zlib
 
+import jax
 import numpy as np
 import OpenEXR
 import skimage.io
@@ -50,6 +51,11 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_COLOUR_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}
 _CHANNELS_PNG_COLOUR = {v: k for k, v in _PNG_COLOUR_CHANNELS.items()}
 _HALF_MAX = float(np.finfo(np.float16).max)
+
+# One compiled kernel per shape instead of one dispatch (and compile) per primitive.
+_safe_normalize = jax.jit(vec.safe_normalize)
+_linear_to_srgb = jax.jit(bsdf.linear_to_srgb)
+_srgb_to_linear = jax.jit(bsdf.srgb_to_linear)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -442,7 +448,7 @@ def decode_normal(encoded):
     Returns:
         [..., 3] float32 unit vectors (zero where the encoding is exactly 0.5 gray).
     """
-    return np.asarray(vec.safe_normalize(2.0 * np.asarray(encoded, np.float32) - 1.0), np.float32)
+    return np.asarray(_safe_normalize(2.0 * np.asarray(encoded, np.float32) - 1.0), np.float32)
 
 
 def encode_albedo(linear):
@@ -454,7 +460,7 @@ def encode_albedo(linear):
     Returns:
         [..., 3] float32 in [0, 1].
     """
-    return np.asarray(bsdf.linear_to_srgb(np.asarray(linear, np.float32)), np.float32)
+    return np.asarray(_linear_to_srgb(np.asarray(linear, np.float32)), np.float32)
 
 
 def decode_albedo(encoded):
@@ -466,7 +472,7 @@ def decode_albedo(encoded):
     Returns:
         [..., 3] float32 linear albedo.
     """
-    return np.asarray(bsdf.srgb_to_linear(np.asarray(encoded, np.float32)), np.float32)
+    return np.asarray(_srgb_to_linear(np.asarray(encoded, np.float32)), np.float32)
 
 
 def map_channels(kind):
