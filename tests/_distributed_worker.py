@@ -159,7 +159,7 @@ def main(argv=None) -> int:
     local = {k: v[args.process_id * share : (args.process_id + 1) * share] for k, v in full.items()}
     result = run_steps(params, local, mesh)
     if args.process_id == 0:
-        weights.save_params(args.out, result)
+        weights.save_params(args.out, weights.unflatten_params(result))
     jax.distributed.shutdown()
     return 0
 
