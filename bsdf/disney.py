@@ -181,8 +181,11 @@ def ggx_distribution(roughness, cos_normal_half):
         [..., 1].
     """
     alpha_squared = jnp.square(ggx_alpha(roughness))
-    # >= alpha^2 > 0 because n.h <= 1, so no floor is needed.
-    denominator = cos_normal_half * cos_normal_half * (alpha_squared - 1.0) + 1.0
+    # (n.h)^2 (alpha^2 - 1) + 1 rearranged as (1 - n.h)(1 + n.h) + (n.h)^2 alpha^2: no cancellation
+    # near n.h = 1 (in float32, 1e-8 - 1 rounds to -1 and the printed form divides by 0), and it is
+    # >= alpha^2 > 0 for n.h in [0, 1], so no floor is needed.
+    cos_squared = cos_normal_half * cos_normal_half
+    denominator = (1.0 - cos_normal_half) * (1.0 + cos_normal_half) + cos_squared * alpha_squared
     return alpha_squared * _INV_PI / (denominator * denominator)
 
 
