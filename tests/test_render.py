@@ -1,0 +1,186 @@
+"""bsdf lights, pixel positions, render(): conventions, chunked sums, memory, jit/vmap, float64."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import bsdf
+
+
+def _scene(height, width, seed=0, batch=()):
+    rng = np.random.default_rng(seed)
+    shape = (*batch, height, width)
+    normal = rng.normal(size=(*shape, 3)) + np.array([0.0, 0.0, 2.0])
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    return bsdf.Materials(
+        jnp.asarray(normal),
+        jnp.asarray(rng.uniform(size=(*shape, 3))),
+        jnp.asarray(rng.uniform(size=(*shape, 1))),
+        jnp.asarray(rng.uniform(size=(*shape, 1))),
+        jnp.asarray(rng.uniform(size=(*shape, 1))),
+    )
+
+
+def test_pixel_positions_follow_design_convention(x64):
+    height, width = 3, 4
+    p = np.asarray(bsdf.pixel_positions(height, width))
+    assert p.shape == (3, 4, 3)
+    # Row i, column j: (2(j + 0.5)/W - 1, 1 - 2(i + 0.5)/H, 0).
+    np.testing.assert_allclose(p[0, 0], [-0.75, 2 / 3, 0.0])
+    np.testing.assert_allclose(p[2, 3], [0.75, -2 / 3, 0.0])
+    np.testing.assert_allclose(p[1, 2], [0.25, 0.0, 0.0])
+    np.testing.assert_allclose(bsdf.pixel_positions(1, 1), [[[0.0, 0.0, 0.0]]])
+    with pytest.raises(ValueError, match="height"):
+        bsdf.pixel_positions(0, 4)
+
+
+def test_hemisphere_rig_matches_formula(x64):
+    rig = bsdf.hemisphere_rig()
+    position, intensity = np.asarray(rig.position), np.asarray(rig.intensity)
+    assert position.shape == intensity.shape == (37, 3)
+    np.testing.assert_allclose(intensity, 9.0)
+    u = position / 3.0
+    np.testing.assert_allclose(np.linalg.norm(u, axis=-1), 1.0, rtol=1e-12)
+    assert np.all(u[:, 2] > 0)
+    assert len({tuple(np.round(row, 9)) for row in u}) == 37
+    golden_angle = math.pi * (3 - math.sqrt(5))
+    for k in (0, 1, 17, 36):
+        z = 1 - (k + 0.5) / 37
+        ring = math.sqrt(1 - z * z)
+        expected = [ring * math.cos(k * golden_angle), ring * math.sin(k * golden_angle), z]
+        np.testing.assert_allclose(u[k], expected, rtol=1e-12, atol=1e-14)
+    small = bsdf.hemisphere_rig(num=5, radius=2.0)
+    np.testing.assert_allclose(np.linalg.norm(small.position, axis=-1), 2.0, rtol=1e-12)
+    np.testing.assert_allclose(small.intensity, 4.0)
+    with pytest.raises(ValueError, match="num"):
+        bsdf.hemisphere_rig(num=0)
+    with pytest.raises(ValueError, match="radius"):
+        bsdf.hemisphere_rig(radius=-1.0)
+
+
+def test_eval_point_light(x64):
+    light = bsdf.eval_point_light()
+    expected = 3.0 * np.array([0.3, 0.5, 1.0]) / math.sqrt(0.09 + 0.25 + 1.0)
+    np.testing.assert_allclose(light.position, [expected], rtol=1e-12)
+    np.testing.assert_allclose(light.intensity, [[9.0, 9.0, 9.0]])
+
+
+def _reference_render(m, position, intensity, brdf):
+    """Unchunked float64 sum over point lights, wi and E from NumPy (eq. 12)."""
+    height, width = m.normal.shape[-3:-1]
+    points = np.asarray(bsdf.pixel_positions(height, width))
+    view = jnp.asarray([0.0, 0.0, 1.0])
+    total = 0.0
+    for p, i in zip(np.asarray(position), np.asarray(intensity)):
+        offset = p - points
+        distance_squared = np.sum(offset * offset, axis=-1, keepdims=True)
+        wi = offset / np.sqrt(distance_squared)
+        total = total + np.asarray(bsdf.shade(m, jnp.asarray(wi), view, i / distance_squared, brdf))
+    return total
+
+
+@pytest.mark.parametrize("brdf", [bsdf.hafmat_bsdf, bsdf.disney_bsdf], ids=["hafmat", "disney"])
+def test_chunked_render_equals_unchunked_reference(x64, brdf):
+    m = _scene(5, 6, seed=1)
+    lights = bsdf.hemisphere_rig(num=7, radius=2.5)  # K = 7: not a multiple of 3 or 4
+    expected = _reference_render(m, lights.position, lights.intensity, brdf)
+    for chunk in (1, 3, 4, 8):
+        got = bsdf.render(m, lights, brdf=brdf, chunk=chunk)
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-14, err_msg=f"{chunk=}")
+
+
+def test_point_light_irradiance_is_intensity_over_distance_squared(x64):
+    # A white Lambertian-like setting (roughness 1, specular 0, sss 0) at the image centre of a
+    # 1x1 image facing +z: with the light straight above at distance R, wi = n = wo and
+    # radiance = f_r(n, n) * 1 * I/R^2 with f_r = d/pi (closed form of test_bsdf).
+    for radius in (1.5, 3.0):
+        m = bsdf.Materials(
+            jnp.asarray([[[0.0, 0.0, 1.0]]]),
+            jnp.asarray([[[0.5, 0.5, 0.5]]]),
+            jnp.ones((1, 1, 1)),
+            jnp.zeros((1, 1, 1)),
+            jnp.zeros((1, 1, 1)),
+        )
+        lights = bsdf.PointLights(jnp.asarray([[0.0, 0.0, radius]]), jnp.asarray([[2.0, 1.0, 4.0]]))
+        expected = 0.5 / math.pi * np.array([2.0, 1.0, 4.0]) / radius**2
+        np.testing.assert_allclose(bsdf.render(m, lights)[0, 0], expected, rtol=1e-12)
+    # The rig's intensity R^2 makes E = 1 at the image centre.
+    rig = bsdf.hemisphere_rig()
+    distance_squared = np.sum(np.asarray(rig.position) ** 2, axis=-1)
+    np.testing.assert_allclose(np.asarray(rig.intensity)[:, 0] / distance_squared, 1.0)
+
+
+def test_directional_lights_match_point_lights_far_away(x64):
+    m = _scene(4, 4, seed=2)
+    direction = np.array([[0.3, 0.4, 0.866], [-0.5, 0.1, 0.86]])
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    radiance = np.array([[1.0, 2.0, 0.5], [0.3, 0.3, 0.3]])
+    far = 1e7
+    point = bsdf.PointLights(jnp.asarray(far * direction), jnp.asarray(radiance * far**2))
+    directional = bsdf.DirectionalLights(jnp.asarray(direction), jnp.asarray(radiance))
+    np.testing.assert_allclose(bsdf.render(m, directional), bsdf.render(m, point), rtol=1e-5)
+
+
+def _memory(height, width, num_lights):
+    m = _scene(height, width)
+    m = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), m)
+    lights = bsdf.hemisphere_rig(num=num_lights)
+
+    def loss(m):
+        return jnp.sum(bsdf.render(m, lights))
+
+    forward = jax.jit(loss).lower(m).compile().memory_analysis().temp_size_in_bytes
+    backward = jax.jit(jax.grad(loss)).lower(m).compile().memory_analysis().temp_size_in_bytes
+    jaxpr = str(jax.make_jaxpr(jax.grad(loss))(m))
+    return forward, backward, jaxpr
+
+
+def test_memory_does_not_grow_with_the_number_of_lights():
+    small_forward, small_backward, _ = _memory(32, 32, 8)
+    large_forward, large_backward, jaxpr = _memory(32, 32, 512)
+    assert "scan" in jaxpr
+    # One [32, 32, 3] float32 image is 12 KiB; 512 lights' worth of intermediates would be > 6 MiB.
+    assert large_forward <= small_forward + 64 * 1024
+    assert large_backward <= small_backward + 64 * 1024
+
+
+def test_render_batch_jit_vmap_and_float32():
+    m = _scene(4, 5, seed=4, batch=(2,))
+    m32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), m)
+    lights = bsdf.hemisphere_rig(num=5)
+    batched = bsdf.render(m32, lights)
+    assert batched.shape == (2, 4, 5, 3) and batched.dtype == jnp.float32
+    jitted = jax.jit(lambda m: bsdf.render(m, lights))(m32)
+    mapped = jax.vmap(lambda m: bsdf.render(m, lights))(m32)
+    single = bsdf.render(jax.tree_util.tree_map(lambda x: x[1], m32), lights)
+    np.testing.assert_allclose(jitted, batched, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(mapped, batched, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(single, batched[1], rtol=1e-6, atol=1e-7)
+    # vmap over lights too: one image per light, summing to the render of all of them.
+    first = jax.tree_util.tree_map(lambda x: x[0], m32)
+    per_light = jax.vmap(lambda p, i: bsdf.render(first, bsdf.PointLights(p[None], i[None])))(
+        lights.position, lights.intensity
+    )
+    np.testing.assert_allclose(per_light.sum(0), batched[0], rtol=1e-5, atol=1e-6)
+
+
+def test_render_float64(x64):
+    m = _scene(3, 3, seed=5)
+    image = bsdf.render(m, bsdf.eval_point_light(), brdf=bsdf.disney_bsdf)
+    assert image.dtype == jnp.float64 and np.all(np.isfinite(np.asarray(image)))
+    assert np.all(np.asarray(image) >= 0)
+
+
+def test_render_input_errors():
+    m = _scene(2, 2)
+    with pytest.raises(ValueError, match="PointLights or DirectionalLights"):
+        bsdf.render(m, (jnp.zeros((1, 3)), jnp.zeros((1, 3))))
+    with pytest.raises(ValueError, match="chunk"):
+        bsdf.render(m, bsdf.eval_point_light(), chunk=0)
+    with pytest.raises(ValueError, match=r"\[K, 3\]"):
+        bsdf.render(m, bsdf.PointLights(jnp.zeros((3,)), jnp.zeros((3,))))
+    with pytest.raises(ValueError, match="number of lights"):
+        bsdf.render(m, bsdf.PointLights(jnp.zeros((2, 3)), jnp.zeros((1, 3))))
