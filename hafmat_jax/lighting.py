@@ -1,0 +1,737 @@
+"""Light estimation of a photo from predicted materials, and test-time refinement (optimistix).
+
+A photo has no ground truth, but the predicted materials can be checked against it: fit the light
+that best re-renders the photo from the materials (`estimate`), then compare the re-render with the
+photo (its masked PSNR is the self-consistency score). `refine` then nudges the maps through a few
+low-dimensional corrections that lower the re-render error under that light, while a prior keeps
+them near the network's output.
+
+Light models (both expressed in camera space, DESIGN §3, and both rendered with the whole `bsdf`
+BSDF, diffuse, subsurface and specular):
+
+- `"sh9"`: radiance `L(w) = sum_k c_k Y_k(w)` with [9, 3] coefficients `c` in `bsdf.sh9_basis`
+  order. The shading integral of eq. 12 is a fixed quadrature over `num_samples` Fibonacci
+  directions on the sphere, each weighted by its solid angle `4 pi / num_samples`; the render is
+  linear in `c`, so the fit is a linear least-squares problem.
+- `"dirs"`: `num_dirs` fixed directional lights on a Fibonacci sphere with non-negative RGB
+  intensities, `softplus(raw)` of the solver's unknowns (a smooth map, so no light gets stuck at
+  the zero-gradient point a squaring parameterisation has).
+
+Gauge: a photo only fixes the product of albedo and light. The materials are taken as given (the
+masked mean linear albedo, `Estimate.albedo_mean`, sets the scale) and the light absorbs every
+overall exposure; scaling the albedo by s scales the estimated light by 1/s.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import numbers
+from collections.abc import Mapping
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+import bsdf
+from bsdf import envmap as envmap_lib
+from hafmat_jax.errors import InputError
+
+MODELS = ("sh9", "dirs")
+DEFAULT_NUM_DIRS = 32
+DEFAULT_NUM_SAMPLES = 256
+DEFAULT_MAX_STEPS = 64
+DEFAULT_PRIOR_WEIGHT = 0.01
+# Weight of the "dirs" model's ridge on its raw parameters (see `_fit`), against a data term whose
+# squares are averaged over pixels: small enough to bias a lit light by ~1e-4 of its value.
+DIRS_RIDGE = 1e-7
+PSNR_CAP = 100.0
+MAP_NAMES = ("normal", "diffuse", "roughness", "specular", "sss")
+
+# Photo pixels this close to 1 in any channel are clipped highlights: their linear value is
+# unknown, so they are left out of the light fit (they still count in the PSNR).
+SATURATED = 0.999
+# Keeps the logit of a [0, 1] map finite where the network outputs exactly 0 or 1.
+_LOGIT_EPS = 1e-4
+_VIEW = (0.0, 0.0, 1.0)
+
+
+class Estimate(NamedTuple):
+    """The light fitted to a photo.
+
+    Attributes:
+        light: [9, 3] SH radiance coefficients ("sh9") or [K, 3] directional intensities ("dirs").
+        directions: [K, 3] unit directions of the "dirs" lights; None for "sh9".
+        model: "sh9" or "dirs".
+        num_samples: the SH quadrature's sample count (the "sh9" render model); 0 for "dirs".
+        render: [H, W, 3] sRGB re-render under the light, zero outside the mask.
+        psnr: masked PSNR (dB) of `render` against the photo (sRGB, clamped to [0, 1]).
+        albedo_mean: [3] masked mean linear albedo: the gauge the light's scale is tied to.
+        success: bool, the solver converged.
+        result: the optimistix RESULTS item.
+        message: "" on success, else the solver's message.
+        num_steps: solver steps taken.
+    """
+
+    light: jnp.ndarray
+    directions: jnp.ndarray | None
+    model: str
+    num_samples: int
+    render: jnp.ndarray
+    psnr: jnp.ndarray
+    albedo_mean: jnp.ndarray
+    success: jnp.ndarray
+    result: optx.RESULTS
+    message: str
+    num_steps: jnp.ndarray
+
+
+class Refinement(NamedTuple):
+    """Test-time refinement of the maps under an estimated light.
+
+    Attributes:
+        refined: the corrected maps, in the form given to `refine` (Materials or stored encodings).
+        materials: the corrected shader-ready Materials ([H, W, C] leaves).
+        render_before: [H, W, 3] sRGB re-render of the uncorrected maps, zero outside the mask.
+        render_after: [H, W, 3] sRGB re-render of the corrected maps.
+        psnr_before: masked PSNR (dB) against the photo before refinement.
+        psnr_after: after.
+        corrections: {"albedo": [6, 3] log-gain polynomial coefficients over (1, x, y, x^2, xy,
+            y^2), "roughness", "specular", "sss": scalar logit shifts}.
+        success: bool, the solver converged or used up its `steps` (a normal stop here).
+        result: the optimistix RESULTS item.
+        message: "" on success, else the solver's message.
+        num_steps: solver steps taken.
+    """
+
+    refined: object
+    materials: bsdf.Materials
+    render_before: jnp.ndarray
+    render_after: jnp.ndarray
+    psnr_before: jnp.ndarray
+    psnr_after: jnp.ndarray
+    corrections: dict
+    success: jnp.ndarray
+    result: optx.RESULTS
+    message: str
+    num_steps: jnp.ndarray
+
+
+# --------------------------------------------------------------------------------------------
+# Fixed direction sets and the light models
+
+
+def fibonacci_sphere(num):
+    """Fibonacci directions over the whole sphere, `y_k = 1 - 2(k + 0.5)/num`.
+
+    Args:
+        num: number of directions (a positive int).
+
+    Returns:
+        [num, 3] float64 NumPy unit vectors, near-uniform in solid angle (each covers 4 pi / num).
+    """
+    k = np.arange(num, dtype=np.float64)
+    y = 1.0 - 2.0 * (k + 0.5) / num
+    phi = k * math.pi * (3.0 - math.sqrt(5.0))
+    ring = np.sqrt(1.0 - y * y)
+    return np.stack([ring * np.sin(phi), y, ring * np.cos(phi)], axis=-1)
+
+
+def _transport(materials, direction, brdf):
+    """[H, W, 3] radiance the materials reflect toward the camera from one unit white light."""
+    dtype = jnp.result_type(*jax.tree_util.tree_leaves(materials))
+    view = jnp.asarray(_VIEW, dtype)
+    ones = jnp.ones((3,), dtype)
+    return bsdf.shade(materials, direction.astype(dtype), view, ones, brdf)
+
+
+def sh9_basis_renders(materials, num_samples=DEFAULT_NUM_SAMPLES, brdf=bsdf.hafmat_bsdf):
+    """Renders under each SH-9 basis radiance: the "sh9" model is `einsum(basis, coeffs)`.
+
+    `B_k = sum_s T(w_s) Y_k(w_s) 4 pi / num_samples`, the eq. 12 integral of the basis radiance
+    `Y_k` by a fixed quadrature over Fibonacci directions `w_s` (T: the radiance reflected from
+    a unit light at w_s). Summed in a rematerialised scan, so memory is [9, H, W, 3].
+
+    Args:
+        materials: Materials with [H, W, C] leaves.
+        num_samples: quadrature directions (a static int).
+        brdf: `brdf(m, wi, wo)`, `bsdf.hafmat_bsdf` by default.
+
+    Returns:
+        [9, H, W, 3] linear radiance per basis function.
+    """
+    dtype = jnp.result_type(*jax.tree_util.tree_leaves(materials))
+    directions = jnp.asarray(fibonacci_sphere(num_samples), dtype)
+    weights = envmap_lib.sh9_basis(directions) * (4.0 * math.pi / num_samples)  # [S, 9]
+
+    @jax.checkpoint
+    def add_sample(total, sample):
+        direction, weight = sample
+        return total + weight[:, None, None, None] * _transport(materials, direction, brdf), None
+
+    shape = (9, *materials.normal.shape[:-1], 3)
+    total, _ = jax.lax.scan(add_sample, jnp.zeros(shape, dtype), (directions, weights))
+    return total
+
+
+def dirs_renders(materials, directions, brdf=bsdf.hafmat_bsdf):
+    """Renders under each unit white directional light.
+
+    Args:
+        materials: Materials with [H, W, C] leaves.
+        directions: [K, 3] unit directions toward the lights.
+        brdf: the BSDF.
+
+    Returns:
+        [K, H, W, 3] linear radiance per light.
+    """
+    return jax.lax.map(lambda direction: _transport(materials, direction, brdf), directions)
+
+
+def render_sh9(materials, coeffs, num_samples=DEFAULT_NUM_SAMPLES, brdf=bsdf.hafmat_bsdf):
+    """Linear render under SH-9 radiance coefficients: the "sh9" model of `estimate`.
+
+    Args:
+        materials: Materials with [H, W, C] leaves.
+        coeffs: [9, 3] radiance coefficients (`bsdf.sh9_project` order).
+        num_samples: quadrature directions.
+        brdf: the BSDF.
+
+    Returns:
+        [H, W, 3] linear radiance.
+    """
+    basis = sh9_basis_renders(materials, num_samples, brdf)
+    return jnp.einsum("khwc,kc->hwc", basis, jnp.asarray(coeffs, basis.dtype))
+
+
+def sh9_lights(coeffs, num_samples=DEFAULT_NUM_SAMPLES):
+    """SH-9 radiance as the directional lights of its quadrature (same render as `render_sh9`).
+
+    Args:
+        coeffs: [9, 3] radiance coefficients.
+        num_samples: quadrature directions.
+
+    Returns:
+        DirectionalLights with [num_samples, 3] leaves; a radiance may be negative where the SH
+        series rings below zero (the model is linear, so that is still exact).
+    """
+    coeffs = jnp.asarray(coeffs)
+    directions = jnp.asarray(fibonacci_sphere(num_samples), coeffs.dtype)
+    radiance = envmap_lib.sh9_basis(directions) @ coeffs * (4.0 * math.pi / num_samples)
+    return bsdf.DirectionalLights(direction=directions, radiance=radiance)
+
+
+def estimate_lights(estimate):
+    """The estimated light as `bsdf.DirectionalLights` (the exact render model of `estimate`).
+
+    Args:
+        estimate: an Estimate.
+
+    Returns:
+        DirectionalLights: the SH quadrature ("sh9") or the K fitted lights ("dirs").
+    """
+    if estimate.model == "sh9":
+        return sh9_lights(estimate.light, estimate.num_samples)
+    return bsdf.DirectionalLights(direction=estimate.directions, radiance=estimate.light)
+
+
+# --------------------------------------------------------------------------------------------
+# Input checks and small helpers
+
+
+def _concrete(x):
+    """A NumPy copy of `x`, or None while it is being traced (value checks then do not apply)."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
+def _squeeze_batch(array, name, channels):
+    """[1, H, W, C] or [H, W, C] (or [H, W] when channels is 1) -> [H, W, C]."""
+    array = jnp.asarray(array)
+    if array.ndim == 4 and array.shape[0] == 1:
+        array = array[0]
+    if array.ndim == 2 and channels == 1:
+        array = array[..., None]
+    if array.ndim != 3 or array.shape[-1] != channels:
+        raise InputError(f"{name} must have shape [H, W, {channels}], got {tuple(array.shape)}")
+    return array
+
+
+def _check_materials(materials):
+    if not isinstance(materials, bsdf.Materials):
+        raise InputError(f"materials must be bsdf.Materials, got {type(materials).__name__}")
+    leaves = {}
+    for name, channels in zip(MAP_NAMES, (3, 3, 1, 1, 1)):
+        leaves[name] = _squeeze_batch(getattr(materials, name), f"materials.{name}", channels)
+    shapes = {leaf.shape[:2] for leaf in leaves.values()}
+    if len(shapes) != 1:
+        raise InputError(f"materials maps disagree on their size: {sorted(shapes)}")
+    dtype = jnp.result_type(*leaves.values(), jnp.float32)
+    return bsdf.Materials(**{k: v.astype(dtype) for k, v in leaves.items()})
+
+
+def _check_photo_and_mask(photo, mask, size):
+    photo = _squeeze_batch(photo, "photo", 3)
+    mask = _squeeze_batch(mask, "mask", 1)
+    for name, array in (("photo", photo), ("mask", mask)):
+        if array.shape[:2] != size:
+            raise InputError(f"{name} is {array.shape[:2]} but the materials are {size}")
+    photo_values, mask_values = _concrete(photo), _concrete(mask)
+    inside = None
+    if mask_values is not None:
+        inside = mask_values[..., 0] > 0.5
+        if not inside.any():
+            raise InputError("mask is empty: no pixel above 0.5 to fit the light to")
+    if photo_values is not None:
+        if not np.all(np.isfinite(photo_values)):
+            raise InputError("photo has non-finite pixels")
+        if photo_values.min() < 0.0 or photo_values.max() > 1.0:
+            raise InputError("photo must be sRGB in [0, 1]")
+        region = photo_values if inside is None else photo_values[inside]
+        if region.max() <= 0.0:
+            raise InputError("photo is black inside the mask: there is no light to estimate")
+    return photo, mask
+
+
+def _check_int(value, name, minimum=1):
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise InputError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def masked_psnr(reference, rendered, mask):
+    """PSNR (dB) over pixels with mask > 0.5 of two [0, 1] images, capped at PSNR_CAP (jit-able).
+
+    Args:
+        reference: [H, W, 3] photo.
+        rendered: [H, W, 3] re-render.
+        mask: [H, W, 1].
+
+    Returns:
+        scalar PSNR; the same reading as train.evaluate.masked_psnr (DESIGN §8).
+    """
+    inside = (mask > 0.5).astype(reference.dtype)
+    error = jnp.clip(reference, 0.0, 1.0) - jnp.clip(rendered, 0.0, 1.0)
+    mse = jnp.sum(inside * error**2) / jnp.maximum(3.0 * jnp.sum(inside), 1.0)
+    return jnp.minimum(-10.0 * jnp.log10(jnp.maximum(mse, 10.0 ** (-PSNR_CAP / 10.0))), PSNR_CAP)
+
+
+def _fit_weights(photo, mask):
+    """[H, W, 1] residual weights: 1/N on unsaturated masked pixels (N of them), else 0."""
+    saturated = jnp.any(photo >= SATURATED, axis=-1, keepdims=True)
+    valid = jnp.logical_and(mask > 0.5, jnp.logical_not(saturated)).astype(photo.dtype)
+    return jax.lax.stop_gradient(valid / jnp.maximum(jnp.sum(valid), 1.0))
+
+
+def _inverse_softplus(x):
+    return x + jnp.log(-jnp.expm1(-x))
+
+
+def _tolerance(dtype):
+    return float(np.sqrt(np.finfo(dtype).eps))
+
+
+def _message(result):
+    """'' for success, else the solver's message (outside jit only)."""
+    try:
+        return "" if bool(result == optx.RESULTS.successful) else optx.RESULTS[result]
+    except jax.errors.ConcretizationTypeError:
+        return ""
+
+
+# --------------------------------------------------------------------------------------------
+# estimate
+
+
+def _masked_mean(values, mask):
+    inside = (mask > 0.5).astype(values.dtype)
+    return jnp.sum(values * inside, axis=(0, 1)) / jnp.maximum(jnp.sum(inside), 1.0)
+
+
+def _scalar_fit(renders_sum, target, weights):
+    """Per-channel s minimising sum w (s R - P)^2: [3] (a starting point for the solver)."""
+    numerator = jnp.sum(weights * renders_sum * target, axis=(0, 1))
+    denominator = jnp.sum(weights * renders_sum**2, axis=(0, 1))
+    return numerator / jnp.maximum(denominator, jnp.finfo(target.dtype).tiny)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("model", "num_dirs", "num_samples", "brdf", "max_steps")
+)
+def _fit(materials, photo, mask, *, model, num_dirs, num_samples, brdf, max_steps):
+    """The jitted core of `estimate`: returns (light, directions, render, psnr, albedo mean, sol)."""
+    dtype = photo.dtype
+    target = bsdf.srgb_to_linear(photo)
+    weights = jnp.sqrt(_fit_weights(photo, mask))  # residuals carry sqrt so squares sum to w
+    if model == "sh9":
+        renders = sh9_basis_renders(materials, num_samples, brdf)
+        directions = None
+
+        def light_of(y):
+            return y
+
+        # Start from the constant (l = 0) light fitted in closed form.
+        y0 = jnp.zeros((9, 3), dtype).at[0].set(_scalar_fit(renders[0], target, weights**2))
+    else:
+        directions = jnp.asarray(fibonacci_sphere(num_dirs), dtype)
+        renders = dirs_renders(materials, directions, brdf)
+
+        def light_of(y):
+            return jax.nn.softplus(y)
+
+        # Start from equal lights fitted in closed form (floored so softplus is invertible).
+        level = _scalar_fit(jnp.sum(renders, axis=0), target, weights**2)
+        level = jnp.maximum(level, 1e-3 * jnp.max(level) + jnp.finfo(dtype).tiny)
+        y0 = jnp.broadcast_to(_inverse_softplus(level), (num_dirs, 3))
+
+    def residuals(y, args):
+        renders, target, weights = args
+        rendered = jnp.einsum("khwc,kc->hwc", renders, light_of(y))
+        data = (weights * (rendered - target)).reshape(-1)
+        if model == "sh9":
+            return data
+        # A weak ridge toward the start gives every light a unique optimum: a light the photo
+        # does not see (behind the body) stays put, and one that wants intensity 0 settles at
+        # a finite raw value instead of drifting toward -inf, so the solver can converge.
+        return jnp.concatenate([data, math.sqrt(DIRS_RIDGE) * (y - y0).reshape(-1)])
+
+    tolerance = _tolerance(dtype)
+    solver = optx.LevenbergMarquardt(rtol=tolerance, atol=tolerance)
+    sol = optx.least_squares(
+        residuals, solver, y0, (renders, target, weights), max_steps=max_steps, throw=False
+    )
+    light = light_of(sol.value)
+    rendered = jnp.einsum("khwc,kc->hwc", renders, light)
+    render = bsdf.linear_to_srgb(rendered) * (mask > 0.5)
+    psnr = masked_psnr(photo, render, mask)
+    outcome = (sol.result, sol.stats["num_steps"])
+    return light, directions, render, psnr, _masked_mean(materials.diffuse, mask), outcome
+
+
+def estimate(
+    materials,
+    photo,
+    mask,
+    *,
+    model="sh9",
+    num_dirs=DEFAULT_NUM_DIRS,
+    num_samples=DEFAULT_NUM_SAMPLES,
+    brdf=bsdf.hafmat_bsdf,
+    max_steps=DEFAULT_MAX_STEPS,
+):
+    """Fit the light of a photo given its materials (optimistix Levenberg-Marquardt).
+
+    Minimises `sum_p w_p |render_p(light) - srgb_to_linear(photo_p)|^2` over the light, with
+    `w_p = 1/N` on the N masked (mask > 0.5), unsaturated pixels. Gradients flow to the photo and
+    the materials through the solution (optimistix's implicit adjoint).
+
+    Args:
+        materials: bsdf.Materials with [H, W, C] (or [1, H, W, C]) leaves: unit normals, linear
+            albedo.
+        photo: [H, W, 3] (or [1, H, W, 3]) sRGB photo in [0, 1].
+        mask: [H, W, 1] (or [H, W], [1, H, W, 1]) foreground mask.
+        model: "sh9" (9 x 3 SH radiance coefficients) or "dirs" (`num_dirs` directional lights).
+        num_dirs: K, the number of "dirs" lights on a Fibonacci sphere.
+        num_samples: quadrature directions of the "sh9" model.
+        brdf: the BSDF, `bsdf.hafmat_bsdf` (the losses' form) by default.
+        max_steps: solver step limit.
+
+    Returns:
+        Estimate; a failed solve has `success` False and the solver's `message`.
+
+    Raises:
+        InputError: wrong shapes, an empty mask, a photo outside [0, 1] or black inside the mask.
+    """
+    if model not in MODELS:
+        raise InputError(f"model must be one of {MODELS}, got {model!r}")
+    num_dirs = _check_int(num_dirs, "num_dirs")
+    num_samples = _check_int(num_samples, "num_samples")
+    max_steps = _check_int(max_steps, "max_steps")
+    materials = _check_materials(materials)
+    photo, mask = _check_photo_and_mask(photo, mask, materials.normal.shape[:2])
+    dtype = materials.normal.dtype
+    light, directions, render, psnr, albedo_mean, (result, num_steps) = _fit(
+        materials,
+        photo.astype(dtype),
+        mask.astype(dtype),
+        model=model,
+        num_dirs=num_dirs,
+        num_samples=num_samples,
+        brdf=brdf,
+        max_steps=max_steps,
+    )
+    return Estimate(
+        light=light,
+        directions=directions,
+        model=model,
+        num_samples=num_samples if model == "sh9" else 0,
+        render=render,
+        psnr=psnr,
+        albedo_mean=albedo_mean,
+        success=result == optx.RESULTS.successful,
+        result=result,
+        message=_message(result),
+        num_steps=num_steps,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Exports of the light
+
+
+def light_to_envmap(estimate, height=32):
+    """The estimated light as a small equirect map (DESIGN §3), for `hafmat relight --envmap`.
+
+    "sh9": the SH radiance at each pixel, clamped at 0 (SH ringing). "dirs": each light spread
+    over the pixels nearer to it than to any other light, at `intensity / cell solid angle`, so
+    the map delivers the same irradiance to a surface facing the light.
+
+    Args:
+        estimate: an Estimate.
+        height: H of the [H, 2H, 3] map.
+
+    Returns:
+        [H, 2H, 3] float32 NumPy linear radiance.
+    """
+    height = _check_int(height, "height")
+    directions = np.asarray(bsdf.envmap_directions(height, 2 * height), np.float64)
+    if estimate.model == "sh9":
+        basis = np.asarray(envmap_lib.sh9_basis(jnp.asarray(directions)), np.float64)
+        radiance = basis @ np.asarray(estimate.light, np.float64)
+    else:
+        solid_angles = np.asarray(bsdf.envmap_solid_angles(height, 2 * height), np.float64)
+        lights = np.asarray(estimate.directions, np.float64)
+        nearest = np.argmax(directions @ lights.T, axis=-1)  # [H, 2H]
+        cell_area = np.bincount(nearest.ravel(), solid_angles.ravel(), minlength=len(lights))
+        per_pixel = np.asarray(estimate.light, np.float64) / np.maximum(cell_area, 1e-12)[:, None]
+        radiance = per_pixel[nearest]
+    return np.maximum(radiance, 0.0).astype(np.float32)
+
+
+def light_to_json(estimate):
+    """The estimate as a JSON-serialisable dict (light, model, solver outcome, gauge, PSNR).
+
+    Args:
+        estimate: an Estimate.
+
+    Returns:
+        dict of plain Python values.
+    """
+    entry = {
+        "format": "hafmat-light/1",
+        "model": estimate.model,
+        "frame": "camera space: x right, y up, z toward the viewer (DESIGN §3)",
+        "psnr_db": float(estimate.psnr),
+        "success": bool(estimate.success),
+        "message": estimate.message,
+        "num_steps": int(estimate.num_steps),
+        "gauge": "albedo taken as given; the light absorbs the scale",
+        "albedo_mean": np.asarray(estimate.albedo_mean, np.float64).tolist(),
+    }
+    if estimate.model == "sh9":
+        entry["sh9_coefficients"] = np.asarray(estimate.light, np.float64).tolist()
+        entry["sh9_order"] = ["Y00", "Y1-1 (y)", "Y10 (z)", "Y11 (x)", "Y2-2 (xy)", "Y2-1 (yz)",
+                              "Y20 (3z^2-1)", "Y21 (xz)", "Y22 (x^2-y^2)"]  # fmt: skip
+        entry["num_samples"] = estimate.num_samples
+    else:
+        entry["directions"] = np.asarray(estimate.directions, np.float64).tolist()
+        entry["intensities"] = np.asarray(estimate.light, np.float64).tolist()
+    return entry
+
+
+# --------------------------------------------------------------------------------------------
+# refine
+
+
+def _logit(x):
+    x = jnp.clip(x, _LOGIT_EPS, 1.0 - _LOGIT_EPS)
+    return jnp.log(x) - jnp.log1p(-x)
+
+
+def albedo_field_basis(height, width, dtype=jnp.float32):
+    """The low-frequency albedo correction's basis over the image: (1, x, y, x^2, xy, y^2).
+
+    Args:
+        height: H.
+        width: W.
+        dtype: float dtype.
+
+    Returns:
+        [H, W, 6] with x, y the pixel positions of DESIGN §3 (in [-1, 1]).
+    """
+    positions = bsdf.pixel_positions(height, width).astype(dtype)
+    x, y = positions[..., 0], positions[..., 1]
+    return jnp.stack([jnp.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
+
+
+def apply_corrections(materials, corrections):
+    """Corrected materials: albedo times `exp(field)`, logit shifts of roughness/specular/sss.
+
+    Args:
+        materials: Materials with [H, W, C] leaves.
+        corrections: dict as in `Refinement.corrections` (all zeros: no change).
+
+    Returns:
+        Materials with the same shapes.
+    """
+    height, width = materials.normal.shape[:2]
+    basis = albedo_field_basis(height, width, materials.diffuse.dtype)
+    gain = jnp.exp(basis @ corrections["albedo"])  # [H, W, 3]
+    shifted = {
+        name: jax.nn.sigmoid(_logit(getattr(materials, name)) + corrections[name])
+        for name in ("roughness", "specular", "sss")
+    }
+    return materials._replace(diffuse=jnp.clip(materials.diffuse * gain, 0.0, 1.0), **shifted)
+
+
+@functools.partial(jax.jit, static_argnames=("brdf", "steps"))
+def _refine(materials, photo, mask, lights, prior_weight, *, brdf, steps):
+    dtype = photo.dtype
+    inside = (mask > 0.5).astype(dtype)
+    data_weight = jnp.sqrt(inside / jnp.maximum(3.0 * jnp.sum(inside), 1.0))
+
+    def rendered(corrections):
+        corrected = apply_corrections(materials, corrections)
+        return bsdf.linear_to_srgb(bsdf.render(corrected, lights, brdf=brdf)) * (mask > 0.5)
+
+    def residuals(corrections, args):
+        photo, prior_weight = args
+        data = (data_weight * (rendered(corrections) - photo)).reshape(-1)
+        prior = jnp.sqrt(prior_weight) * jnp.concatenate(
+            [jnp.ravel(leaf) for leaf in jax.tree_util.tree_leaves(corrections)]
+        )
+        return jnp.concatenate([data, prior])
+
+    zero = {
+        "albedo": jnp.zeros((6, 3), dtype),
+        "roughness": jnp.zeros((), dtype),
+        "specular": jnp.zeros((), dtype),
+        "sss": jnp.zeros((), dtype),
+    }
+    tolerance = _tolerance(dtype)
+    solver = optx.LevenbergMarquardt(rtol=tolerance, atol=tolerance)
+    sol = optx.least_squares(
+        residuals, solver, zero, (photo, prior_weight), max_steps=steps, throw=False
+    )
+    before, after = rendered(zero), rendered(sol.value)
+    psnrs = masked_psnr(photo, before, mask), masked_psnr(photo, after, mask)
+    outcome = (sol.value, sol.result, sol.stats["num_steps"])
+    return outcome, apply_corrections(materials, sol.value), before, after, psnrs
+
+
+def refine(
+    materials_or_maps,
+    photo,
+    mask,
+    estimate,
+    *,
+    steps=20,
+    prior_weight=DEFAULT_PRIOR_WEIGHT,
+    brdf=bsdf.hafmat_bsdf,
+):
+    """Test-time refinement: low-dimensional map corrections that lower the re-render error.
+
+    Under the estimated light (held fixed, so the gauge of `estimate` stands), Levenberg-Marquardt
+    minimises the masked sRGB MSE of the re-render against the photo plus
+    `prior_weight * |corrections|^2`, the prior added as extra residuals. The corrections are a
+    low-frequency albedo gain `exp(a . (1, x, y, x^2, xy, y^2))` per channel (18 numbers) and
+    logit shifts of roughness, specular and sss (3 numbers). The solver starts at zero
+    corrections and accepts only steps that lower the objective, so the PSNR cannot drop.
+
+    Args:
+        materials_or_maps: bsdf.Materials ([H, W, C] or [1, H, W, C] leaves) or a mapping of the
+            five stored-encoding maps (DESIGN §3: normal (n+1)/2, sRGB diffuse, ...).
+        photo: [H, W, 3] sRGB in [0, 1].
+        mask: [H, W, 1].
+        estimate: the Estimate of `estimate` for these materials and photo.
+        steps: Levenberg-Marquardt steps at most.
+        prior_weight: weight of the prior (>= 0): larger keeps the maps nearer the input.
+        brdf: the BSDF.
+
+    Returns:
+        Refinement; `refined` has the input's form (stored encodings for maps).
+
+    Raises:
+        InputError: bad shapes or arguments, as for `estimate`.
+    """
+    is_maps = isinstance(materials_or_maps, Mapping)
+    if is_maps:
+        missing = [name for name in MAP_NAMES if name not in materials_or_maps]
+        if missing:
+            raise InputError(f"maps lack {', '.join(missing)}")
+        try:
+            materials = bsdf.materials_from_encoded(
+                *(jnp.asarray(materials_or_maps[name], jnp.float32) for name in MAP_NAMES)
+            )
+        except ValueError as error:
+            raise InputError(f"maps: {error}") from None
+    else:
+        materials = materials_or_maps
+    if not isinstance(estimate, Estimate):
+        raise InputError(f"estimate must be an Estimate, got {type(estimate).__name__}")
+    steps = _check_int(steps, "steps")
+    if not (isinstance(prior_weight, numbers.Real) and 0.0 <= prior_weight < math.inf):
+        raise InputError(f"prior_weight must be a finite number >= 0, got {prior_weight!r}")
+    materials = _check_materials(materials)
+    photo, mask = _check_photo_and_mask(photo, mask, materials.normal.shape[:2])
+    dtype = materials.normal.dtype
+    lights = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), estimate_lights(estimate))
+    outcome, refined_materials, before, after, (psnr_before, psnr_after) = _refine(
+        materials,
+        photo.astype(dtype),
+        mask.astype(dtype),
+        lights,
+        jnp.asarray(prior_weight, dtype),
+        brdf=brdf,
+        steps=steps,
+    )
+    corrections, result, num_steps = outcome
+    stopped_normally = (result == optx.RESULTS.successful) | (
+        result == optx.RESULTS.nonlinear_max_steps_reached
+    )
+    refined = refined_materials
+    if is_maps:
+        refined = dict(materials_or_maps)
+        refined["diffuse"] = bsdf.linear_to_srgb(refined_materials.diffuse)
+        for name in ("roughness", "specular", "sss"):
+            refined[name] = getattr(refined_materials, name)
+        refined = {name: np.asarray(value) for name, value in refined.items()}
+    return Refinement(
+        refined=refined,
+        materials=refined_materials,
+        render_before=before,
+        render_after=after,
+        psnr_before=psnr_before,
+        psnr_after=psnr_after,
+        corrections=corrections,
+        success=stopped_normally,
+        result=result,
+        message="" if bool(_concrete(stopped_normally)) else _message(result),
+        num_steps=num_steps,
+    )
+
+
+__all__ = [
+    "DEFAULT_NUM_DIRS",
+    "DEFAULT_NUM_SAMPLES",
+    "MODELS",
+    "Estimate",
+    "Refinement",
+    "albedo_field_basis",
+    "apply_corrections",
+    "dirs_renders",
+    "estimate",
+    "estimate_lights",
+    "fibonacci_sphere",
+    "light_to_envmap",
+    "light_to_json",
+    "masked_psnr",
+    "refine",
+    "render_sh9",
+    "sh9_basis_renders",
+    "sh9_lights",
+]
