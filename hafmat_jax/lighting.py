@@ -363,7 +363,7 @@ def _scalar_fit(renders_sum, target, weights):
     jax.jit, static_argnames=("model", "num_dirs", "num_samples", "brdf", "max_steps")
 )
 def _fit(materials, photo, mask, *, model, num_dirs, num_samples, brdf, max_steps):
-    """The jitted core of `estimate`: returns (light, directions, render, psnr, albedo mean, sol)."""
+    """The jitted core of `estimate`: (light, directions, render, psnr, albedo mean, outcome)."""
     dtype = photo.dtype
     target = bsdf.srgb_to_linear(photo)
     weights = jnp.sqrt(_fit_weights(photo, mask))  # residuals carry sqrt so squares sum to w
