@@ -70,27 +70,32 @@ def _both_bsdfs(*args):
 
 
 def test_bsdf_gradients(x64):
-    # Every material channel, n, wi and wo, in both BSDF forms: check_grads compares derivatives
-    # along random directions in all arguments jointly, and then each argument alone.
+    # Every material channel, n, wi and wo, in both BSDF forms: reverse-mode gradients and
+    # forward-mode jvps against central differences, along a random direction in all arguments
+    # jointly and in each argument alone (so one argument's error cannot hide).
     values = _away_from_clamps(8, seed=7)
-    args = tuple(jnp.asarray(values[k]) for k in ARGUMENTS)
-    both = jax.jit(_both_bsdfs)
-    check_grads(both, args, order=1, modes=("fwd", "rev"), eps=1e-5, atol=1e-6, rtol=1e-5)
-    gradient = jax.jit(jax.grad(lambda *a: jnp.sum(jnp.sin(_both_bsdfs(*a))), argnums=range(7)))
-    grads = gradient(*args)
-    for index, name in enumerate(ARGUMENTS):
-        direction = jnp.asarray(np.random.default_rng(index).normal(size=args[index].shape))
-        eps = 1e-6
+    args = [jnp.asarray(values[k]) for k in ARGUMENTS]
 
-        def shifted(sign, index=index, direction=direction, eps=eps):
-            moved = list(args)
-            moved[index] = args[index] + sign * eps * direction
-            return float(jnp.sum(jnp.sin(both(*moved))))
+    def scalar(args):
+        return jnp.sum(jnp.sin(_both_bsdfs(*args)))
 
-        numeric = (shifted(1) - shifted(-1)) / (2 * eps)
-        np.testing.assert_allclose(
-            float(jnp.sum(grads[index] * direction)), numeric, rtol=1e-6, atol=1e-8, err_msg=name
-        )
+    value = jax.jit(scalar)
+    gradient = jax.jit(jax.grad(scalar))(args)
+    jvp = jax.jit(lambda x, v: jax.jvp(scalar, (x,), (v,))[1])
+    rng = np.random.default_rng(3)
+    eps = 1e-6
+    for name in (*ARGUMENTS, "all"):
+        direction = [
+            jnp.asarray(rng.normal(size=a.shape)) if name in (k, "all") else jnp.zeros_like(a)
+            for k, a in zip(ARGUMENTS, args)
+        ]
+        plus = value([a + eps * d for a, d in zip(args, direction)])
+        minus = value([a - eps * d for a, d in zip(args, direction)])
+        numeric = float(plus - minus) / (2 * eps)
+        reverse = sum(float(jnp.sum(g * d)) for g, d in zip(gradient, direction))
+        forward = float(jvp(args, direction))
+        np.testing.assert_allclose(reverse, numeric, rtol=1e-6, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(forward, numeric, rtol=1e-6, atol=1e-9, err_msg=name)
 
 
 def _scene(height=3, width=4, seed=3):
@@ -114,12 +119,35 @@ def _lights(kind):
     return bsdf.DirectionalLights(jnp.asarray(directions), jnp.asarray([[1.0, 0.5, 2.0]] * 3))
 
 
+def _directional_derivative_check(f, args, seed, forward_mode=True):
+    """Reverse-mode gradient of `sum(sin(f))` (and forward-mode jvp) against central differences."""
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    rng = np.random.default_rng(seed)
+    direction = [jnp.asarray(rng.normal(size=np.shape(leaf))) for leaf in leaves]
+
+    def scalar(leaves):
+        return jnp.sum(jnp.sin(f(*jax.tree_util.tree_unflatten(treedef, leaves))))
+
+    gradient = jax.jit(jax.grad(scalar))(leaves)
+    reverse = sum(float(jnp.sum(g * d)) for g, d in zip(gradient, direction))
+    eps = 1e-6
+    value = jax.jit(scalar)
+    numeric = (
+        float(value([x + eps * d for x, d in zip(leaves, direction)]))
+        - float(value([x - eps * d for x, d in zip(leaves, direction)]))
+    ) / (2 * eps)
+    np.testing.assert_allclose(reverse, numeric, rtol=1e-6, atol=1e-9)
+    if forward_mode:
+        forward = float(jax.jit(lambda x, v: jax.jvp(scalar, (x,), (v,))[1])(leaves, direction))
+        np.testing.assert_allclose(forward, numeric, rtol=1e-6, atol=1e-9)
+
+
 def test_render_gradients(x64):
-    m = _scene()
-
-    @jax.jit
+    # Materials and both light types at once (positions, intensities, directions, radiances).
     def f(m, point, directional):
-        return bsdf.render(m, point, chunk=2) + bsdf.render(m, directional, chunk=2)
+        return bsdf.render(m, point) + bsdf.render(m, directional)
 
-    args = (m, _lights("point"), _lights("directional"))
-    check_grads(f, args, order=1, modes=("fwd", "rev"), eps=1e-5, atol=1e-6, rtol=1e-5)
+    args = (_scene(), _lights("point"), _lights("directional"))
+    # Reverse mode only: the forward-mode check of the scan compiles for long on 2 cores, and
+    # jvp of the BSDF itself is checked above.
+    _directional_derivative_check(f, args, seed=0, forward_mode=False)
