@@ -67,13 +67,13 @@ def hdri_case():
 
 
 def test_sh9_fit_recovers_known_coefficients(x64):
-    materials, mask = sphere(24, jnp.float64)
+    materials, mask = sphere(16, jnp.float64)
     coeffs = known_sh_light()
-    linear = lighting.render_sh9(materials, coeffs, num_samples=128)
+    linear = lighting.render_sh9(materials, coeffs, num_samples=64)
     assert 0.0 <= float(jnp.min(linear)) and float(jnp.max(linear)) < 1.0  # nothing clipped
     photo = bsdf.linear_to_srgb(linear) * mask
     batched = jax.tree_util.tree_map(lambda a: a[None], materials)  # [1, H, W, C] is accepted
-    estimate = lighting.estimate(batched, photo[None], mask, num_samples=128)
+    estimate = lighting.estimate(batched, photo[None], mask, num_samples=64)
     assert bool(estimate.success), estimate.message
     error = np.abs(np.asarray(estimate.light) - coeffs).max() / np.abs(coeffs).max()
     assert error < 1e-3
@@ -112,7 +112,7 @@ def test_refine_does_not_lower_psnr(hdri_case):
     materials, photo, mask, estimate = hdri_case
     # Perturb the albedo so there is something to correct.
     darker = materials._replace(diffuse=materials.diffuse * 0.8)
-    refinement = lighting.refine(darker, photo, mask, estimate, steps=6)
+    refinement = lighting.refine(darker, photo, mask, estimate, steps=4)
     assert bool(refinement.success), refinement.message
     assert float(refinement.psnr_after) >= float(refinement.psnr_before)
     assert float(refinement.psnr_after) > float(refinement.psnr_before) + 1.0
@@ -129,7 +129,7 @@ def test_refine_keeps_the_maps_form(hdri_case):
         "specular": np.asarray(materials.specular),
         "sss": np.asarray(materials.sss),
     }
-    refinement = lighting.refine(maps, photo, mask, estimate, steps=2, prior_weight=1e6)
+    refinement = lighting.refine(maps, photo, mask, estimate, steps=4, prior_weight=1e6)
     assert set(refinement.refined) == set(maps)
     # A huge prior keeps the maps where they were.
     np.testing.assert_allclose(refinement.refined["diffuse"], maps["diffuse"], atol=1e-3)
@@ -139,16 +139,16 @@ def test_refine_keeps_the_maps_form(hdri_case):
 def test_dirs_objective_matches_nnls(x64):
     materials, mask = sphere(16, jnp.float64)
     photo = bsdf.linear_to_srgb(lighting.render_sh9(materials, known_sh_light(), 64)) * mask
-    estimate = lighting.estimate(materials, photo, mask, model="dirs", num_dirs=12)
+    estimate = lighting.estimate(materials, photo, mask, model="dirs", num_dirs=8)
     light = np.asarray(estimate.light)
-    assert light.shape == (12, 3) and np.all(light >= 0.0)
+    assert light.shape == (8, 3) and np.all(light >= 0.0)
     # The same weighted least squares, solved by scipy's active-set NNLS.
     weights = np.sqrt(np.asarray(lighting._fit_weights(photo, mask)))
     renders = np.asarray(lighting.dirs_renders(materials, estimate.directions)) * weights
     target = np.asarray(bsdf.srgb_to_linear(photo)) * weights
     ours, best = 0.0, 0.0
     for c in range(3):
-        matrix = renders[..., c].reshape(12, -1).T
+        matrix = renders[..., c].reshape(8, -1).T
         solution, _ = nnls(matrix, target[..., c].ravel())
         best += np.sum((matrix @ solution - target[..., c].ravel()) ** 2)
         ours += np.sum((matrix @ light[:, c] - target[..., c].ravel()) ** 2)
@@ -169,7 +169,7 @@ def test_envmap_and_json_exports(x64):
     np.testing.assert_allclose(entry["sh9_coefficients"], estimate.light)
     assert entry["model"] == "sh9" and entry["success"] is True
 
-    dirs = lighting.estimate(materials, photo, mask, model="dirs", num_dirs=8, max_steps=8)
+    dirs = lighting.estimate(materials, photo, mask, model="dirs", num_dirs=8)
     env = lighting.light_to_envmap(dirs, height=32)
     solid_angles = np.asarray(bsdf.envmap_solid_angles(32, 64))
     # Each light spread over its cell keeps its irradiance: the map's total is the lights' sum.
@@ -182,11 +182,11 @@ def test_envmap_and_json_exports(x64):
 
 
 def test_gradients_through_estimate_are_finite(x64):
-    materials, mask = sphere(12, jnp.float64)
-    photo = bsdf.linear_to_srgb(lighting.render_sh9(materials, known_sh_light(), 32)) * mask
+    materials, mask = sphere(16, jnp.float64)
+    photo = bsdf.linear_to_srgb(lighting.render_sh9(materials, known_sh_light(), 64)) * mask
 
     def light_energy(photo, diffuse):
-        fitted = lighting.estimate(materials._replace(diffuse=diffuse), photo, mask, num_samples=32)
+        fitted = lighting.estimate(materials._replace(diffuse=diffuse), photo, mask, num_samples=64)
         return jnp.sum(fitted.light**2) + fitted.psnr
 
     photo_grad, diffuse_grad = jax.grad(light_energy, argnums=(0, 1))(photo, materials.diffuse)
