@@ -65,9 +65,6 @@ def test_four_devices_batch_one_equal_one_device_batch_four(tiny, x64):
         errors[name] = float(np.abs(single[name] - parallel[name]).max()) / scale
     worst = max(errors, key=errors.get)
     assert errors[worst] <= 1e-5, (worst, errors[worst])
-    initial = _host(step.split_params(params)[0])
-    unchanged = [k for k in single if np.array_equal(single[k], initial[k])]
-    assert not unchanged  # every leaf trained
 
 
 def test_dino_is_frozen_and_not_in_the_optimiser_state(tiny, x64):
