@@ -194,3 +194,16 @@ def test_start_jax_refuses_more_devices_than_exist():
     with pytest.raises(InputError, match="--devices 99"):
         loop.select_devices(99)
     assert len(loop.select_devices(2)) == 2
+
+
+def test_devices_flag_asks_xla_for_host_devices_before_jax_starts():
+    import subprocess
+    import sys
+
+    code = "from train import loop; loop.start_jax(3); import jax; print(len(jax.devices()))"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "3"
