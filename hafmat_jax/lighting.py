@@ -43,7 +43,7 @@ MODELS = ("sh9", "dirs")
 DEFAULT_NUM_DIRS = 32
 DEFAULT_NUM_SAMPLES = 256
 DEFAULT_MAX_STEPS = 64
-DEFAULT_PRIOR_WEIGHT = 0.01
+DEFAULT_PRIOR_WEIGHT = 1e-3
 # Weight of the "dirs" model's ridge on its raw parameters (see `_fit`), against a data term whose
 # squares are averaged over pixels: small enough to bias a lit light by ~1e-4 of its value.
 DIRS_RIDGE = 1e-7
