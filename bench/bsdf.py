@@ -13,7 +13,7 @@ torch's gradients) are compared with JAX and the max abs differences printed.
 
 Run from the repository root:
 
-    .venv/bin/python -m bench.bsdf                      # 512 x 512, 5 repeats (several minutes)
+    .venv/bin/python -m bench.bsdf                      # 512², 5 repeats (an hour or more here)
     .venv/bin/python -m bench.bsdf --size 128 --repeats 2 --json /tmp/bsdf.json   # quick
 """
 
