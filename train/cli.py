@@ -117,6 +117,15 @@ def _predict_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask", default=None, help="foreground mask (else alpha, else whole frame)")
     p.add_argument("--guidance", default=None, help="folder of guidance maps (NAME.png)")
     p.add_argument("--resolution", type=int, default=None, help="model-side size (x128)")
+    p.add_argument(
+        "--estimate-light", action="store_true",
+        help="fit the photo's lighting to the prediction; write light.json/.exr and a re-render",
+    )  # fmt: skip
+    p.add_argument(
+        "--refine", type=int, default=0, metavar="N",
+        help="with --estimate-light: N solver steps of test-time map refinement",
+    )  # fmt: skip
+    p.add_argument("--light-model", default="sh9", choices=("sh9", "dirs"), help="light model")
 
 
 def _predict(args: argparse.Namespace) -> int:
@@ -127,8 +136,25 @@ def _predict(args: argparse.Namespace) -> int:
     image, mask = predict.photo_and_mask(args.image, args.mask, warn=print_warning)
     guidance_maps = predict.load_guidance(args.guidance, cfg, image.shape[:2])
     maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, args.resolution)
+    if args.refine < 0:
+        raise InputError(f"--refine must be >= 0, got {args.refine}")
+    if args.refine and not args.estimate_light:
+        raise InputError("--refine needs --estimate-light (it refines under the estimated light)")
     written = predict.write_prediction(args.out, image, mask, maps)
     print(f"wrote {len(written)} files to {args.out} (sheet: {args.out}/sheet.png)")
+    if args.estimate_light:
+        report = predict.estimate_light_and_refine(
+            args.out, image, mask, maps, refine_steps=args.refine, model=args.light_model
+        )
+        if not report["success"]:
+            print_warning(f"light fit did not converge: {report['message']}")
+        print(f"self-consistency PSNR (re-render vs photo): {report['psnr']:.2f} dB")
+        if report["psnr_refined"] is not None:
+            print(
+                f"after {args.refine} refinement steps: {report['psnr_before_refinement']:.2f} dB "
+                f"-> {report['psnr_refined']:.2f} dB (maps in {args.out}/refined)"
+            )
+        print(f"wrote {args.out}/light.json, {args.out}/light.exr, {args.out}/rerender.png")
     return 0
 
 
