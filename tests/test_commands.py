@@ -102,10 +102,15 @@ def test_eval_command_prints_table_1_and_writes_json(synth_dataset, checkpoint, 
 
 def test_predict_and_relight_the_astronaut(checkpoint, photo, tmp_path, capsys):
     out = tmp_path / "pred"
-    assert (
-        cli.main(["predict", str(photo), "--checkpoint", str(checkpoint), "--out", str(out)]) == 0
-    )
-    assert "whole frame" in capsys.readouterr().err  # no mask given: the warning says so
+    argv = ["predict", str(photo), "--checkpoint", str(checkpoint), "--out", str(out)]
+    assert cli.main([*argv, "--estimate-light", "--refine", "2"]) == 0
+    captured = capsys.readouterr()
+    assert "whole frame" in captured.err  # no mask given: the warning says so
+    assert "self-consistency PSNR" in captured.out and "refinement steps" in captured.out
+    light = io.read_exr(out / "light.exr")
+    assert light.shape[1] == 2 * light.shape[0] and np.isfinite(light).all()
+    assert json.loads((out / "light.json").read_text())
+    assert (out / "refined" / "diffuse.png").is_file() and (out / "rerender.png").is_file()
     for name, channels in {
         "normal": 3,
         "diffuse": 3,
