@@ -17,6 +17,7 @@ import struct
 import warnings
 import zlib
 
+import imageio.v3
 import jax
 import numpy as np
 import OpenEXR
@@ -303,7 +304,7 @@ def _read_png_direct(path):
     return rows.view(">u2").reshape(height, width, channels).astype(np.uint16)
 
 
-def _write_png16(path, image):
+def _write_png16(path, image, compress_level=6):
     """Write a [H, W, C] uint16 array (C in 1..4) as a 16-bit PNG, Up filter on every row."""
     height, width, channels = image.shape
     rows = image.astype(">u2").view(np.uint8).reshape(height, width * channels * 2)
@@ -314,7 +315,7 @@ def _write_png16(path, image):
     blob = (
         _PNG_SIGNATURE
         + _png_chunk(b"IHDR", header)
-        + _png_chunk(b"IDAT", zlib.compress(scanlines.tobytes(), 6))
+        + _png_chunk(b"IDAT", zlib.compress(scanlines.tobytes(), compress_level))
         + _png_chunk(b"IEND", b"")
     )
     path.write_bytes(blob)
@@ -394,13 +395,14 @@ def _convert_channels(path, image, channels):
     raise InputError(f"{path}: has {stored} channels, cannot use it as {channels}-channel data")
 
 
-def write_png(path, array, bits=8):
+def write_png(path, array, bits=8, compress_level=6):
     """Write values in [0, 1] as an 8- or 16-bit PNG (grey, grey+alpha, RGB or RGBA).
 
     Args:
         path: file path (parent folders are created).
         array: [H, W] or [H, W, C] float array, C in 1..4; clipped to [0, 1], NaN written as 0.
         bits: 8 or 16.
+        compress_level: zlib level 0-9 (1 is several times faster than 6 for bulk writes).
 
     Raises:
         InputError: wrong shape or channel count, unsupported bit depth.
@@ -415,12 +417,15 @@ def write_png(path, array, bits=8):
     quantised = np.rint(np.clip(np.nan_to_num(image.astype(np.float64)), 0.0, 1.0) * scale)
     path.parent.mkdir(parents=True, exist_ok=True)
     if bits == 16:
-        _write_png16(path, quantised.astype(np.uint16))
+        _write_png16(path, quantised.astype(np.uint16), compress_level)
         return
     pixels = quantised.astype(np.uint8)
-    skimage.io.imsave(
-        str(path), pixels[..., 0] if pixels.shape[-1] == 1 else pixels, check_contrast=False
-    )
+    # imageio is scikit-image's I/O backend; it is called directly because skimage.io no longer
+    # forwards writer options such as the zlib level.
+    imageio.v3.imwrite(
+        str(path), pixels[..., 0] if pixels.shape[-1] == 1 else pixels, extension=".png",
+        compress_level=compress_level,
+    )  # fmt: skip
 
 
 # -------------------------------------------------------------------------------------------------

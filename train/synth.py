@@ -26,7 +26,6 @@ from dataclasses import asdict, dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
-import PIL.Image
 
 import bsdf
 from hafmat_jax import figures, io, relight
@@ -596,12 +595,8 @@ def split_subjects(names: list[str], seed: int, test_fraction: float) -> dict[st
 
 
 def _write_png(path: pathlib.Path, image: np.ndarray) -> None:
-    """An 8-bit PNG exactly as `hafmat_jax.io.write_png` quantises it (round, clip), but with fast
-    zlib level 1: at 24 files per sample, level 6 costs a third of the generator's time."""
-    pixels = np.rint(np.clip(image, 0.0, 1.0) * 255).astype(np.uint8)
-    pixels = pixels[..., 0] if pixels.shape[-1] == 1 else pixels
-    path.parent.mkdir(parents=True, exist_ok=True)
-    PIL.Image.fromarray(pixels).save(path, compress_level=1)
+    """An 8-bit PNG at zlib level 1: at 24 files per sample, level 6 costs a third of the time."""
+    io.write_png(path, image, compress_level=1)
 
 
 def _write_maps(view_dir: pathlib.Path, maps: dict) -> None:
