@@ -131,7 +131,11 @@ def save_params(path, params, config: dict | None = None) -> None:
         if os.path.exists(temporary):
             os.remove(temporary)
         raise
-    # Make the rename itself durable (POSIX); harmless where directories cannot be opened.
+    fsync_dir(folder)
+
+
+def fsync_dir(folder) -> None:
+    """Make renames inside `folder` durable (POSIX); harmless where folders cannot be opened."""
     try:
         directory = os.open(folder, os.O_RDONLY)
     except OSError:

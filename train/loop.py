@@ -29,6 +29,7 @@ import time
 from typing import Any
 
 from hafmat_jax.errors import InputError
+from hafmat_jax.weights import fsync_dir
 
 log = logging.getLogger(__name__)
 
@@ -194,19 +195,6 @@ def run(args: argparse.Namespace) -> int:
 # --- checkpoints ----------------------------------------------------------------------------------
 
 
-def _fsync_dir(folder: pathlib.Path) -> None:
-    try:
-        handle = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(handle)
-    except OSError:
-        pass
-    finally:
-        os.close(handle)
-
-
 def _write_text(path: pathlib.Path, text: str) -> None:
     """Write a small text file atomically (temp file, fsync, rename)."""
     temporary = path.with_name(f".{path.name}.tmp")
@@ -215,7 +203,7 @@ def _write_text(path: pathlib.Path, text: str) -> None:
         file.flush()
         os.fsync(file.fileno())
     os.replace(temporary, path)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def _host(leaf):
@@ -271,11 +259,11 @@ def save_checkpoint(run_dir, model_params, opt_state, meta: dict) -> pathlib.Pat
         temporary / "opt_state.safetensors", jax.tree_util.tree_map(_host, opt_state)
     )
     _write_text(temporary / "meta.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
-    _fsync_dir(temporary)
+    fsync_dir(temporary)
     if final.exists():  # the same step saved again (e.g. Ctrl-C right after a periodic save)
         shutil.rmtree(final)
     os.rename(temporary, final)
-    _fsync_dir(root)
+    fsync_dir(root)
     _write_text(root / LATEST, name + "\n")
     return final
 

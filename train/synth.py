@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import bsdf
-from hafmat_jax import figures, io, relight
+from hafmat_jax import figures, guidance, io, relight
 from hafmat_jax.errors import InputError
 from train import body, raster, synth_maps
 
@@ -59,19 +59,7 @@ SYN_SOURCE = (
 SYN_SEED = 11
 
 GT_MAPS = ("normal", "diffuse", "roughness", "specular", "sss")
-GUIDANCE_MAPS = (
-    "pnor",
-    "densepose",
-    "hm_normal",
-    "hm_diffuse",
-    "hm_roughness",
-    "hm_specular",
-    "hm_sss",
-    "afhr_normal",
-    "afhr_diffuse",
-    "afhr_roughness",
-    "afhr_specular",
-)
+GUIDANCE_MAPS = tuple(name for name in guidance.COMPONENTS if name != "image")
 RELIT_NAMES = ("point", "real_1", "real_2", "real_3", "real_4", "syn")
 POSE_JOINTS = ("spine", "neck", "shoulder", "elbow", "hip", "knee")
 
