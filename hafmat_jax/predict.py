@@ -325,6 +325,54 @@ def _downsample_for_fit(array: np.ndarray, size: tuple[int, int], order: int = 1
     )
 
 
+def fit_light(
+    maps: Mapping[str, np.ndarray],
+    image: np.ndarray,
+    mask: np.ndarray,
+    *,
+    fit_size: int = 128,
+    model: str = "sh9",
+    refine_steps: int = 0,
+):
+    """Fit the photo's light to predicted maps on a copy shrunk to `fit_size`; optionally refine.
+
+    The light is low-frequency and refinement renders the image ~20 times per step, so both run
+    on the shrunk copy; the refinement's corrections are smooth fields over normalised image
+    coordinates and are applied to the maps at their own size.
+
+    Args:
+      maps: the five maps [H, W, C] in stored encodings.
+      image: [H, W, 3] sRGB photo.
+      mask: [H, W, 1].
+      fit_size: the longer side of the copy the fits run on.
+      model: "sh9" or "dirs" (hafmat_jax.lighting).
+      refine_steps: solver steps of test-time refinement (0: none).
+
+    Returns:
+      (estimate, refinement or None, refined maps [H, W, C] in stored encodings or None).
+    """
+    from hafmat_jax import lighting
+
+    scale = fit_size / max(image.shape[:2])
+    size = (max(8, round(image.shape[0] * scale)), max(8, round(image.shape[1] * scale)))
+    small_maps = {name: _downsample_for_fit(maps[name], size) for name in MAP_NAMES}
+    small_image = _downsample_for_fit(image, size)
+    small_mask = (_downsample_for_fit(mask, size, order=0) > 0.5).astype(np.float32)
+    estimate = lighting.estimate(materials_of(small_maps), small_image, small_mask, model=model)
+    if not refine_steps:
+        return estimate, None, None
+    refinement = lighting.refine(small_maps, small_image, small_mask, estimate, steps=refine_steps)
+    full = lighting.apply_corrections(materials_of(maps), refinement.corrections)
+    refined = {
+        "normal": np.asarray(maps["normal"]),
+        "diffuse": np.asarray(bsdf.linear_to_srgb(full.diffuse)),
+        "roughness": np.asarray(full.roughness),
+        "specular": np.asarray(full.specular),
+        "sss": np.asarray(full.sss),
+    }
+    return estimate, refinement, refined
+
+
 def estimate_light_and_refine(
     out_dir,
     image: np.ndarray,
@@ -335,28 +383,21 @@ def estimate_light_and_refine(
     fit_size: int = 128,
     model: str = "sh9",
 ) -> dict:
-    """Fit the photo's light to the predicted maps, optionally refine the maps, and write it all.
-
-    The fit runs on a copy shrunk so its longer side is `fit_size` (the light is low-frequency;
-    refinement renders the image ~20 times per step). Writes `light.json`, `light.exr` (an equirect
-    map usable by `hafmat relight --envmap`), `rerender.png`, and with refinement `refined/` (the
-    corrected maps) and `rerender_refined.png`.
+    """`fit_light`, writing `light.json`, `light.exr` (an equirect map usable by `hafmat relight
+    --envmap`), `rerender.png`, and with refinement `refined/` and `rerender_refined.png`.
 
     Returns:
       {"psnr": self-consistency PSNR (dB), "psnr_refined": after refinement (or None),
-       "success": bool, "message": str}.
+       "psnr_before_refinement", "success": bool, "message": str}.
     """
     import json
 
     from hafmat_jax import lighting
 
     out = pathlib.Path(out_dir)
-    scale = fit_size / max(image.shape[:2])
-    size = (max(8, round(image.shape[0] * scale)), max(8, round(image.shape[1] * scale)))
-    small_maps = {name: _downsample_for_fit(maps[name], size) for name in MAP_NAMES}
-    small_image = _downsample_for_fit(image, size)
-    small_mask = (_downsample_for_fit(mask, size, order=0) > 0.5).astype(np.float32)
-    estimate = lighting.estimate(materials_of(small_maps), small_image, small_mask, model=model)
+    estimate, refinement, refined = fit_light(
+        maps, image, mask, fit_size=fit_size, model=model, refine_steps=refine_steps
+    )
     (out / "light.json").write_text(json.dumps(lighting.light_to_json(estimate), indent=1) + "\n")
     io.write_exr(out / "light.exr", lighting.light_to_envmap(estimate))
     io.write_png(out / "rerender.png", np.asarray(estimate.render))
@@ -364,20 +405,9 @@ def estimate_light_and_refine(
         "psnr": float(estimate.psnr), "psnr_refined": None,
         "success": bool(estimate.success), "message": estimate.message,
     }  # fmt: skip
-    if refine_steps:
-        refinement = lighting.refine(
-            small_maps, small_image, small_mask, estimate, steps=refine_steps
-        )
+    if refinement is not None:
         report["psnr_refined"] = float(refinement.psnr_after)
         report["psnr_before_refinement"] = float(refinement.psnr_before)
-        # The corrections are smooth fields over normalised image coordinates: apply them at the
-        # photo's own size.
-        full = lighting.apply_corrections(materials_of(maps), refinement.corrections)
-        refined = {
-            "normal": maps["normal"], "diffuse": np.asarray(bsdf.linear_to_srgb(full.diffuse)),
-            "roughness": np.asarray(full.roughness), "specular": np.asarray(full.specular),
-            "sss": np.asarray(full.sss),
-        }  # fmt: skip
         (out / "refined").mkdir(exist_ok=True)
         for name in MAP_NAMES:
             io.write_png(out / "refined" / f"{name}.png", refined[name])

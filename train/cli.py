@@ -64,24 +64,32 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="test", help="dataset split (default test)")
     p.add_argument("--json", default=None, help="also write the table as JSON (and CSV beside it)")
     p.add_argument("--batch", type=int, default=1, help="images per forward pass")
+    p.add_argument(
+        "--refine", type=int, default=0, metavar="N",
+        help="also score test-time refined maps (N solver steps under each photo's fitted light)",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _eval(args: argparse.Namespace) -> int:
     from train import evaluate, experiments
 
-    if args.batch < 1:
-        raise InputError(f"--batch must be >= 1, got {args.batch}")
+    if args.batch < 1 or args.refine < 0:
+        raise InputError("--batch must be >= 1 and --refine >= 0")
     params, cfg, meta = experiments.load_model(args.checkpoint)
-    row = experiments.evaluate_model(
-        params, cfg, args.data, args.split, batch_size=args.batch, progress=not args.no_progress
-    )
     name = f"HAFMat {meta.get('preset') or cfg.name}" + (
         f" ({meta['ablation']})" if meta.get("ablation") else ""
     )
-    print(evaluate.format_table({name: row}, f"Table 1 ({args.data}, {args.split})"))
+    rows = {}
+    for steps in (0, args.refine) if args.refine else (0,):
+        label = name if not steps else f"{name} + refine {steps}"
+        rows[label] = experiments.evaluate_model(
+            params, cfg, args.data, args.split, batch_size=args.batch,
+            progress=not args.no_progress, refine_steps=steps,
+        )  # fmt: skip
+    print(evaluate.format_table(rows, f"Table 1 ({args.data}, {args.split})"))
     if args.json:
-        print("wrote " + ", ".join(evaluate.write_results(args.json, {name: row})))
+        print("wrote " + ", ".join(evaluate.write_results(args.json, rows)))
     return 0
 
 

@@ -26,7 +26,10 @@ from train.cli import print_warning
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
 #: The two HDRIs the astronaut is relit under.
 RELIGHT_HDRIS = ("hdri/pmndrs/sunset.exr", "hdri/blender/studio.exr")
-DEFAULTS = {"subjects": 10, "views": 2, "resolution": 128, "steps": 300, "seed": 0}
+DEFAULTS = {"subjects": 10, "views": 2, "resolution": 128, "steps": 200, "seed": 0}
+#: L_relit renders an 8-light Fibonacci rig in the demo instead of the paper's 37 (rendering
+#: dominates a small-preset step on a CPU); `hafmat train` uses 37 by default.
+DEMO_RELIT_LIGHTS = 8
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
 def demo(
     out="demo_out",
     *,
-    steps: int = 300,
-    subjects: int = 10,
+    steps: int = DEFAULTS["steps"],
+    subjects: int = DEFAULTS["subjects"],
     views: int = 2,
     resolution: int = 128,
     seed: int = 0,
@@ -84,6 +87,7 @@ def demo(
     ):
         flags = ["--preset", "small", "--ablation", "wo_pguid", "--steps", str(steps)]
         flags += ["--seed", str(seed), "--checkpoint-every", str(steps), "--eval-every", "0"]
+        flags += ["--relit-lights", str(DEMO_RELIT_LIGHTS), "--lr", "1e-3"]
         flags += ["--log-every", "10", *([] if progress else ["--no-progress"])]
         if experiments.loop.latest_checkpoint(run_dir) is not None:
             flags.append("--resume")

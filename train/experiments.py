@@ -64,8 +64,14 @@ def evaluate_model(
     *,
     batch_size: int = 1,
     progress: bool = True,
+    refine_steps: int = 0,
 ) -> dict[str, float]:
-    """The Table 1 row of a model on a dataset split (DESIGN §8)."""
+    """The Table 1 row of a model on a dataset split (DESIGN §8).
+
+    With `refine_steps`, every prediction is refined at test time first: the photo's light is
+    fitted to the predicted maps and the maps corrected under it (hafmat_jax.lighting), using only
+    the photo and mask, never the ground truth.
+    """
     components = tuple(c for c in guidance.components_for(cfg) if c != "image")
     dataset = data.Dataset(data_dir, split, components=components, with_relit=True)
     if len(dataset) == 0:
@@ -75,7 +81,10 @@ def evaluate_model(
 
     def predict(batch):
         inputs = {name: np.asarray(batch[name]) for name in input_names}
-        return jax.device_get(_predict_maps(params, inputs, cfg))
+        maps = jax.device_get(_predict_maps(params, inputs, cfg))
+        if refine_steps:
+            maps = _refined(maps, batch, refine_steps)
+        return maps
 
     with dataset:
         batches = dataset.batches(batch_size, seed=0, drop_last=False, prefetch=2, shard=(0, 1))
@@ -86,6 +95,20 @@ def evaluate_model(
         valid_batches = (_valid_only(batch) for batch in bar)
         summary, _ = evaluate.evaluate(predict, valid_batches, lights)
     return summary
+
+
+def _refined(maps: dict, batch: dict, steps: int) -> dict:
+    """Test-time refinement of each image's predicted maps under its own fitted light."""
+    from hafmat_jax import predict as predict_lib
+
+    rows = []
+    for b in range(len(batch["mask"])):
+        one = {name: np.asarray(maps[name][b]) for name in predict_lib.MAP_NAMES}
+        _, _, refined = predict_lib.fit_light(
+            one, batch["image"][b], batch["mask"][b], refine_steps=steps
+        )
+        rows.append(refined)
+    return {name: np.stack([row[name] for row in rows]) for name in predict_lib.MAP_NAMES}
 
 
 def _valid_only(batch: dict) -> dict:
