@@ -219,7 +219,7 @@ def predict_photo(
     normal = result["normal"] * 2.0 - 1.0  # resampling shortens normals: re-normalise
     normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-6)
     result["normal"] = (normal + 1.0) / 2.0
-    return {name: np.clip(result[name], 0.0, 1.0) * 1.0 for name in MAP_NAMES}
+    return {name: np.clip(result[name], 0.0, 1.0) for name in MAP_NAMES}
 
 
 def materials_of(maps: Mapping[str, np.ndarray]) -> bsdf.Materials:

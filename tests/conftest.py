@@ -30,7 +30,7 @@ def fixtures_dir():
 
 @pytest.fixture(scope="session")
 def synth_dataset(tmp_path_factory):
-    """One tiny synthetic dataset (128², 3 subjects x 2 views) shared by the tests that read one."""
+    """A tiny synthetic dataset (128², 3 subjects x 2 views, seed 3), read-only, for all tests."""
     from train import synth
 
     root = tmp_path_factory.mktemp("synth") / "data"

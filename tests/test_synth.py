@@ -47,12 +47,9 @@ MAP_CHANNELS = {
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synth") / "data"
-    synth.generate(
-        root, subjects=SUBJECTS, views=VIEWS, resolution=RESOLUTION, seed=3, progress=False
-    )
-    return root
+def dataset(synth_dataset):
+    """The session's tiny dataset (tests/conftest.py: SUBJECTS x VIEWS at RESOLUTION, seed 3)."""
+    return synth_dataset
 
 
 def _meta(root):

@@ -32,30 +32,19 @@ def print_warning(message: str) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
 
-def _convert_dinov2_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", help="DinoV2 ViT-B/14 weights (.safetensors, torch hub or HF names)")
-    p.add_argument("output", help="converted params (.safetensors, hafmat_jax names)")
+def _converter(module: str, input_help: str, output_help: str) -> tuple[Callable, Callable]:
+    """A `convert-*` sub-command: IN and OUT paths, handled by `module.convert_file(IN, OUT)`."""
 
+    def add_arguments(p: argparse.ArgumentParser) -> None:
+        p.add_argument("input", help=input_help)
+        p.add_argument("output", help=output_help)
 
-def _convert_dinov2(args: argparse.Namespace) -> int:
-    from hafmat_jax import dinov2
+    def run(args: argparse.Namespace) -> int:
+        importlib.import_module(module).convert_file(args.input, args.output)
+        print(f"wrote {args.output}")
+        return 0
 
-    dinov2.convert_file(args.input, args.output)
-    print(f"wrote {args.output}")
-    return 0
-
-
-def _convert_vgg_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", help="torchvision vgg16 state dict (.safetensors)")
-    p.add_argument("output", help="converted VGG16 feature params (.safetensors)")
-
-
-def _convert_vgg(args: argparse.Namespace) -> int:
-    from train import vgg
-
-    vgg.convert_file(args.input, args.output)
-    print(f"wrote {args.output}")
-    return 0
+    return add_arguments, run
 
 
 def _eval_args(p: argparse.ArgumentParser) -> None:
@@ -216,8 +205,22 @@ COMMANDS: list[Command] = [
     ("ablate", _ablate_args, _ablate),
     ("predict", _predict_args, _predict),
     ("relight", _relight_args, _relight),
-    ("convert-dinov2", _convert_dinov2_args, _convert_dinov2),
-    ("convert-vgg", _convert_vgg_args, _convert_vgg),
+    (
+        "convert-dinov2",
+        *_converter(
+            "hafmat_jax.dinov2",
+            "DinoV2 ViT-B/14 weights (.safetensors, torch hub or HF names)",
+            "converted params (.safetensors, hafmat_jax names)",
+        ),
+    ),
+    (
+        "convert-vgg",
+        *_converter(
+            "train.vgg",
+            "torchvision vgg16 state dict (.safetensors)",
+            "converted VGG16 feature params (.safetensors)",
+        ),
+    ),
 ]
 
 HELP = {

@@ -20,7 +20,7 @@ import numpy as np
 from hafmat_jax import figures, io, predict
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import environment_lights, render_srgb
-from train import evaluate, experiments, synth
+from train import evaluate, experiments, loop, synth
 from train.cli import print_warning
 
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
@@ -89,7 +89,7 @@ def demo(
         flags += ["--seed", str(seed), "--checkpoint-every", str(steps), "--eval-every", "0"]
         flags += ["--relit-lights", str(DEMO_RELIT_LIGHTS), "--lr", "1e-3"]
         flags += ["--log-every", "10", *([] if progress else ["--no-progress"])]
-        if experiments.loop.latest_checkpoint(run_dir) is not None:
+        if loop.latest_checkpoint(run_dir) is not None:
             flags.append("--resume")
         experiments.train_run(data_dir, run_dir, *flags)
     params, cfg, _ = experiments.load_model(run_dir)
