@@ -5,8 +5,11 @@ GGX with the paper's clamp `alpha = max(1e-4, r^2)`; the masking-shadowing term 
 roughness `(r + 1)/2`. `hafmat_bsdf` is the paper's form (every lobe carries a trailing `|n.wo|`);
 `disney_bsdf` is the standard reciprocal BRDF, so `hafmat_bsdf = disney_bsdf * max(n.wo, 0)`.
 
-The term functions take cosines (`[..., 1]`, already clamped to [0, 1]) rather than vectors, so the
-composition computes each dot product once. Directions below the horizon (n.wi <= 0 or n.wo <= 0)
+The term functions take cosines (already clamped to [0, 1]) rather than vectors, so the
+composition computes each dot product once, and they are shape-agnostic: `hafmat_lobes` and
+`disney_lobes` compose them from the three dot products n.wi, n.wo, wi.wo into the two grey weights
+`f = d * diffuse + specular`; the vector BSDFs call them on `[..., 1]` cosines and `render` on whole
+channel planes. Directions below the horizon (n.wi <= 0 or n.wo <= 0)
 give exactly 0; the masking is a `jnp.where` over finite intermediates, so gradients stay finite.
 """
 
@@ -233,31 +236,27 @@ def smith_masking(roughness, cos_in, cos_out):
     return 1.0 / ((1.0 + lambda_in) * (1.0 + lambda_out))
 
 
-def _lobes(m, wi, wo):
-    """Shared part of both BSDF forms.
+def _lobes(roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in_out):
+    """Shared part of both BSDF forms, from the three dot products alone (shape-agnostic).
 
     Args:
-        m: Materials with leaves [..., C].
-        wi: [..., 3] unit direction toward the light.
-        wo: [..., 3] unit direction toward the camera.
+        roughness, specular, sss: material scalars, broadcast against the cosines.
+        cos_in_signed: n.wi (unclamped).
+        cos_out_signed: n.wo (unclamped).
+        cos_in_out: wi.wo.
 
     Returns:
-        (visible, cos_in, cos_out, diffuse_weight, microfacet), all [..., 1]: both directions
-        above the horizon (bool), ni, no, the diffuse mix of eq. 13 per unit albedo without
-        `|n.wo|`, and the specular numerator `F_m D_m G_m`.
+        (visible, cos_in, cos_out, diffuse_weight, microfacet) of the broadcast shape: both
+        directions above the horizon (bool), ni, no, the diffuse mix of eq. 13 per unit albedo
+        without `|n.wo|`, and the specular numerator `F_m D_m G_m`.
     """
-    cos_in_signed = vec.dot(m.normal, wi)
-    cos_out_signed = vec.dot(m.normal, wo)
     visible = (cos_in_signed > 0.0) & (cos_out_signed > 0.0)
     # The upper clamp only removes rounding above 1 (and guards non-unit normals): it keeps every
     # Schlick weight in [0, 1], the GGX denominator positive and Lambda's square root >= 1.
     cos_in = jnp.clip(cos_in_signed, 0.0, 1.0)
     cos_out = jnp.clip(cos_out_signed, 0.0, 1.0)
-    cos_half_out, cos_normal_half = half_vector_cosines(
-        cos_in_signed, cos_out_signed, vec.dot(wi, wo)
-    )
+    cos_half_out, cos_normal_half = half_vector_cosines(cos_in_signed, cos_out_signed, cos_in_out)
 
-    roughness = m.roughness
     diffuse_90 = diffuse_fresnel_90(roughness, cos_half_out)
     base = base_diffuse(diffuse_fresnel(diffuse_90, cos_in), diffuse_fresnel(diffuse_90, cos_out))
     subsurface_90 = subsurface_fresnel_90(roughness, cos_half_out)
@@ -267,32 +266,82 @@ def _lobes(m, wi, wo):
         cos_in,
         cos_out,
     )
-    diffuse_weight = base + m.sss * (fake_subsurface - base)  # ((1 - sss) base + sss f_sss) / d
+    diffuse_weight = base + sss * (fake_subsurface - base)  # ((1 - sss) base + sss f_sss) / d
     microfacet = (
-        specular_fresnel(m.specular, cos_half_out)
+        specular_fresnel(specular, cos_half_out)
         * ggx_distribution(roughness, cos_normal_half)
         * smith_masking(roughness, cos_in, cos_out)
     )
     return visible, cos_in, cos_out, diffuse_weight, microfacet
 
 
-def _compose(diffuse, visible, diffuse_weight, specular):
-    """`d * diffuse_weight + specular` where visible, else 0 (eq. 13's sum of lobes).
+def hafmat_lobes(roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in_out):
+    """The paper's BSDF (eq. 13) as two grey weights: `f_r = d * diffuse + specular`.
+
+    `diffuse = ((1 - sss) F_baseDiff + sss f_sss) no / d`, `specular = F_m D_m G_m /
+    (4 max(ni, 1e-4))`; both exactly 0 where n.wi <= 0 or n.wo <= 0. Shape-agnostic (every
+    argument broadcasts): `hafmat_bsdf` calls it on `[..., 1]` cosines, `render` on whole
+    `[..., H, W]` channel planes.
 
     Args:
-        diffuse: [..., 3] linear albedo d.
-        visible: [..., 1] bool.
-        diffuse_weight: [..., 1] diffuse lobes per unit albedo.
-        specular: [..., 1] specular lobe (grey: added to every channel).
+        roughness, specular, sss: material scalars r, s, sss.
+        cos_in_signed: n.wi (unclamped).
+        cos_out_signed: n.wo (unclamped).
+        cos_in_out: wi.wo.
 
     Returns:
-        [..., 3].
+        (diffuse, specular) of the broadcast shape.
     """
-    diffuse_weight = jnp.where(visible, diffuse_weight, 0.0)
-    specular = jnp.where(visible, specular, 0.0)
-    channels = diffuse.shape[-1]
-    return diffuse * vec.broadcast_channels(diffuse_weight, channels) + vec.broadcast_channels(
-        specular, channels
+    visible, cos_in, cos_out, diffuse_weight, microfacet = _lobes(
+        roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in_out
+    )
+    specular_weight = microfacet / (4.0 * jnp.maximum(cos_in, COSINE_FLOOR))
+    diffuse_weight = diffuse_weight * cos_out
+    return jnp.where(visible, diffuse_weight, 0.0), jnp.where(visible, specular_weight, 0.0)
+
+
+def disney_lobes(roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in_out):
+    """The standard, reciprocal Disney BRDF (DESIGN §4, note 3) as two grey weights.
+
+    `diffuse = ((1 - sss) F_baseDiff + sss f_sss) / d` with eq. 14 and 18 taken without their
+    trailing `|n.wo|`, `specular = F_m D_m G_m / (4 max(ni, 1e-4) max(no, 1e-4))`; both exactly 0
+    where n.wi <= 0 or n.wo <= 0. Shape-agnostic, like `hafmat_lobes`.
+
+    Args:
+        roughness, specular, sss: material scalars r, s, sss.
+        cos_in_signed: n.wi (unclamped).
+        cos_out_signed: n.wo (unclamped).
+        cos_in_out: wi.wo.
+
+    Returns:
+        (diffuse, specular) of the broadcast shape.
+    """
+    visible, cos_in, cos_out, diffuse_weight, microfacet = _lobes(
+        roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in_out
+    )
+    specular_weight = microfacet / (
+        4.0 * jnp.maximum(cos_in, COSINE_FLOOR) * jnp.maximum(cos_out, COSINE_FLOOR)
+    )
+    return jnp.where(visible, diffuse_weight, 0.0), jnp.where(visible, specular_weight, 0.0)
+
+
+def _reflectance(lobes, m, wi, wo):
+    """`d * diffuse + specular` (eq. 13's sum of lobes) of `lobes` at vector arguments.
+
+    Args:
+        lobes: `hafmat_lobes` or `disney_lobes`.
+        m: Materials with leaves [..., C] (unit normal, linear albedo).
+        wi: [..., 3] unit direction toward the light.
+        wo: [..., 3] unit direction toward the camera.
+
+    Returns:
+        [..., 3] reflectance (broadcast shape of the inputs).
+    """
+    cosines = (vec.dot(m.normal, wi), vec.dot(m.normal, wo), vec.dot(wi, wo))
+    diffuse_weight, specular_weight = lobes(m.roughness, m.specular, m.sss, *cosines)
+    channels = m.diffuse.shape[-1]
+    return m.diffuse * vec.broadcast_channels(diffuse_weight, channels) + vec.broadcast_channels(
+        specular_weight, channels
     )
 
 
@@ -310,9 +359,7 @@ def hafmat_bsdf(m, wi, wo):
     Returns:
         [..., 3] reflectance (broadcast shape of the inputs).
     """
-    visible, cos_in, cos_out, diffuse_weight, microfacet = _lobes(m, wi, wo)
-    specular = microfacet / (4.0 * jnp.maximum(cos_in, COSINE_FLOOR))
-    return _compose(m.diffuse, visible, diffuse_weight * cos_out, specular)
+    return _reflectance(hafmat_lobes, m, wi, wo)
 
 
 def disney_bsdf(m, wi, wo):
@@ -329,8 +376,8 @@ def disney_bsdf(m, wi, wo):
     Returns:
         [..., 3] reflectance (broadcast shape of the inputs).
     """
-    visible, cos_in, cos_out, diffuse_weight, microfacet = _lobes(m, wi, wo)
-    specular = microfacet / (
-        4.0 * jnp.maximum(cos_in, COSINE_FLOOR) * jnp.maximum(cos_out, COSINE_FLOOR)
-    )
-    return _compose(m.diffuse, visible, diffuse_weight, specular)
+    return _reflectance(disney_lobes, m, wi, wo)
+
+
+# The grey-weight form of each BSDF, for `render`'s channel-plane evaluation.
+LOBES = {hafmat_bsdf: hafmat_lobes, disney_bsdf: disney_lobes}

@@ -125,6 +125,22 @@ def point_light_incidence(position, intensity, points):
     return wi, intensity * vec.broadcast_channels(inverse_square, intensity.shape[-1])
 
 
+def point_light_incidence_planes(position, point_planes):
+    """`point_light_incidence` on channel planes: direction toward the light and `1/|P - p|^2`.
+
+    Args:
+        position: [3] one light's position.
+        point_planes: three arrays [...], the shaded points' x, y and z.
+
+    Returns:
+        (wi, inverse_square): three arrays [...] (unit direction toward the light) and [...];
+        all zero where the point coincides with the light.
+    """
+    offset = tuple(position[i] - point_planes[i] for i in range(3))
+    inverse_length = vec.safe_rsqrt(vec.plane_dot(offset, offset))
+    return tuple(o * inverse_length for o in offset), inverse_length * inverse_length
+
+
 def directional_light_incidence(direction, radiance):
     """Direction toward a light at infinity and its irradiance (eq. 12's L_i, directional light).
 

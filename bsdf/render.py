@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from bsdf import disney, vec
 from bsdf import lights as lights_lib
-from bsdf import vec
 from bsdf.disney import hafmat_bsdf
 
 VIEW_DIRECTION = (0.0, 0.0, 1.0)
@@ -163,6 +163,56 @@ def _light_arrays(lights):
     return arrays
 
 
+def _generic_light_radiance(m, is_point, positions, view, brdf):
+    """One light's radiance `shade(...)` for any `brdf(m, wi, wo)`: [..., H, W, 3]."""
+
+    def light_radiance(light):
+        if is_point:
+            wi, irradiance = lights_lib.point_light_incidence(*light, positions)
+        else:
+            wi, irradiance = lights_lib.directional_light_incidence(*light)
+        return shade(m, wi, view, irradiance, brdf)
+
+    return light_radiance
+
+
+def _plane_light_radiance(m, is_point, positions, view, lobes):
+    """One light's radiance on channel planes for a BSDF's grey-weight form `lobes`.
+
+    Eq. 12 with `f_r = d * diffuse + specular` (disney.hafmat_lobes / disney_lobes): every
+    quantity is a whole [..., H, W] plane, so the forward and backward passes of one light are
+    elementwise and XLA fuses them into a few kernels (the vector form's narrow minor axes split
+    its backward pass into hundreds). Returns a function of one light -> three planes.
+    """
+    normal = vec.planes(m.normal)
+    albedo = vec.planes(m.diffuse)
+    roughness, specular, sss = (jnp.asarray(x)[..., 0] for x in (m.roughness, m.specular, m.sss))
+    view = tuple(float(v) for v in view)
+    cos_out_signed = vec.plane_dot(normal, view)  # per pixel: the same for every light
+    points = vec.planes(positions) if is_point else None
+
+    def light_radiance(light):
+        first, second = light
+        if is_point:
+            wi, falloff = lights_lib.point_light_incidence_planes(first, points)
+        else:
+            wi, falloff = tuple(first[i] for i in range(3)), None
+        cos_in_signed = vec.plane_dot(normal, wi)
+        diffuse, glossy = lobes(
+            roughness, specular, sss, cos_in_signed, cos_out_signed, vec.plane_dot(wi, view)
+        )
+        cosine = jnp.maximum(cos_in_signed, 0.0)
+        if falloff is not None:
+            cosine = cosine * falloff
+        channels = second.shape[-1]
+        return tuple(
+            (albedo[c % len(albedo)] * diffuse + glossy) * (cosine * second[c])
+            for c in range(channels)
+        )
+
+    return light_radiance
+
+
 def render(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
     """Linear radiance of the materials under a set of lights, seen by the orthographic camera.
 
@@ -170,13 +220,17 @@ def render(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
     unrolled `chunk` times; K need not be a multiple of it), so memory does not grow with K. Each
     light is evaluated on its own, not broadcast along a light axis: that keeps the backward pass
     free of reductions over lights, and it is rematerialised, so no per-light intermediate is kept.
+    For `hafmat_bsdf` and `disney_bsdf` the shading runs on channel planes (`[..., H, W]` arrays,
+    one per channel) through their grey-weight forms `disney.hafmat_lobes`/`disney_lobes`, which
+    makes forward + backward several times faster on CPU; any other `brdf` is called on vectors.
 
     Args:
         m: Materials with leaves [..., H, W, C].
         lights: PointLights or DirectionalLights with K lights.
         positions: [..., H, W, 3] camera-space points, only used by PointLights; defaults to
             `pixel_positions(H, W)`.
-        brdf: `brdf(m, wi, wo) -> [..., 3]`, `hafmat_bsdf` (default) or `disney_bsdf`.
+        brdf: `brdf(m, wi, wo) -> [..., 3]`, `hafmat_bsdf` (default) or `disney_bsdf`, or any
+            function of that signature.
         chunk: number of lights per scan iteration (a positive int): the scan's unroll. On CPU,
             1 is fastest for forward + backward (unrolled lights fuse into larger kernels that
             recompute more in the backward pass) and no slower for the forward pass alone.
@@ -187,32 +241,31 @@ def render(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
     _check_positive_int(chunk, "chunk")
     first, second = _light_arrays(lights)
     normal = jnp.asarray(m.normal)
-    if normal.ndim < 3:
+    if normal.ndim < 3 or normal.shape[-1] != 3:
         raise ValueError(f"m.normal must have shape [..., H, W, 3], got {normal.shape}")
     dtype = jnp.result_type(*jax.tree_util.tree_leaves(m))
-    view = jnp.asarray(VIEW_DIRECTION, dtype=dtype)
     is_point = isinstance(lights, lights_lib.PointLights)
     if is_point and positions is None:
         positions = pixel_positions(normal.shape[-3], normal.shape[-2]).astype(dtype)
-
-    def light_radiance(light):
-        if is_point:
-            wi, irradiance = lights_lib.point_light_incidence(*light, positions)
-        else:
-            wi, irradiance = lights_lib.directional_light_incidence(*light)
-        return shade(m, wi, view, irradiance, brdf)
+    lobes = disney.LOBES.get(brdf)
+    if lobes is None:
+        view = jnp.asarray(VIEW_DIRECTION, dtype=dtype)
+        light_radiance = _generic_light_radiance(m, is_point, positions, view, brdf)
+    else:
+        light_radiance = _plane_light_radiance(m, is_point, positions, VIEW_DIRECTION, lobes)
 
     # Rematerialised in the backward pass, so the only per-light residual is the light itself.
     light_radiance = jax.checkpoint(light_radiance)
     one_light = tuple(jax.ShapeDtypeStruct(a.shape[1:], a.dtype) for a in (first, second))
     output = jax.eval_shape(light_radiance, one_light)
+    zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), output)
     total, _ = lax.scan(
-        lambda acc, light: (acc + light_radiance(light), None),
-        jnp.zeros(output.shape, output.dtype),
+        lambda acc, light: (jax.tree_util.tree_map(jnp.add, acc, light_radiance(light)), None),
+        zeros,
         (first, second),
         unroll=chunk,
     )
-    return total
+    return total if lobes is None else jnp.stack(total, axis=-1)
 
 
 __all__ = [

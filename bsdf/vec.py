@@ -158,3 +158,50 @@ def broadcast_channels(x, channels):
     if channels == 1:
         return x
     return jnp.concatenate([x] * channels, axis=-1)
+
+
+def planes(x):
+    """Split a vector array into its channel planes (structure of arrays).
+
+    Elementwise code on planes has an elementwise backward pass too: no reductions over, or
+    broadcasts along, a narrow minor axis, which XLA cannot fuse into the surrounding kernels.
+
+    Args:
+        x: [..., N] array.
+
+    Returns:
+        tuple of N arrays [...].
+    """
+    x = jnp.asarray(x)
+    return tuple(x[..., i] for i in range(x.shape[-1]))
+
+
+def plane_dot(a, b):
+    """Dot product of two vectors given as planes; components may be Python floats.
+
+    A Python-float component of 0 drops its product and 1 keeps the other factor as is, so a dot
+    with a constant axis (the view direction (0, 0, 1)) costs nothing.
+
+    Args:
+        a: sequence of N arrays (or Python floats), broadcast against each other.
+        b: sequence of N arrays (or Python floats).
+
+    Returns:
+        the broadcast dot product.
+    """
+    terms = []
+    for x, y in zip(a, b, strict=True):
+        if isinstance(x, float) and isinstance(y, float):
+            terms.append(x * y)
+        elif isinstance(x, float) or isinstance(y, float):
+            constant, array = (x, y) if isinstance(x, float) else (y, x)
+            if constant == 1.0:
+                terms.append(array)
+            elif constant != 0.0:
+                terms.append(constant * array)
+        else:
+            terms.append(x * y)
+    total = terms[0] if terms else 0.0
+    for term in terms[1:]:
+        total = total + term
+    return total

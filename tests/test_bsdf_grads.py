@@ -1,4 +1,5 @@
-"""float64 gradient checks (forward and reverse mode) of the BSDF terms, the BSDFs and render."""
+"""float64 gradient checks (forward and reverse mode, first and second order) of the BSDF terms and
+both BSDFs. `render` has its own file (tests/test_render_grads.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -34,9 +35,7 @@ def _away_from_clamps(count, seed):
     }
 
 
-# Second order, both modes, for every term of eq. 13-24 on its own (small graphs, eager). For
-# the composed BSDFs and render the checks are first order: an order-2 check of the composed
-# graph compiles for minutes on the 2-core CI machine.
+# Second order, both modes, for every term of eq. 13-24 on its own (small graphs, eager).
 TERMS = [
     (disney.schlick_weight, (0.3,)),
     (disney.half_vector_cosines, (0.6, 0.7, 0.2)),
@@ -98,56 +97,68 @@ def test_bsdf_gradients(x64):
         np.testing.assert_allclose(forward, numeric, rtol=1e-6, atol=1e-9, err_msg=name)
 
 
-def _scene(height=3, width=4, seed=3):
+BSDFS = [bsdf.hafmat_bsdf, bsdf.disney_bsdf]
+
+
+@pytest.mark.parametrize("brdf", BSDFS, ids=["hafmat", "disney"])
+def test_bsdf_gradients_second_order(x64, brdf):
+    # check_grads at order 2, forward and reverse, with respect to every material channel, n, wi
+    # and wo at once (random tangents over all seven arguments), at 4 points away from clamps.
+    values = _away_from_clamps(4, seed=11)
+    args = tuple(jnp.asarray(values[k]) for k in ARGUMENTS)
+
+    def f(*args):
+        return brdf(bsdf.Materials(*args[:5]), args[5], args[6])
+
+    check_grads(f, args, order=2, modes=("fwd", "rev"), eps=1e-5, atol=1e-6, rtol=1e-5)
+
+
+def second_derivative_check(scalar, args, names, seed, eps=1e-5):
+    """Hessian-vector products of `scalar` against central differences of its gradient.
+
+    For each argument alone (and all jointly), along a random direction v: forward-over-reverse
+    `jvp(grad)(x; v)` and reverse-over-reverse `grad(<grad(x), v>)` must both equal
+    `(grad(x + eps v) - grad(x - eps v)) / (2 eps)` in every component. Everything is jitted, so
+    this is cheap enough to run per argument, where `check_grads` samples all arguments jointly.
+
+    Args:
+        scalar: function of a list of arrays -> scalar.
+        args: list of float64 arrays.
+        names: a name per argument (for the error message).
+        seed: seed of the random directions.
+    """
+    gradient = jax.jit(jax.grad(scalar))
+    forward_over_reverse = jax.jit(lambda x, v: jax.jvp(jax.grad(scalar), (x,), (v,))[1])
+
+    def projected(x, v):
+        return sum(jnp.sum(g * d) for g, d in zip(jax.grad(scalar)(x), v))
+
+    reverse_over_reverse = jax.jit(jax.grad(projected))
     rng = np.random.default_rng(seed)
-    normal = rng.normal(size=(height, width, 3)) + np.array([0.0, 0.0, 2.5])
-    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-    return bsdf.Materials(
-        jnp.asarray(normal),
-        jnp.asarray(rng.uniform(0.1, 0.9, size=(height, width, 3))),
-        jnp.asarray(rng.uniform(0.3, 0.9, size=(height, width, 1))),
-        jnp.asarray(rng.uniform(0.1, 0.9, size=(height, width, 1))),
-        jnp.asarray(rng.uniform(0.1, 0.9, size=(height, width, 1))),
-    )
+    for name in (*names, "all"):
+        direction = [
+            jnp.asarray(rng.normal(size=a.shape)) if name in (k, "all") else jnp.zeros_like(a)
+            for k, a in zip(names, args)
+        ]
+        plus = gradient([a + eps * d for a, d in zip(args, direction)])
+        minus = gradient([a - eps * d for a, d in zip(args, direction)])
+        numeric = [(p - m) / (2 * eps) for p, m in zip(plus, minus)]
+        scale = max(float(jnp.max(jnp.abs(n))) for n in numeric)
+        for mode, got in [
+            ("fwd-over-rev", forward_over_reverse(args, direction)),
+            ("rev-over-rev", reverse_over_reverse(args, direction)),
+        ]:
+            for k, g, n in zip(names, got, numeric):
+                np.testing.assert_allclose(
+                    g, n, rtol=1e-5, atol=1e-7 * scale, err_msg=f"{mode}, d/d{name} of d/d{k}"
+                )
 
 
-def _lights(kind):
-    if kind == "point":
-        return bsdf.hemisphere_rig(num=3)
-    directions = np.array([[0.3, 0.2, 0.9], [-0.4, 0.1, 0.8], [0.1, -0.5, 0.7]])
-    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
-    return bsdf.DirectionalLights(jnp.asarray(directions), jnp.asarray([[1.0, 0.5, 2.0]] * 3))
+def test_bsdf_second_derivatives_per_argument(x64):
+    values = _away_from_clamps(8, seed=13)
+    args = [jnp.asarray(values[k]) for k in ARGUMENTS]
 
+    def scalar(args):
+        return jnp.sum(jnp.sin(_both_bsdfs(*args)))
 
-def _directional_derivative_check(f, args, seed, forward_mode=True):
-    """Reverse-mode gradient of `sum(sin(f))` (and forward-mode jvp) against central differences."""
-    leaves, treedef = jax.tree_util.tree_flatten(args)
-    rng = np.random.default_rng(seed)
-    direction = [jnp.asarray(rng.normal(size=np.shape(leaf))) for leaf in leaves]
-
-    def scalar(leaves):
-        return jnp.sum(jnp.sin(f(*jax.tree_util.tree_unflatten(treedef, leaves))))
-
-    gradient = jax.jit(jax.grad(scalar))(leaves)
-    reverse = sum(float(jnp.sum(g * d)) for g, d in zip(gradient, direction))
-    eps = 1e-6
-    value = jax.jit(scalar)
-    numeric = (
-        float(value([x + eps * d for x, d in zip(leaves, direction)]))
-        - float(value([x - eps * d for x, d in zip(leaves, direction)]))
-    ) / (2 * eps)
-    np.testing.assert_allclose(reverse, numeric, rtol=1e-6, atol=1e-9)
-    if forward_mode:
-        forward = float(jax.jit(lambda x, v: jax.jvp(scalar, (x,), (v,))[1])(leaves, direction))
-        np.testing.assert_allclose(forward, numeric, rtol=1e-6, atol=1e-9)
-
-
-def test_render_gradients(x64):
-    # Materials and both light types at once (positions, intensities, directions, radiances).
-    def f(m, point, directional):
-        return bsdf.render(m, point) + bsdf.render(m, directional)
-
-    args = (_scene(), _lights("point"), _lights("directional"))
-    # Reverse mode only: the forward-mode check of the scan compiles for long on 2 cores, and
-    # jvp of the BSDF itself is checked above.
-    _directional_derivative_check(f, args, seed=0, forward_mode=False)
+    second_derivative_check(scalar, args, ARGUMENTS, seed=17)
