@@ -6,14 +6,16 @@ importance-sampled from a vendored HDRI), forward and forward + backward (the gr
 L1 loss against a target image with respect to all five maps).
 
 Peers implement the DESIGN §4 formulas here, independently of `bsdf/`, once, over an array namespace
-(`NumpyOps`, `TorchOps`), summing lights in chunks like `bsdf.render`. NumPy has no autodiff, so its
-forward + backward is n/a; torch uses autograd with `torch.utils.checkpoint` per chunk (memory does
-not grow with K, like `jax.checkpoint` in `bsdf.render`). Before timing, each peer's forward (and
-torch's gradients) are compared with JAX and the max abs differences printed.
+(`NumpyOps`, `TorchOps`), summing lights in chunks. NumPy has no autodiff: its forward + backward
+runs the same formulas on forward-mode dual numbers (`Dual`, `DualOps`: one tangent per material
+channel, 9 in all; the shader is per-pixel, so the tangents are every pixel's Jacobian, contracted
+with the loss's image gradient); torch uses autograd with `torch.utils.checkpoint` per chunk (memory
+does not grow with K, like `jax.checkpoint` in `bsdf.render`). Before timing, each peer's forward,
+loss and gradients are compared with JAX and the max differences printed.
 
 Run from the repository root:
 
-    .venv/bin/python -m bench.bsdf                      # 512², 5 repeats (an hour or more here)
+    .venv/bin/python -m bench.bsdf                      # 512², 5 repeats (~40 min on 2 cores)
     .venv/bin/python -m bench.bsdf --size 128 --repeats 2 --json /tmp/bsdf.json   # quick
 """
 
@@ -211,6 +213,155 @@ class TorchOps:
         return (a * b).sum(dim=-1, keepdim=True)
 
 
+class Dual:
+    """A NumPy array with forward-mode tangents: NumPy's forward + backward peer.
+
+    `value` is [...] and `tangent` [T, ...] (broadcast against the value from the right), one
+    tangent per input channel, or None for a constant. Seeding one tangent per material channel
+    gives every pixel's Jacobian: the shader is per-pixel, so the gradient of a loss of the image
+    is the Jacobian contracted with the loss's image gradient, pixel by pixel (`numpy_gradients`).
+    """
+
+    __array_ufunc__ = None  # ndarray (op) Dual defers to Dual's reflected operators
+
+    def __init__(self, value, tangent=None):
+        self.value, self.tangent = value, tangent
+
+    @staticmethod
+    def parts(x):
+        return (x.value, x.tangent) if isinstance(x, Dual) else (x, None)
+
+    @staticmethod
+    def combine(*terms):
+        """Sum of the non-None tangent terms (None if all are)."""
+        terms = [t for t in terms if t is not None]
+        return None if not terms else functools.reduce(np.add, terms)
+
+    def __add__(self, other):
+        (a, da), (b, db) = self.parts(self), self.parts(other)
+        return Dual(a + b, self.combine(da, db))
+
+    __radd__ = __add__
+
+    def __neg__(self):
+        return Dual(-self.value, None if self.tangent is None else -self.tangent)
+
+    def __sub__(self, other):
+        return self + (-other)
+
+    def __rsub__(self, other):
+        return (-self) + other
+
+    def __mul__(self, other):
+        (a, da), (b, db) = self.parts(self), self.parts(other)
+        return Dual(
+            a * b, self.combine(None if da is None else da * b, None if db is None else a * db)
+        )
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, other):
+        (a, da), (b, db) = self.parts(self), self.parts(other)
+        quotient = a / b
+        return Dual(
+            quotient,
+            self.combine(
+                None if da is None else da / b, None if db is None else -(quotient / b) * db
+            ),
+        )
+
+    def __rtruediv__(self, other):
+        return Dual(other) / self
+
+    def __pow__(self, exponent):
+        a, da = self.parts(self)
+        return Dual(a**exponent, None if da is None else (exponent * a ** (exponent - 1)) * da)
+
+    def __gt__(self, other):
+        return self.value > other
+
+    def __getitem__(self, index):
+        index = index if isinstance(index, tuple) else (index,)
+        tangent = None if self.tangent is None else self.tangent[(slice(None), *index)]
+        return Dual(self.value[index], tangent)
+
+    def sum(self, axis, keepdims=False):
+        assert axis < 0, "the leading tangent axis shifts non-negative axes"
+        tangent = None if self.tangent is None else self.tangent.sum(axis=axis, keepdims=keepdims)
+        return Dual(self.value.sum(axis=axis, keepdims=keepdims), tangent)
+
+
+class DualOps(NumpyOps):
+    """NumpyOps on `Dual` numbers (the derivative rules of the few non-arithmetic operations)."""
+
+    name = "numpy (forward-mode)"
+
+    @staticmethod
+    def _unary(x, value, derivative):
+        tangent = Dual.parts(x)[1]
+        return Dual(value, None if tangent is None else derivative * tangent)
+
+    @staticmethod
+    def maximum(x, floor):
+        a = Dual.parts(x)[0]
+        return DualOps._unary(x, np.maximum(a, floor), (a > floor).astype(np.float32))
+
+    @staticmethod
+    def sqrt(x):
+        root = np.sqrt(Dual.parts(x)[0])
+        return DualOps._unary(x, root, 0.5 / root)
+
+    @staticmethod
+    def clip01(x):
+        a = Dual.parts(x)[0]
+        return DualOps._unary(x, np.clip(a, 0.0, 1.0), ((a > 0.0) & (a < 1.0)).astype(np.float32))
+
+    @staticmethod
+    def where(condition, x, y):
+        (a, da), (b, db) = Dual.parts(x), Dual.parts(y)
+        value = np.where(condition, a, b)
+        if da is None and db is None:
+            return Dual(value)
+        da = np.zeros((1,), np.float32) if da is None else da
+        db = np.zeros((1,), np.float32) if db is None else db
+        return Dual(value, np.where(condition, da, db))
+
+    @staticmethod
+    def sum0(x):
+        a, da = Dual.parts(x)
+        if da is None:
+            return Dual(a.sum(axis=0))
+        return Dual(a.sum(axis=0), np.broadcast_to(da, (da.shape[0], *a.shape)).sum(axis=1))
+
+
+def numpy_forward_backward(maps, positions, kind, first, second, chunk, mask, target):
+    """Masked L1 loss and its gradients w.r.t. the five maps in NumPy, by forward mode.
+
+    Each of the 9 material channels gets a unit tangent (with a singleton axis where the peer
+    puts its light axis); the image's tangents are every pixel's 3 x 9 Jacobian, contracted with
+    the loss's gradient with respect to the image.
+    """
+    channels = [(name, c) for name in MAP_NAMES for c in range(maps[name].shape[-1])]
+    duals = {}
+    for name in MAP_NAMES:
+        value = maps[name]
+        tangent = np.zeros((len(channels), 1, *value.shape), np.float32)
+        for t, (owner, c) in enumerate(channels):
+            if owner == name:
+                tangent[t, 0, ..., c] = 1.0
+        duals[name] = Dual(value, tangent)
+    image = peer_render(DualOps, duals, positions, kind, first, second, chunk)
+    residual = image.value - target
+    count = mask.sum()
+    loss = (np.abs(residual) * mask).sum() / count
+    per_channel = (image.tangent * (np.sign(residual) * mask / count)).sum(axis=-1)  # [9, H, W]
+    grads = {}
+    for name in MAP_NAMES:
+        rows = [t for t, (owner, _) in enumerate(channels) if owner == name]
+        grads[name] = np.moveaxis(per_channel[rows], 0, -1)
+    return loss, grads
+
+
 def peer_shade_chunk(ops, maps, positions, kind, first, second):
     """DESIGN §4 + eq. 12 for a chunk of c lights, summed: [H, W, 3].
 
@@ -291,6 +442,15 @@ def torch_forward_backward(ops, scene, kind, first, second, chunk):
     loss = ((image - scene["target"]).abs() * mask).sum() / mask.sum()
     loss.backward()
     return loss.detach(), {name: leaf.grad for name, leaf in leaves.items()}
+
+
+def _max_relative_difference(grads, reference):
+    """Largest |grads - reference| per map, relative to the map's largest reference entry."""
+    return max(
+        float(np.abs(np.asarray(grads[k]) - np.asarray(g)).max())
+        / max(float(np.abs(np.asarray(g)).max()), 1e-30)
+        for k, g in reference.items()
+    )
 
 
 def block_call(function, *args):
@@ -380,8 +540,14 @@ def main(argv=None):
                 block_call, forward_backward, jax_maps, *light_args, jax_mask, jax_target
             ),
             ("numpy", "fwd"): numpy_forward,
-            ("numpy", "fwd+bwd"): None,
-        }
+            ("numpy", "fwd+bwd"): functools.partial(
+                numpy_forward_backward,
+                maps, positions, kind, first, second, args.chunk, mask, target,
+            ),
+        }  # fmt: skip
+        numpy_loss, numpy_grads = timings[("numpy", "fwd+bwd")]()
+        check["numpy_loss_abs_diff"] = abs(float(numpy_loss) - float(reference_loss))
+        check["numpy_grad_max_rel_diff"] = _max_relative_difference(numpy_grads, reference_grads)
         if torch_ops is not None:
             lights = (torch_ops.asarray(first), torch_ops.asarray(second))
             timings[("torch", "fwd")] = functools.partial(
@@ -394,10 +560,9 @@ def main(argv=None):
             check["torch_fwd_max_abs_diff"] = float(np.abs(torch_image - reference).max())
             torch_loss, torch_grads = timings[("torch", "fwd+bwd")]()
             check["torch_loss_abs_diff"] = abs(float(torch_loss) - float(reference_loss))
-            check["torch_grad_max_rel_diff"] = max(
-                float(np.abs(torch_grads[k].numpy() - np.asarray(g)).max())
-                / max(float(np.abs(np.asarray(g)).max()), 1e-30)
-                for k, g in reference_grads.items()
+            torch_grads = {k: v.numpy() for k, v in torch_grads.items()}
+            check["torch_grad_max_rel_diff"] = _max_relative_difference(
+                torch_grads, reference_grads
             )
         checks.append(check)
         print(

@@ -233,7 +233,8 @@ def render(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
             function of that signature.
         chunk: number of lights per scan iteration (a positive int): the scan's unroll. On CPU,
             1 is fastest for forward + backward (unrolled lights fuse into larger kernels that
-            recompute more in the backward pass) and no slower for the forward pass alone.
+            recompute more in the backward pass); 2 is ~13% faster for the forward pass alone
+            (bench/README.md).
 
     Returns:
         [..., H, W, 3] linear radiance (the broadcast batch shape of the material maps).
