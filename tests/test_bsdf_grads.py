@@ -113,7 +113,9 @@ def test_bsdf_gradients_second_order(x64, brdf):
     check_grads(f, args, order=2, modes=("fwd", "rev"), eps=1e-5, atol=1e-6, rtol=1e-5)
 
 
-def second_derivative_check(scalar, args, names, seed, eps=1e-5):
+def second_derivative_check(
+    scalar, args, names, seed, eps=1e-5, modes=("fwd-over-rev", "rev-over-rev")
+):
     """Hessian-vector products of `scalar` against central differences of its gradient.
 
     For each argument alone (and all jointly), along a random direction v: forward-over-reverse
@@ -126,6 +128,8 @@ def second_derivative_check(scalar, args, names, seed, eps=1e-5):
         args: list of float64 arrays.
         names: a name per argument (for the error message).
         seed: seed of the random directions.
+        eps: the central differences' step.
+        modes: which Hessian-vector products to check.
     """
     gradient = jax.jit(jax.grad(scalar))
     forward_over_reverse = jax.jit(lambda x, v: jax.jvp(jax.grad(scalar), (x,), (v,))[1])
@@ -144,10 +148,9 @@ def second_derivative_check(scalar, args, names, seed, eps=1e-5):
         minus = gradient([a - eps * d for a, d in zip(args, direction)])
         numeric = [(p - m) / (2 * eps) for p, m in zip(plus, minus)]
         scale = max(float(jnp.max(jnp.abs(n))) for n in numeric)
-        for mode, got in [
-            ("fwd-over-rev", forward_over_reverse(args, direction)),
-            ("rev-over-rev", reverse_over_reverse(args, direction)),
-        ]:
+        products = {"fwd-over-rev": forward_over_reverse, "rev-over-rev": reverse_over_reverse}
+        for mode in modes:
+            got = products[mode](args, direction)
             for k, g, n in zip(names, got, numeric):
                 np.testing.assert_allclose(
                     g, n, rtol=1e-5, atol=1e-7 * scale, err_msg=f"{mode}, d/d{name} of d/d{k}"

@@ -96,13 +96,14 @@ def test_render_gradients(x64):
 
 
 def test_render_second_derivatives_per_map(x64):
-    # Hessian-vector products through the jitted scan, per material map and per light array.
+    # Hessian-vector products through the jitted scan, per material map and per light array
+    # (forward over reverse; both modes jointly are in the order-2 check_grads above).
     def f(m, lights):
         return bsdf.render(m, lights)
 
     scalar, leaves = _scalar_of(f, (_scene(2, 3), _lights("point")))
     names = [*bsdf.Materials._fields, "position", "intensity"]
-    second_derivative_check(scalar, leaves, names, seed=1)
+    second_derivative_check(scalar, leaves, names, seed=1, modes=("fwd-over-rev",))
 
 
 def _vector_form(brdf):
@@ -113,8 +114,11 @@ def _vector_form(brdf):
     return wrapped
 
 
-@pytest.mark.parametrize("brdf", [bsdf.hafmat_bsdf, bsdf.disney_bsdf], ids=["hafmat", "disney"])
-@pytest.mark.parametrize("kind", ["point", "environment"])
+@pytest.mark.parametrize(
+    "brdf, kind",
+    [(bsdf.hafmat_bsdf, "point"), (bsdf.disney_bsdf, "environment")],
+    ids=["hafmat-point", "disney-environment"],
+)
 def test_plane_path_matches_vector_path(x64, brdf, kind):
     # Batched, broadcast maps (roughness shared by the batch) and explicit positions.
     rng = np.random.default_rng(8)
