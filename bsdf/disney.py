@@ -305,16 +305,7 @@ def disney_lobes(roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in
 
     `diffuse = ((1 - sss) F_baseDiff + sss f_sss) / d` with eq. 14 and 18 taken without their
     trailing `|n.wo|`, `specular = F_m D_m G_m / (4 max(ni, 1e-4) max(no, 1e-4))`; both exactly 0
-    where n.wi <= 0 or n.wo <= 0. Shape-agnostic, like `hafmat_lobes`.
-
-    Args:
-        roughness, specular, sss: material scalars r, s, sss.
-        cos_in_signed: n.wi (unclamped).
-        cos_out_signed: n.wo (unclamped).
-        cos_in_out: wi.wo.
-
-    Returns:
-        (diffuse, specular) of the broadcast shape.
+    where n.wi <= 0 or n.wo <= 0. Shape-agnostic; arguments and returns as in `hafmat_lobes`.
     """
     visible, cos_in, cos_out, diffuse_weight, microfacet = _lobes(
         roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in_out

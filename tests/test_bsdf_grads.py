@@ -68,6 +68,19 @@ def _both_bsdfs(*args):
     )
 
 
+def _directions(names, args, seed):
+    """(name, direction) per argument alone, then "all": random normal there, 0 elsewhere."""
+    rng = np.random.default_rng(seed)
+    for name in (*names, "all"):
+        yield (
+            name,
+            [
+                jnp.asarray(rng.normal(size=a.shape)) if name in (k, "all") else jnp.zeros_like(a)
+                for k, a in zip(names, args)
+            ],
+        )
+
+
 def test_bsdf_gradients(x64):
     # Every material channel, n, wi and wo, in both BSDF forms: reverse-mode gradients and
     # forward-mode jvps against central differences, along a random direction in all arguments
@@ -81,13 +94,8 @@ def test_bsdf_gradients(x64):
     value = jax.jit(scalar)
     gradient = jax.jit(jax.grad(scalar))(args)
     jvp = jax.jit(lambda x, v: jax.jvp(scalar, (x,), (v,))[1])
-    rng = np.random.default_rng(3)
     eps = 1e-6
-    for name in (*ARGUMENTS, "all"):
-        direction = [
-            jnp.asarray(rng.normal(size=a.shape)) if name in (k, "all") else jnp.zeros_like(a)
-            for k, a in zip(ARGUMENTS, args)
-        ]
+    for name, direction in _directions(ARGUMENTS, args, seed=3):
         plus = value([a + eps * d for a, d in zip(args, direction)])
         minus = value([a - eps * d for a, d in zip(args, direction)])
         numeric = float(plus - minus) / (2 * eps)
@@ -138,12 +146,7 @@ def second_derivative_check(
         return sum(jnp.sum(g * d) for g, d in zip(jax.grad(scalar)(x), v))
 
     reverse_over_reverse = jax.jit(jax.grad(projected))
-    rng = np.random.default_rng(seed)
-    for name in (*names, "all"):
-        direction = [
-            jnp.asarray(rng.normal(size=a.shape)) if name in (k, "all") else jnp.zeros_like(a)
-            for k, a in zip(names, args)
-        ]
+    for name, direction in _directions(names, args, seed):
         plus = gradient([a + eps * d for a, d in zip(args, direction)])
         minus = gradient([a - eps * d for a, d in zip(args, direction)])
         numeric = [(p - m) / (2 * eps) for p, m in zip(plus, minus)]
