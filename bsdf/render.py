@@ -182,7 +182,7 @@ def _plane_light_radiance(m, is_point, positions, view, lobes):
     Eq. 12 with `f_r = d * diffuse + specular` (disney.hafmat_lobes / disney_lobes): every
     quantity is a whole [..., H, W] plane, so the forward and backward passes of one light are
     elementwise and XLA fuses them into a few kernels (the vector form's narrow minor axes split
-    its backward pass into hundreds). Returns a function of one light -> three planes.
+    its backward pass into hundreds). Returns a function of one light -> a plane per channel.
     """
     normal = vec.planes(m.normal)
     albedo = vec.planes(m.diffuse)
@@ -248,7 +248,8 @@ def render(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
     is_point = isinstance(lights, lights_lib.PointLights)
     if is_point and positions is None:
         positions = pixel_positions(normal.shape[-3], normal.shape[-2]).astype(dtype)
-    lobes = disney.LOBES.get(brdf)
+    # By identity: `brdf` may be any callable, hashable or not.
+    lobes = next((form for known, form in disney.LOBES.items() if known is brdf), None)
     if lobes is None:
         view = jnp.asarray(VIEW_DIRECTION, dtype=dtype)
         light_radiance = _generic_light_radiance(m, is_point, positions, view, brdf)

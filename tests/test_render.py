@@ -229,3 +229,21 @@ def test_render_values_and_gradients_are_finite_at_the_edges():
         assert np.isfinite(float(value)) and float(value) > 0
         for leaf in jax.tree_util.tree_leaves(grads):
             assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+def test_render_accepts_any_brdf_callable(x64):
+    # An unhashable callable object takes the vector path and matches the known BSDF.
+    class Unhashable:
+        __hash__ = None
+
+        def __call__(self, m, wi, wo):
+            return bsdf.disney_bsdf(m, wi, wo)
+
+    m = _scene(3, 3, seed=6)
+    lights = bsdf.hemisphere_rig(num=4)
+    np.testing.assert_allclose(
+        bsdf.render(m, lights, brdf=Unhashable()),
+        bsdf.render(m, lights, brdf=bsdf.disney_bsdf),
+        rtol=1e-13,
+        atol=1e-15,
+    )
