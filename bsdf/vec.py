@@ -191,17 +191,11 @@ def plane_dot(a, b):
     """
     terms = []
     for x, y in zip(a, b, strict=True):
-        if isinstance(x, float) and isinstance(y, float):
-            terms.append(x * y)
-        elif isinstance(x, float) or isinstance(y, float):
-            constant, array = (x, y) if isinstance(x, float) else (y, x)
-            if constant == 1.0:
-                terms.append(array)
-            elif constant != 0.0:
-                terms.append(constant * array)
+        if isinstance(y, float):
+            x, y = y, x  # the constant (if any) first
+        if isinstance(x, float) and not isinstance(y, float):
+            if x != 0.0:
+                terms.append(y if x == 1.0 else x * y)
         else:
             terms.append(x * y)
-    total = terms[0] if terms else 0.0
-    for term in terms[1:]:
-        total = total + term
-    return total
+    return sum(terms[1:], terms[0]) if terms else 0.0

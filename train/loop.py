@@ -16,6 +16,7 @@ flight, saves and exits (130).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import logging
@@ -155,12 +156,12 @@ def start_jax(devices: int | None, coordinator=None, num_processes=None, process
 
     platforms = os.environ.get("JAX_PLATFORMS", "") or jax.config.jax_platforms or ""
     if devices is not None and (platforms in ("", "cpu") or platforms.startswith("cpu")):
-        try:
+        # RuntimeError: the backends are already up. Then the devices that exist are used, and
+        # select_devices reports a --devices count larger than that as an InputError.
+        with contextlib.suppress(RuntimeError):
             # Only raises the count: a test harness may already have asked for more.
             if devices > jax.config.jax_num_cpu_devices:
                 jax.config.update("jax_num_cpu_devices", devices)
-        except RuntimeError:
-            pass  # backends already up: use what exists (checked against --devices later)
     if coordinator is not None:
         jax.distributed.initialize(
             coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
