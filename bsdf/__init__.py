@@ -13,21 +13,29 @@ from bsdf.envmap import (
     sh9_project,
 )
 from bsdf.lights import DirectionalLights, PointLights, eval_point_light, hemisphere_rig
-from bsdf.render import (
+from bsdf.maps import (
+    MAP_CHANNELS,
+    MAP_NAMES,
     Materials,
-    linear_to_srgb,
+    decode_normal,
+    encode_normal,
+    encoded_from_materials,
     materials_from_encoded,
-    pixel_positions,
-    render,
-    shade,
-    srgb_to_linear,
+    materials_from_maps,
 )
+from bsdf.render import pixel_positions, render, shade
+from bsdf.srgb import linear_to_srgb, srgb_to_linear
 
 __all__ = [
+    "MAP_CHANNELS",
+    "MAP_NAMES",
     "DirectionalLights",
     "Materials",
     "PointLights",
+    "decode_normal",
     "disney_bsdf",
+    "encode_normal",
+    "encoded_from_materials",
     "envmap_directions",
     "envmap_lights",
     "envmap_solid_angles",
@@ -36,6 +44,7 @@ __all__ = [
     "hemisphere_rig",
     "linear_to_srgb",
     "materials_from_encoded",
+    "materials_from_maps",
     "pixel_positions",
     "render",
     "sh9_irradiance",

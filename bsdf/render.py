@@ -1,12 +1,10 @@
-"""Materials, shading (eq. 12), rendering under many lights, and the sRGB transfer curve.
+"""Shading (eq. 12) and rendering under many lights.
 
 Conventions (DESIGN §3): orthographic camera, `wo = (0, 0, 1)` at every pixel; pixel (i, j) of an
 H x W image sits at `(2(j + 0.5)/W - 1, 1 - 2(i + 0.5)/H, 0)`. `render` sums lights inside a
 `lax.scan`, each light rematerialised in the backward pass, so neither the forward nor the backward
 pass holds per-light intermediates for more than one chunk of lights, whatever the light count.
 """
-
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -17,89 +15,6 @@ from bsdf import lights as lights_lib
 from bsdf.disney import hafmat_bsdf
 
 VIEW_DIRECTION = (0.0, 0.0, 1.0)
-
-SRGB_LINEAR_KNEE = 0.0031308
-SRGB_ENCODED_KNEE = 0.04045
-
-
-class Materials(NamedTuple):
-    """Shader-ready material maps (a pytree; leaves broadcast against each other).
-
-    Attributes:
-        normal: [..., 3] unit camera-space normal.
-        diffuse: [..., 3] linear diffuse albedo.
-        roughness: [..., 1].
-        specular: [..., 1] specular albedo (the Fresnel F0).
-        sss: [..., 1] subsurface weight.
-    """
-
-    normal: jnp.ndarray
-    diffuse: jnp.ndarray
-    roughness: jnp.ndarray
-    specular: jnp.ndarray
-    sss: jnp.ndarray
-
-
-_MATERIAL_CHANNELS = {"normal": 3, "diffuse": 3, "roughness": 1, "specular": 1, "sss": 1}
-
-
-def srgb_to_linear(x):
-    """The IEC 61966-2-1 sRGB decoding curve (piecewise: linear toe, 2.4 power).
-
-    Args:
-        x: array of sRGB-encoded values (nominally in [0, 1]).
-
-    Returns:
-        array of the same shape, linear.
-    """
-    x = jnp.asarray(x)
-    power = vec.safe_pow((x + 0.055) / 1.055, 2.4)
-    return jnp.where(x <= SRGB_ENCODED_KNEE, x / 12.92, power)
-
-
-def linear_to_srgb(x):
-    """The IEC 61966-2-1 sRGB encoding curve; clamps to [0, 1] first.
-
-    Args:
-        x: array of linear values.
-
-    Returns:
-        array of the same shape in [0, 1], sRGB-encoded.
-    """
-    x = jnp.clip(jnp.asarray(x), 0.0, 1.0)
-    power = 1.055 * vec.safe_pow(x, 1.0 / 2.4) - 0.055
-    return jnp.where(x <= SRGB_LINEAR_KNEE, 12.92 * x, power)
-
-
-def materials_from_encoded(normal, diffuse, roughness, specular, sss):
-    """Stored encodings (DESIGN §3) to shader-ready Materials.
-
-    Args:
-        normal: [..., 3] normal encoded as `(n + 1)/2`; decoded as `safe_normalize(2x - 1)`.
-        diffuse: [..., 3] sRGB-encoded albedo; decoded to linear.
-        roughness: [..., 1], linear (unchanged).
-        specular: [..., 1], linear (unchanged).
-        sss: [..., 1], linear (unchanged).
-
-    Returns:
-        Materials with unit normals and linear albedo.
-    """
-    maps = {"normal": normal, "diffuse": diffuse, "roughness": roughness}
-    maps.update(specular=specular, sss=sss)
-    maps = {name: jnp.asarray(value) for name, value in maps.items()}
-    for name, value in maps.items():
-        channels = _MATERIAL_CHANNELS[name]
-        if value.ndim == 0 or value.shape[-1] != channels:
-            raise ValueError(
-                f"{name} must have {channels} channel(s) on its last axis, got shape {value.shape}"
-            )
-    return Materials(
-        normal=vec.safe_normalize(2.0 * maps["normal"] - 1.0),
-        diffuse=srgb_to_linear(maps["diffuse"]),
-        roughness=maps["roughness"],
-        specular=maps["specular"],
-        sss=maps["sss"],
-    )
 
 
 def _check_positive_int(value, name):
@@ -270,12 +185,4 @@ def render(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
     return total if lobes is None else jnp.stack(total, axis=-1)
 
 
-__all__ = [
-    "Materials",
-    "linear_to_srgb",
-    "materials_from_encoded",
-    "pixel_positions",
-    "render",
-    "shade",
-    "srgb_to_linear",
-]
+__all__ = ["pixel_positions", "render", "shade"]

@@ -7,45 +7,14 @@ diffuse-type maps are sRGB-encoded, the scalar maps are linear and DensePose sto
 
 import jax.numpy as jnp
 
+from hafmat_jax import schema
 from hafmat_jax.errors import InputError
 
-COMPONENTS: dict[str, int] = {
-    "image": 3,
-    "pnor": 3,
-    "densepose": 3,
-    "hm_normal": 3,
-    "hm_diffuse": 3,
-    "hm_roughness": 1,
-    "hm_specular": 1,
-    "hm_sss": 1,
-    "afhr_normal": 3,
-    "afhr_diffuse": 3,
-    "afhr_roughness": 1,
-    "afhr_specular": 1,
-}
-"""Component name -> channels, in the order the guidance encoder concatenates them (26 in all)."""
-
-ENCODINGS: dict[str, str] = {
-    "image": "srgb",
-    "pnor": "normal",
-    "densepose": "densepose",
-    "hm_normal": "normal",
-    "hm_diffuse": "srgb",
-    "hm_roughness": "linear",
-    "hm_specular": "linear",
-    "hm_sss": "linear",
-    "afhr_normal": "normal",
-    "afhr_diffuse": "srgb",
-    "afhr_roughness": "linear",
-    "afhr_specular": "linear",
-}
-"""How each component is stored: "normal" (n+1)/2, "srgb", "linear", or "densepose" (I/24, U, V)."""
-
-HM_COMPONENTS: tuple[str, ...] = tuple(name for name in COMPONENTS if name.startswith("hm_"))
-"""The five HumanMaterial prior maps (dropped by the w/o HM ablation)."""
-
-AFHR_COMPONENTS: tuple[str, ...] = tuple(name for name in COMPONENTS if name.startswith("afhr_"))
-"""The four AFHR prior maps (dropped by the w/o AFHR ablation)."""
+# The component list lives in the schema; these aliases keep `guidance.COMPONENTS` readable here.
+COMPONENTS = schema.GUIDANCE_COMPONENTS
+ENCODINGS = schema.GUIDANCE_ENCODINGS
+HM_COMPONENTS = schema.HM_COMPONENTS
+AFHR_COMPONENTS = schema.AFHR_COMPONENTS
 
 
 def check_names(names, argument: str = "components") -> tuple[str, ...]:

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from bsdf import vec
-from bsdf.render import Materials, materials_from_encoded
+from bsdf.maps import Materials, materials_from_encoded
 from hafmat_jax import dinov2, fusion, guidance, nn
 from hafmat_jax.config import NUM_BLOCKS, RESOLUTION_MULTIPLE, ModelConfig, group_count
 from hafmat_jax.errors import InputError

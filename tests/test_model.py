@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bsdf.render import srgb_to_linear
+from bsdf.srgb import srgb_to_linear
 from hafmat_jax import config, guidance, model
 from hafmat_jax.errors import InputError
 
