@@ -116,7 +116,26 @@ def save_params(path, params, config: dict | None = None) -> None:
             metadata = {CONFIG_KEY: json.dumps(config, sort_keys=True)}
         except TypeError as error:
             raise InputError(f"config for {path}: not JSON-serialisable ({error})") from None
-    payload = safetensors.numpy.save(tensors, metadata=metadata)
+    atomic_write(path, safetensors.numpy.save(tensors, metadata=metadata))
+
+
+def atomic_write(path, data: bytes | str) -> None:
+    """Writes a file so that readers see the old file or the whole new one, never a part.
+
+    The bytes go to a temporary file in the same folder, which is fsync'ed and renamed over `path`;
+    the folder is fsync'ed so the rename survives a crash. On any error (a full disk included) the
+    temporary file is removed and the old file, if any, is left as it was.
+
+    Args:
+        path: the file to write; its folder must exist.
+        data: the whole content (str is written as UTF-8).
+
+    Raises:
+        InputError: the folder does not exist.
+        OSError: the write failed (e.g. ENOSPC); nothing at `path` changed.
+    """
+    path = pathlib.Path(path)
+    payload = data.encode() if isinstance(data, str) else data
     folder = path.parent if str(path.parent) else pathlib.Path(".")
     if not folder.is_dir():
         raise InputError(f"{path}: folder {folder} does not exist")
