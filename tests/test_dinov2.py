@@ -1,4 +1,4 @@
-"""hafmat_jax.dinov2 against transformers' Dinov2Model (golden fixtures; live with torch).
+"""hafmat_jax.dinov2 and its converters (hafmat_jax.convert) against transformers' Dinov2Model.
 
 The small fixture model (dim 32, 2 blocks, 4 heads, a 4x4 base grid) is run at 56x56 (no
 interpolation), 70x42 and 84x84 (bicubic position-embedding interpolation); its weights are
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import safetensors.numpy
 
-from hafmat_jax import dinov2
+from hafmat_jax import convert, dinov2
 from hafmat_jax.errors import InputError
 
 SMALL = dinov2.DinoConfig(32, 2, 4, base_grid=4)
@@ -55,23 +55,23 @@ def _check_tokens(params, cases, cfg=SMALL):
 def test_hf_weights_match_transformers_fixture(small):
     hf, _, cases = small
     assert len(hf) == 5 + 18 * SMALL.depth + 2
-    _check_tokens(dinov2.from_hf_state_dict(hf, SMALL), cases)
+    _check_tokens(convert.from_hf_state_dict(hf, SMALL), cases)
 
 
 def test_hub_weights_give_the_same_tokens(small):
     hf, hub, cases = small
     assert len(hub) == 5 + 14 * SMALL.depth + 2
-    _check_tokens(dinov2.from_torch_hub_state_dict(hub, SMALL), cases)
+    _check_tokens(convert.from_torch_hub_state_dict(hub, SMALL), cases)
     # and "dinov2."-prefixed HF names (Dinov2ForImageClassification's backbone) are accepted
     prefixed = {f"dinov2.{name}": value for name, value in hf.items()}
-    from_hf = dinov2.from_hf_state_dict(prefixed, SMALL)
-    from_hub = dinov2.from_torch_hub_state_dict(hub, SMALL)
+    from_hf = convert.from_hf_state_dict(prefixed, SMALL)
+    from_hub = convert.from_torch_hub_state_dict(hub, SMALL)
     jax.tree_util.tree_map(np.testing.assert_array_equal, from_hf, from_hub)
 
 
 def test_patch_grid_is_the_token_grid(small):
     hf, _, cases = small
-    params = dinov2.from_hf_state_dict(hf, SMALL)
+    params = convert.from_hf_state_dict(hf, SMALL)
     images, tokens = cases["s70x42"]
     grid = dinov2.patch_grid(params, jnp.asarray(images), SMALL)
     assert grid.shape == (1, 5, 3, SMALL.dim)
@@ -90,7 +90,7 @@ def test_live_transformers_parity():
     arrays = tools.dinov2_case(seed=1234)
     hf = {k[len("hf.") :]: v for k, v in arrays.items() if k.startswith("hf.")}
     cases = {size: (arrays[f"{size}.images"], arrays[f"{size}.tokens"]) for size in SIZES}
-    _check_tokens(dinov2.from_hf_state_dict(hf, SMALL), cases)
+    _check_tokens(convert.from_hf_state_dict(hf, SMALL), cases)
     # the installed transformers still has exactly the recorded ViT-B/14 names and shapes
     keys = tools.vitb14_key_sets()
     recorded = json.loads((path.parents[1] / "tests/fixtures/dinov2_vitb14_keys.json").read_text())
@@ -124,25 +124,25 @@ def test_vitb14_name_sets_map_onto_the_init_params_tree(vitb_keys):
     assert len(vitb_keys["hf"]) == 223 and len(vitb_keys["hub"]) == 175
     expected = jax.eval_shape(lambda: dinov2.init_params(jax.random.key(0), dinov2.VITB14))
     expected_shapes = jax.tree_util.tree_map(lambda s: s.shape, expected)
-    for names, convert in (
-        (vitb_keys["hf"], dinov2.from_hf_state_dict),
-        (vitb_keys["hub"], dinov2.from_torch_hub_state_dict),
+    for names, converter in (
+        (vitb_keys["hf"], convert.from_hf_state_dict),
+        (vitb_keys["hub"], convert.from_torch_hub_state_dict),
     ):
         state = _dummy_state(names)
-        params = convert(state, dinov2.VITB14)
+        params = converter(state, dinov2.VITB14)
         assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(expected)
         shapes = jax.tree_util.tree_map(lambda leaf: leaf.shape, params)
         assert shapes == expected_shapes
         ids = _leaf_ids(params)
         used = set(ids.values())
         assert used == set(map(float, range(len(names)))), "every source weight is used"
-        if convert is dinov2.from_hf_state_dict:
+        if converter is convert.from_hf_state_dict:
             assert len(used) == len(ids), "HF names map one to one onto the leaves"
         else:  # only the fused qkv weight and bias fill three leaves each
             assert len(ids) - len(used) == 2 * 2 * dinov2.VITB14.depth
-        assert dinov2.infer_config(state) == dinov2.VITB14
+        assert convert.infer_config(state) == dinov2.VITB14
 
-    hf_ids = _leaf_ids(dinov2.from_hf_state_dict(_dummy_state(vitb_keys["hf"]), dinov2.VITB14))
+    hf_ids = _leaf_ids(convert.from_hf_state_dict(_dummy_state(vitb_keys["hf"]), dinov2.VITB14))
     hf_sorted = sorted(vitb_keys["hf"])
     assert hf_sorted[int(hf_ids["blocks/3/attn/k/w"])] == "encoder.layer.3.attention.k_proj.weight"
     assert hf_sorted[int(hf_ids["pos_embed"])] == "embeddings.position_embeddings"
@@ -152,16 +152,16 @@ def test_converters_reject_missing_unexpected_and_misshaped_weights(vitb_keys):
     hf = _dummy_state(vitb_keys["hf"])
     missing = {k: v for k, v in hf.items() if k != "encoder.layer.7.mlp.fc2.bias"}
     with pytest.raises(InputError, match=r"encoder\.layer\.7\.mlp\.fc2\.bias"):
-        dinov2.from_hf_state_dict(missing, dinov2.VITB14)
+        convert.from_hf_state_dict(missing, dinov2.VITB14)
     with pytest.raises(InputError, match=r"classifier\.weight"):
-        dinov2.from_hf_state_dict({**hf, "classifier.weight": np.zeros((2, 2))}, dinov2.VITB14)
+        convert.from_hf_state_dict({**hf, "classifier.weight": np.zeros((2, 2))}, dinov2.VITB14)
     bad_shape = {**hf, "layernorm.bias": np.zeros(767, np.float32)}
     with pytest.raises(InputError, match=r"layernorm\.bias.*\(767,\)"):
-        dinov2.from_hf_state_dict(bad_shape, dinov2.VITB14)
+        convert.from_hf_state_dict(bad_shape, dinov2.VITB14)
 
     hub = _dummy_state(vitb_keys["hub"])
     with pytest.raises(InputError, match="register_tokens"):
-        dinov2.from_torch_hub_state_dict({**hub, "register_tokens": np.zeros((1, 4, 768))})
+        convert.from_torch_hub_state_dict({**hub, "register_tokens": np.zeros((1, 4, 768))})
     # a ViT-L-shaped file (24 blocks of width 1024) is not accepted as ViT-B
     widths = {768: 1024, 3 * 768: 3 * 1024, 4 * 768: 4 * 1024}
     vitl = {}
@@ -173,8 +173,8 @@ def test_converters_reject_missing_unexpected_and_misshaped_weights(vitb_keys):
             vitl[renamed] = [widths.get(size, size) for size in shape]
     vitl_state = _dummy_state(vitl)
     with pytest.raises(InputError, match=r"unexpected|shape"):
-        dinov2.from_torch_hub_state_dict(vitl_state, dinov2.VITB14)
-    assert dinov2.infer_config(vitl_state) == dinov2.DinoConfig(1024, 24, 16)
+        convert.from_torch_hub_state_dict(vitl_state, dinov2.VITB14)
+    assert convert.infer_config(vitl_state) == dinov2.DinoConfig(1024, 24, 16)
 
 
 def test_convert_file_and_load_converted_round_trip(small, tmp_path):
@@ -183,21 +183,21 @@ def test_convert_file_and_load_converted_round_trip(small, tmp_path):
         source = tmp_path / f"{layout}.safetensors"
         safetensors.numpy.save_file({k: np.ascontiguousarray(v) for k, v in state.items()}, source)
         target = tmp_path / f"{layout}_converted.safetensors"
-        cfg = dinov2.convert_file(source, target, heads=SMALL.heads)
+        cfg = convert.convert_file(source, target, heads=SMALL.heads)
         assert cfg == SMALL
-        params, loaded_cfg = dinov2.load_converted(target)
+        params, loaded_cfg = convert.load_converted(target)
         assert loaded_cfg == SMALL
         _check_tokens(params, {"s70x42": cases["s70x42"]})
     # without heads, a width that is not a multiple of DinoV2's 64-wide heads is refused
     with pytest.raises(InputError, match="64-wide"):
-        dinov2.convert_file(tmp_path / "hub.safetensors", tmp_path / "x.safetensors")
+        convert.convert_file(tmp_path / "hub.safetensors", tmp_path / "x.safetensors")
     with pytest.raises(InputError, match="no such file"):
-        dinov2.convert_file(tmp_path / "absent.safetensors", tmp_path / "x.safetensors")
+        convert.convert_file(tmp_path / "absent.safetensors", tmp_path / "x.safetensors")
     (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file")
     with pytest.raises(InputError, match="junk"):
-        dinov2.convert_file(tmp_path / "junk.safetensors", tmp_path / "x.safetensors")
+        convert.convert_file(tmp_path / "junk.safetensors", tmp_path / "x.safetensors")
     with pytest.raises(InputError, match="dinov2"):
-        dinov2.load_converted(tmp_path / "hf.safetensors")  # an unconverted file has no config
+        convert.load_converted(tmp_path / "hf.safetensors")  # an unconverted file has no config
 
 
 def test_init_apply_shapes_and_input_checks():
