@@ -13,10 +13,10 @@ import pathlib
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
-from skimage.metrics import peak_signal_noise_ratio
 
 import bsdf
 from hafmat_jax.errors import InputError
+from hafmat_jax.metrics import PSNR_CAP, masked_psnr  # noqa: F401  (PSNR_CAP: part of this API)
 from hafmat_jax.relight import RELIT_CONDITIONS, render_srgb
 
 #: Material columns of Table 1 -> the map they score.
@@ -25,30 +25,6 @@ MATERIAL_COLUMNS = {"N": "normal", "D": "diffuse", "R": "roughness", "S": "specu
 RELIT_COLUMNS = {column: f"relit_{name}" for name, column in RELIT_CONDITIONS.items()}
 SUMMARY_COLUMNS = ("Mean Material", "Mean Relit", "Total")
 COLUMNS = (*MATERIAL_COLUMNS, *RELIT_COLUMNS, *SUMMARY_COLUMNS)
-
-#: PSNR of identical images is infinite; cap it so means stay finite (MSE floor 1e-10).
-PSNR_CAP = 100.0
-
-
-def masked_psnr(reference: np.ndarray, estimate: np.ndarray, mask: np.ndarray) -> float:
-    """PSNR in dB over the masked pixels of two [0, 1] images (data range 1), capped at PSNR_CAP.
-
-    Args:
-      reference: [H, W, C] ground truth.
-      estimate: [H, W, C] prediction.
-      mask: [H, W, 1] or [H, W]; pixels with mask > 0.5 count.
-
-    Returns:
-      The PSNR of the masked pixels.
-    """
-    inside = np.asarray(mask).reshape(mask.shape[0], mask.shape[1]) > 0.5
-    if not inside.any():
-        raise InputError("masked PSNR of an empty mask")
-    ref = np.clip(np.asarray(reference, np.float64)[inside], 0.0, 1.0)
-    est = np.clip(np.asarray(estimate, np.float64)[inside], 0.0, 1.0)
-    if np.array_equal(ref, est):
-        return PSNR_CAP
-    return min(PSNR_CAP, float(peak_signal_noise_ratio(ref, est, data_range=1.0)))
 
 
 def relit_predictions(maps: Mapping[str, np.ndarray], mask, lights: Mapping[str, object]):
