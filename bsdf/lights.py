@@ -51,11 +51,32 @@ def _check_radius(radius):
         raise ValueError(f"radius must be a positive finite number, got {radius!r}")
 
 
-def fibonacci_hemisphere(num):
-    """Fibonacci directions on the camera-facing hemisphere (DESIGN §4, the eq. 11 rig).
+def fibonacci_directions(num, hemisphere=False):
+    """Fibonacci spiral directions about +z, near-uniform in solid angle (DESIGN §4).
 
-    `z_k = 1 - (k + 0.5)/num`, `phi_k = k pi (3 - sqrt 5)`,
-    `u_k = (sqrt(1 - z_k^2) cos phi_k, sqrt(1 - z_k^2) sin phi_k, z_k)`.
+    `z_k = 1 - s (k + 0.5)/num` with `s = 1` on the hemisphere z > 0 and `s = 2` on the whole
+    sphere, `phi_k = k pi (3 - sqrt 5)` (the golden angle),
+    `u_k = (sqrt(1 - z_k^2) cos phi_k, sqrt(1 - z_k^2) sin phi_k, z_k)`. Each direction covers
+    `2 pi / num` (hemisphere) or `4 pi / num` (sphere) steradians.
+
+    Args:
+        num: number of directions (a positive int).
+        hemisphere: True: the camera-facing hemisphere z > 0; False: the whole sphere.
+
+    Returns:
+        [num, 3] float64 NumPy array of unit vectors.
+    """
+    if isinstance(num, bool) or not isinstance(num, int | np.integer) or num < 1:
+        raise ValueError(f"num must be a positive integer, got {num!r}")
+    k = np.arange(num, dtype=np.float64)
+    z = 1.0 - (1.0 if hemisphere else 2.0) * (k + 0.5) / num
+    phi = k * math.pi * (3.0 - math.sqrt(5.0))
+    ring = np.sqrt(1.0 - z * z)
+    return np.stack([ring * np.cos(phi), ring * np.sin(phi), z], axis=-1)
+
+
+def fibonacci_hemisphere(num):
+    """The eq. 11 rig's directions: `fibonacci_directions(num, hemisphere=True)` (DESIGN §4).
 
     Args:
         num: number of directions (a positive int).
@@ -63,13 +84,24 @@ def fibonacci_hemisphere(num):
     Returns:
         [num, 3] float64 NumPy array of unit vectors with z > 0.
     """
-    if isinstance(num, bool) or not isinstance(num, int | np.integer) or num < 1:
-        raise ValueError(f"num must be a positive integer, got {num!r}")
-    k = np.arange(num, dtype=np.float64)
-    z = 1.0 - (k + 0.5) / num
-    phi = k * math.pi * (3.0 - math.sqrt(5.0))
-    ring = np.sqrt(1.0 - z * z)
-    return np.stack([ring * np.cos(phi), ring * np.sin(phi), z], axis=-1)
+    return fibonacci_directions(num, hemisphere=True)
+
+
+def fibonacci_sphere(num):
+    """`fibonacci_directions(num)` with its pole turned from z to y: the spiral about +y.
+
+    The poles then sit at the environment maps' zenith and nadir (DESIGN §3) and the rings run
+    along the horizon. The axes are cycled, `(x, y, z) <- (y, z, x)` of the +z spiral, so
+    `y_k = 1 - 2(k + 0.5)/num`, `x_k = sqrt(1 - y_k^2) sin phi_k`,
+    `z_k = sqrt(1 - y_k^2) cos phi_k`.
+
+    Args:
+        num: number of directions (a positive int).
+
+    Returns:
+        [num, 3] float64 NumPy array of unit vectors, each covering `4 pi / num` steradians.
+    """
+    return fibonacci_directions(num)[:, [1, 2, 0]]
 
 
 def hemisphere_rig(num=37, radius=DEFAULT_RADIUS):

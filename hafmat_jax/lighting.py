@@ -1,18 +1,18 @@
-"""Light estimation of a photo from predicted materials, and test-time refinement (optimistix).
+"""Light estimation of a photo from predicted materials (optimistix), and its exports.
 
 A photo has no ground truth, but the predicted materials can be checked against it: fit the light
 that best re-renders the photo from the materials (`estimate`), then compare the re-render with the
-photo (its masked PSNR is the self-consistency score). `refine` then nudges the maps through a few
-low-dimensional corrections that lower the re-render error under that light, while a prior keeps
-them near the network's output.
+photo (its masked PSNR, `hafmat_jax.metrics.masked_psnr`, is the self-consistency score). The
+light is exported as a small equirect map (`light_to_envmap`) or JSON (`light_to_json`);
+`hafmat_jax.refine` then corrects the maps under it (test-time refinement).
 
 Light models (both expressed in camera space, DESIGN §3, and both rendered with the whole `bsdf`
 BSDF, diffuse, subsurface and specular):
 
 - `"sh9"`: radiance `L(w) = sum_k c_k Y_k(w)` with [9, 3] coefficients `c` in `bsdf.sh9_basis`
   order. The shading integral of eq. 12 is a fixed quadrature over `num_samples` Fibonacci
-  directions on the sphere, each weighted by its solid angle `4 pi / num_samples`; the render is
-  linear in `c`, so the fit is a linear least-squares problem.
+  directions on the sphere (`bsdf.lights.fibonacci_sphere`), each weighted by its solid angle
+  `4 pi / num_samples`; the render is linear in `c`, so the fit is a linear least-squares problem.
 - `"dirs"`: `num_dirs` fixed directional lights on a Fibonacci sphere with non-negative RGB
   intensities, `softplus(raw)` of the solver's unknowns (a smooth map, so no light gets stuck at
   the zero-gradient point a squaring parameterisation has).
@@ -27,7 +27,6 @@ from __future__ import annotations
 import functools
 import math
 import numbers
-from collections.abc import Mapping
 from typing import NamedTuple
 
 import jax
@@ -37,24 +36,22 @@ import optimistix as optx
 
 import bsdf
 from bsdf import envmap as envmap_lib
+from bsdf.lights import fibonacci_sphere
 from hafmat_jax.errors import InputError
+from hafmat_jax.metrics import masked_psnr
+from hafmat_jax.schema import MAP_CHANNELS
 
 MODELS = ("sh9", "dirs")
 DEFAULT_NUM_DIRS = 32
 DEFAULT_NUM_SAMPLES = 256
 DEFAULT_MAX_STEPS = 64
-DEFAULT_PRIOR_WEIGHT = 1e-3
 # Weight of the "dirs" model's ridge on its raw parameters (see `_fit`), against a data term whose
 # squares are averaged over pixels: small enough to bias a lit light by ~1e-4 of its value.
 DIRS_RIDGE = 1e-7
-PSNR_CAP = 100.0
-MAP_NAMES = ("normal", "diffuse", "roughness", "specular", "sss")
 
 # Photo pixels this close to 1 in any channel are clipped highlights: their linear value is
 # unknown, so they are left out of the light fit (they still count in the PSNR).
 SATURATED = 0.999
-# Keeps the logit of a [0, 1] map finite where the network outputs exactly 0 or 1.
-_LOGIT_EPS = 1e-4
 _VIEW = (0.0, 0.0, 1.0)
 
 
@@ -88,55 +85,8 @@ class Estimate(NamedTuple):
     num_steps: jnp.ndarray
 
 
-class Refinement(NamedTuple):
-    """Test-time refinement of the maps under an estimated light.
-
-    Attributes:
-        refined: the corrected maps, in the form given to `refine` (Materials or stored encodings).
-        materials: the corrected shader-ready Materials ([H, W, C] leaves).
-        render_before: [H, W, 3] sRGB re-render of the uncorrected maps, zero outside the mask.
-        render_after: [H, W, 3] sRGB re-render of the corrected maps.
-        psnr_before: masked PSNR (dB) against the photo before refinement.
-        psnr_after: after.
-        corrections: {"albedo": [6, 3] log-gain polynomial coefficients over (1, x, y, x^2, xy,
-            y^2), "roughness", "specular", "sss": scalar logit shifts}.
-        success: bool, the solver converged or used up its `steps` (a normal stop here).
-        result: the optimistix RESULTS item.
-        message: "" on success, else the solver's message.
-        num_steps: solver steps taken.
-    """
-
-    refined: object
-    materials: bsdf.Materials
-    render_before: jnp.ndarray
-    render_after: jnp.ndarray
-    psnr_before: jnp.ndarray
-    psnr_after: jnp.ndarray
-    corrections: dict
-    success: jnp.ndarray
-    result: optx.RESULTS
-    message: str
-    num_steps: jnp.ndarray
-
-
 # --------------------------------------------------------------------------------------------
-# Fixed direction sets and the light models
-
-
-def fibonacci_sphere(num):
-    """Fibonacci directions over the whole sphere, `y_k = 1 - 2(k + 0.5)/num`.
-
-    Args:
-        num: number of directions (a positive int).
-
-    Returns:
-        [num, 3] float64 NumPy unit vectors, near-uniform in solid angle (each covers 4 pi / num).
-    """
-    k = np.arange(num, dtype=np.float64)
-    y = 1.0 - 2.0 * (k + 0.5) / num
-    phi = k * math.pi * (3.0 - math.sqrt(5.0))
-    ring = np.sqrt(1.0 - y * y)
-    return np.stack([ring * np.sin(phi), y, ring * np.cos(phi)], axis=-1)
+# The light models
 
 
 def _transport(materials, direction, brdf):
@@ -238,7 +188,7 @@ def estimate_lights(estimate):
 
 
 # --------------------------------------------------------------------------------------------
-# Input checks and small helpers
+# Input checks and solver helpers (shared with hafmat_jax.refine)
 
 
 def _concrete(x):
@@ -261,11 +211,15 @@ def _squeeze_batch(array, name, channels):
     return array
 
 
-def _check_materials(materials):
+def check_materials(materials):
+    """Materials as [H, W, C] leaves of one size and one float dtype, or an InputError.
+
+    A [1, H, W, C] batch is squeezed; the error names the bad map.
+    """
     if not isinstance(materials, bsdf.Materials):
         raise InputError(f"materials must be bsdf.Materials, got {type(materials).__name__}")
     leaves = {}
-    for name, channels in zip(MAP_NAMES, (3, 3, 1, 1, 1)):
+    for name, channels in MAP_CHANNELS.items():
         leaves[name] = _squeeze_batch(getattr(materials, name), f"materials.{name}", channels)
     shapes = {leaf.shape[:2] for leaf in leaves.values()}
     if len(shapes) != 1:
@@ -274,7 +228,12 @@ def _check_materials(materials):
     return bsdf.Materials(**{k: v.astype(dtype) for k, v in leaves.items()})
 
 
-def _check_photo_and_mask(photo, mask, size):
+def check_photo_and_mask(photo, mask, size):
+    """The photo as [H, W, 3] and the mask as [H, W, 1], both of the materials' `size` (H, W).
+
+    Outside jit the values are checked too: an empty mask, or a photo that is non-finite, outside
+    [0, 1] or black inside the mask, is an InputError.
+    """
     photo = _squeeze_batch(photo, "photo", 3)
     mask = _squeeze_batch(mask, "mask", 1)
     for name, array in (("photo", photo), ("mask", mask)):
@@ -297,27 +256,11 @@ def _check_photo_and_mask(photo, mask, size):
     return photo, mask
 
 
-def _check_int(value, name, minimum=1):
+def check_int(value, name, minimum=1):
+    """`value` as an int, or an InputError naming the argument when it is no integer >= minimum."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
         raise InputError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
-
-
-def masked_psnr(reference, rendered, mask):
-    """PSNR (dB) over pixels with mask > 0.5 of two [0, 1] images, capped at PSNR_CAP (jit-able).
-
-    Args:
-        reference: [H, W, 3] photo.
-        rendered: [H, W, 3] re-render.
-        mask: [H, W, 1].
-
-    Returns:
-        scalar PSNR; the same reading as train.evaluate.masked_psnr (DESIGN §8).
-    """
-    inside = (mask > 0.5).astype(reference.dtype)
-    error = jnp.clip(reference, 0.0, 1.0) - jnp.clip(rendered, 0.0, 1.0)
-    mse = jnp.sum(inside * error**2) / jnp.maximum(3.0 * jnp.sum(inside), 1.0)
-    return jnp.minimum(-10.0 * jnp.log10(jnp.maximum(mse, 10.0 ** (-PSNR_CAP / 10.0))), PSNR_CAP)
 
 
 def _fit_weights(photo, mask):
@@ -331,14 +274,18 @@ def _inverse_softplus(x):
     return x + jnp.log(-jnp.expm1(-x))
 
 
-def _tolerance(dtype):
-    return float(np.sqrt(np.finfo(dtype).eps))
+def levenberg_marquardt(dtype):
+    """The Levenberg-Marquardt solver of the fits, relative and absolute tolerance sqrt(eps)."""
+    tolerance = float(np.sqrt(np.finfo(dtype).eps))
+    return optx.LevenbergMarquardt(rtol=tolerance, atol=tolerance)
 
 
-def _message(result):
-    """'' for success, else the solver's message (outside jit only)."""
+def solver_message(result, normal_stops=(optx.RESULTS.successful,)):
+    """'' when `result` is one of `normal_stops` (or traced), else the solver's message."""
     try:
-        return "" if bool(result == optx.RESULTS.successful) else optx.RESULTS[result]
+        if any(bool(result == stop) for stop in normal_stops):
+            return ""
+        return optx.RESULTS[result]
     except jax.errors.ConcretizationTypeError:
         return ""
 
@@ -399,8 +346,7 @@ def _fit(materials, photo, mask, *, model, num_dirs, num_samples, brdf, max_step
         # a finite raw value instead of drifting toward -inf, so the solver can converge.
         return jnp.concatenate([data, math.sqrt(DIRS_RIDGE) * (y - y0).reshape(-1)])
 
-    tolerance = _tolerance(dtype)
-    solver = optx.LevenbergMarquardt(rtol=tolerance, atol=tolerance)
+    solver = levenberg_marquardt(dtype)
     sol = optx.least_squares(
         residuals, solver, y0, (renders, target, weights), max_steps=max_steps, throw=False
     )
@@ -448,11 +394,11 @@ def estimate(
     """
     if model not in MODELS:
         raise InputError(f"model must be one of {MODELS}, got {model!r}")
-    num_dirs = _check_int(num_dirs, "num_dirs")
-    num_samples = _check_int(num_samples, "num_samples")
-    max_steps = _check_int(max_steps, "max_steps")
-    materials = _check_materials(materials)
-    photo, mask = _check_photo_and_mask(photo, mask, materials.normal.shape[:2])
+    num_dirs = check_int(num_dirs, "num_dirs")
+    num_samples = check_int(num_samples, "num_samples")
+    max_steps = check_int(max_steps, "max_steps")
+    materials = check_materials(materials)
+    photo, mask = check_photo_and_mask(photo, mask, materials.normal.shape[:2])
     dtype = materials.normal.dtype
     light, directions, render, psnr, albedo_mean, (result, num_steps) = _fit(
         materials,
@@ -474,7 +420,7 @@ def estimate(
         albedo_mean=albedo_mean,
         success=result == optx.RESULTS.successful,
         result=result,
-        message=_message(result),
+        message=solver_message(result),
         num_steps=num_steps,
     )
 
@@ -497,7 +443,7 @@ def light_to_envmap(estimate, height=32):
     Returns:
         [H, 2H, 3] float32 NumPy linear radiance.
     """
-    height = _check_int(height, "height")
+    height = check_int(height, "height")
     directions = np.asarray(bsdf.envmap_directions(height, 2 * height), np.float64)
     if estimate.model == "sh9":
         basis = np.asarray(envmap_lib.sh9_basis(jnp.asarray(directions)), np.float64)
@@ -543,176 +489,14 @@ def light_to_json(estimate):
     return entry
 
 
-# --------------------------------------------------------------------------------------------
-# refine
+def __getattr__(name):
+    # The refinement moved to hafmat_jax.refine, which imports this module: a plain re-export
+    # would be an import cycle. Kept for callers of the old path (hafmat_jax/predict.py).
+    if name in ("refine", "apply_corrections"):
+        from hafmat_jax import refine as refinement
 
-
-def _logit(x):
-    x = jnp.clip(x, _LOGIT_EPS, 1.0 - _LOGIT_EPS)
-    return jnp.log(x) - jnp.log1p(-x)
-
-
-def albedo_field_basis(height, width, dtype=jnp.float32):
-    """The low-frequency albedo correction's basis over the image: (1, x, y, x^2, xy, y^2).
-
-    Args:
-        height: H.
-        width: W.
-        dtype: float dtype.
-
-    Returns:
-        [H, W, 6] with x, y the pixel positions of DESIGN §3 (in [-1, 1]).
-    """
-    positions = bsdf.pixel_positions(height, width).astype(dtype)
-    x, y = positions[..., 0], positions[..., 1]
-    return jnp.stack([jnp.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
-
-
-def apply_corrections(materials, corrections):
-    """Corrected materials: albedo times `exp(field)`, logit shifts of roughness/specular/sss.
-
-    Args:
-        materials: Materials with [H, W, C] leaves.
-        corrections: dict as in `Refinement.corrections` (all zeros: no change).
-
-    Returns:
-        Materials with the same shapes.
-    """
-    height, width = materials.normal.shape[:2]
-    basis = albedo_field_basis(height, width, materials.diffuse.dtype)
-    gain = jnp.exp(basis @ corrections["albedo"])  # [H, W, 3]
-    shifted = {
-        name: jax.nn.sigmoid(_logit(getattr(materials, name)) + corrections[name])
-        for name in ("roughness", "specular", "sss")
-    }
-    return materials._replace(diffuse=jnp.clip(materials.diffuse * gain, 0.0, 1.0), **shifted)
-
-
-@functools.partial(jax.jit, static_argnames=("brdf", "steps"))
-def _refine(materials, photo, mask, lights, prior_weight, *, brdf, steps):
-    dtype = photo.dtype
-    inside = (mask > 0.5).astype(dtype)
-    data_weight = jnp.sqrt(inside / jnp.maximum(3.0 * jnp.sum(inside), 1.0))
-
-    def rendered(corrections):
-        corrected = apply_corrections(materials, corrections)
-        return bsdf.linear_to_srgb(bsdf.render(corrected, lights, brdf=brdf)) * (mask > 0.5)
-
-    def residuals(corrections, args):
-        photo, prior_weight = args
-        data = (data_weight * (rendered(corrections) - photo)).reshape(-1)
-        prior = jnp.sqrt(prior_weight) * jnp.concatenate(
-            [jnp.ravel(leaf) for leaf in jax.tree_util.tree_leaves(corrections)]
-        )
-        return jnp.concatenate([data, prior])
-
-    zero = {
-        "albedo": jnp.zeros((6, 3), dtype),
-        "roughness": jnp.zeros((), dtype),
-        "specular": jnp.zeros((), dtype),
-        "sss": jnp.zeros((), dtype),
-    }
-    tolerance = _tolerance(dtype)
-    solver = optx.LevenbergMarquardt(rtol=tolerance, atol=tolerance)
-    sol = optx.least_squares(
-        residuals, solver, zero, (photo, prior_weight), max_steps=steps, throw=False
-    )
-    before, after = rendered(zero), rendered(sol.value)
-    psnrs = masked_psnr(photo, before, mask), masked_psnr(photo, after, mask)
-    outcome = (sol.value, sol.result, sol.stats["num_steps"])
-    return outcome, apply_corrections(materials, sol.value), before, after, psnrs
-
-
-def refine(
-    materials_or_maps,
-    photo,
-    mask,
-    estimate,
-    *,
-    steps=20,
-    prior_weight=DEFAULT_PRIOR_WEIGHT,
-    brdf=bsdf.hafmat_bsdf,
-):
-    """Test-time refinement: low-dimensional map corrections that lower the re-render error.
-
-    Under the estimated light (held fixed, so the gauge of `estimate` stands), Levenberg-Marquardt
-    minimises the masked sRGB MSE of the re-render against the photo plus
-    `prior_weight * |corrections|^2`, the prior added as extra residuals. The corrections are a
-    low-frequency albedo gain `exp(a . (1, x, y, x^2, xy, y^2))` per channel (18 numbers) and
-    logit shifts of roughness, specular and sss (3 numbers). The solver starts at zero
-    corrections and accepts only steps that lower the objective, so the PSNR cannot drop.
-
-    Args:
-        materials_or_maps: bsdf.Materials ([H, W, C] or [1, H, W, C] leaves) or a mapping of the
-            five stored-encoding maps (DESIGN §3: normal (n+1)/2, sRGB diffuse, ...).
-        photo: [H, W, 3] sRGB in [0, 1].
-        mask: [H, W, 1].
-        estimate: the Estimate of `estimate` for these materials and photo.
-        steps: Levenberg-Marquardt steps at most.
-        prior_weight: weight of the prior (>= 0): larger keeps the maps nearer the input.
-        brdf: the BSDF.
-
-    Returns:
-        Refinement; `refined` has the input's form (stored encodings for maps).
-
-    Raises:
-        InputError: bad shapes or arguments, as for `estimate`.
-    """
-    is_maps = isinstance(materials_or_maps, Mapping)
-    if is_maps:
-        missing = [name for name in MAP_NAMES if name not in materials_or_maps]
-        if missing:
-            raise InputError(f"maps lack {', '.join(missing)}")
-        try:
-            materials = bsdf.materials_from_encoded(
-                *(jnp.asarray(materials_or_maps[name], jnp.float32) for name in MAP_NAMES)
-            )
-        except ValueError as error:
-            raise InputError(f"maps: {error}") from None
-    else:
-        materials = materials_or_maps
-    if not isinstance(estimate, Estimate):
-        raise InputError(f"estimate must be an Estimate, got {type(estimate).__name__}")
-    steps = _check_int(steps, "steps")
-    if not (isinstance(prior_weight, numbers.Real) and 0.0 <= prior_weight < math.inf):
-        raise InputError(f"prior_weight must be a finite number >= 0, got {prior_weight!r}")
-    materials = _check_materials(materials)
-    photo, mask = _check_photo_and_mask(photo, mask, materials.normal.shape[:2])
-    dtype = materials.normal.dtype
-    lights = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), estimate_lights(estimate))
-    outcome, refined_materials, before, after, (psnr_before, psnr_after) = _refine(
-        materials,
-        photo.astype(dtype),
-        mask.astype(dtype),
-        lights,
-        jnp.asarray(prior_weight, dtype),
-        brdf=brdf,
-        steps=steps,
-    )
-    corrections, result, num_steps = outcome
-    stopped_normally = (result == optx.RESULTS.successful) | (
-        result == optx.RESULTS.nonlinear_max_steps_reached
-    )
-    refined = refined_materials
-    if is_maps:
-        refined = dict(materials_or_maps)
-        refined["diffuse"] = bsdf.linear_to_srgb(refined_materials.diffuse)
-        for name in ("roughness", "specular", "sss"):
-            refined[name] = getattr(refined_materials, name)
-        refined = {name: np.asarray(value) for name, value in refined.items()}
-    return Refinement(
-        refined=refined,
-        materials=refined_materials,
-        render_before=before,
-        render_after=after,
-        psnr_before=psnr_before,
-        psnr_after=psnr_after,
-        corrections=corrections,
-        success=stopped_normally,
-        result=result,
-        message="" if bool(_concrete(stopped_normally)) else _message(result),
-        num_steps=num_steps,
-    )
+        return getattr(refinement, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 __all__ = [
@@ -720,17 +504,11 @@ __all__ = [
     "DEFAULT_NUM_SAMPLES",
     "MODELS",
     "Estimate",
-    "Refinement",
-    "albedo_field_basis",
-    "apply_corrections",
     "dirs_renders",
     "estimate",
     "estimate_lights",
-    "fibonacci_sphere",
     "light_to_envmap",
     "light_to_json",
-    "masked_psnr",
-    "refine",
     "render_sh9",
     "sh9_basis_renders",
     "sh9_lights",

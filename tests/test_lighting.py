@@ -1,8 +1,10 @@
-"""Light estimation and test-time refinement (hafmat_jax.lighting).
+"""Light estimation (hafmat_jax.lighting), test-time refinement (hafmat_jax.refine) and the
+Fibonacci directions they and the training rig share (bsdf.lights).
 
 References are independent of the fit: the known light that made a synthetic photo, the SH
-irradiance of Ramamoorthi & Hanrahan (bsdf.sh9_irradiance), scipy's NNLS, and a photo rendered by
-importance sampling a real vendored HDRI (bsdf.envmap_lights), a different light model.
+irradiance of Ramamoorthi & Hanrahan (bsdf.sh9_irradiance), scipy's NNLS, a photo rendered by
+importance sampling a real vendored HDRI (bsdf.envmap_lights), a different light model, and the
+closed form of DESIGN §4 for the directions.
 """
 
 import json
@@ -16,8 +18,10 @@ from conftest import ROOT
 from scipy.optimize import nnls
 
 import bsdf
+from bsdf import lights
 from hafmat_jax import io, lighting
 from hafmat_jax.errors import InputError
+from hafmat_jax.refine import apply_corrections, refine, zero_corrections
 
 HDRI = ROOT / "assets" / "hdri" / "blender" / "courtyard.exr"
 
@@ -112,7 +116,7 @@ def test_refine_does_not_lower_psnr(hdri_case):
     materials, photo, mask, estimate = hdri_case
     # Perturb the albedo so there is something to correct.
     darker = materials._replace(diffuse=materials.diffuse * 0.8)
-    refinement = lighting.refine(darker, photo, mask, estimate, steps=4)
+    refinement = refine(darker, photo, mask, estimate, steps=4)
     assert bool(refinement.success), refinement.message
     assert float(refinement.psnr_after) >= float(refinement.psnr_before)
     assert float(refinement.psnr_after) > float(refinement.psnr_before) + 1.0
@@ -129,8 +133,9 @@ def test_refine_keeps_the_maps_form(hdri_case):
         "specular": np.asarray(materials.specular),
         "sss": np.asarray(materials.sss),
     }
-    refinement = lighting.refine(maps, photo, mask, estimate, steps=4, prior_weight=1e6)
+    refinement = refine(maps, photo, mask, estimate, steps=4, prior_weight=1e6)
     assert set(refinement.refined) == set(maps)
+    np.testing.assert_array_equal(refinement.refined["normal"], maps["normal"])  # not corrected
     # A huge prior keeps the maps where they were.
     np.testing.assert_allclose(refinement.refined["diffuse"], maps["diffuse"], atol=1e-3)
     assert float(refinement.psnr_after) >= float(refinement.psnr_before)
@@ -142,6 +147,7 @@ def test_dirs_objective_matches_nnls(x64):
     estimate = lighting.estimate(materials, photo, mask, model="dirs", num_dirs=8)
     light = np.asarray(estimate.light)
     assert light.shape == (8, 3) and np.all(light >= 0.0)
+    np.testing.assert_array_equal(estimate.directions, lights.fibonacci_sphere(8))
     # The same weighted least squares, solved by scipy's active-set NNLS.
     weights = np.sqrt(np.asarray(lighting._fit_weights(photo, mask)))
     renders = np.asarray(lighting.dirs_renders(materials, estimate.directions)) * weights
@@ -211,3 +217,58 @@ def test_bad_inputs_raise_input_error():
         lighting.estimate(materials, photo * 3.0, mask)
     with pytest.raises(InputError, match="num_dirs"):
         lighting.estimate(materials, photo, mask, model="dirs", num_dirs=0)
+
+
+def test_zero_corrections_change_nothing_and_the_old_path_still_works():
+    materials, _ = sphere(8)
+    same = apply_corrections(materials, zero_corrections())
+    np.testing.assert_array_equal(same.diffuse, materials.diffuse)
+    np.testing.assert_array_equal(same.normal, materials.normal)
+    for name in ("roughness", "specular", "sss"):  # through logit and sigmoid
+        np.testing.assert_allclose(getattr(same, name), getattr(materials, name), rtol=1e-5)
+    # hafmat_jax/predict.py still calls the refinement through lighting
+    assert lighting.refine is refine and lighting.apply_corrections is apply_corrections
+
+
+# --------------------------------------------------------------------------------------------
+# The Fibonacci directions (bsdf.lights), against DESIGN §4's closed form
+
+
+def _closed_form(num, hemisphere):
+    """DESIGN §4 term by term in scalar math: z_k, phi_k, u_k (s = 1 hemisphere, 2 sphere)."""
+    rows = []
+    for k in range(num):
+        z = 1.0 - (1.0 if hemisphere else 2.0) * (k + 0.5) / num
+        phi = k * math.pi * (3.0 - math.sqrt(5.0))
+        ring = math.sqrt(1.0 - z * z)
+        rows.append((ring * math.cos(phi), ring * math.sin(phi), z))
+    return np.array(rows)
+
+
+@pytest.mark.parametrize("num, hemisphere", [(1, True), (37, True), (5, False), (256, False)])
+def test_fibonacci_directions_match_the_closed_form(num, hemisphere):
+    directions = lights.fibonacci_directions(num, hemisphere=hemisphere)
+    assert directions.shape == (num, 3) and directions.dtype == np.float64
+    np.testing.assert_allclose(directions, _closed_form(num, hemisphere), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(np.linalg.norm(directions, axis=-1), 1.0, rtol=1e-14)
+    # equal steps in z: every direction covers the same solid angle (Archimedes)
+    np.testing.assert_allclose(np.diff(directions[:, 2]), -(1 if hemisphere else 2) / num)
+    if hemisphere:
+        assert np.all(directions[:, 2] > 0.0)
+
+
+def test_rig_and_fit_directions_come_from_the_one_generator():
+    rig = lights.fibonacci_hemisphere(37)
+    np.testing.assert_array_equal(rig, lights.fibonacci_directions(37, hemisphere=True))
+    position = np.asarray(bsdf.hemisphere_rig(37, radius=3.0).position)
+    np.testing.assert_allclose(position, 3.0 * _closed_form(37, True), rtol=1e-6, atol=1e-7)
+    # the fits' sphere: the same spiral with its pole on +y (the axes cycled)
+    sphere_directions = lights.fibonacci_sphere(256)
+    spiral = lights.fibonacci_directions(256)
+    np.testing.assert_array_equal(sphere_directions, spiral[:, [1, 2, 0]])
+    k = np.arange(256)
+    np.testing.assert_allclose(sphere_directions[:, 1], 1.0 - 2.0 * (k + 0.5) / 256, rtol=1e-14)
+    assert np.linalg.norm(sphere_directions.mean(axis=0)) < 1e-2  # near-uniform over the sphere
+    for bad in (0, -3, 2.0, True):
+        with pytest.raises(ValueError, match="num"):
+            lights.fibonacci_directions(bad)
