@@ -70,6 +70,7 @@ def hdri_case():
     return materials, photo, mask, estimate
 
 
+@pytest.mark.slow
 def test_sh9_fit_recovers_known_coefficients(x64):
     materials, mask = sphere(16, jnp.float64)
     coeffs = known_sh_light()
@@ -89,6 +90,7 @@ def test_sh9_fit_recovers_known_coefficients(x64):
     )
 
 
+@pytest.mark.slow
 def test_sh9_quadrature_matches_sh_irradiance(x64):
     # A Lambertian BRDF reflects albedo/pi * E(n); E from Ramamoorthi & Hanrahan's closed form.
     materials, mask = sphere(8, jnp.float64)
@@ -105,6 +107,7 @@ def test_sh9_quadrature_matches_sh_irradiance(x64):
     )
 
 
+@pytest.mark.slow
 def test_hdri_rerender_psnr_above_35db(hdri_case):
     _, _, _, estimate = hdri_case
     assert bool(estimate.success), estimate.message
@@ -112,6 +115,7 @@ def test_hdri_rerender_psnr_above_35db(hdri_case):
     assert estimate.render.shape == (24, 24, 3)
 
 
+@pytest.mark.slow
 def test_refine_does_not_lower_psnr(hdri_case):
     materials, photo, mask, estimate = hdri_case
     # Perturb the albedo so there is something to correct.
@@ -124,6 +128,7 @@ def test_refine_does_not_lower_psnr(hdri_case):
     assert np.all(np.asarray(refinement.corrections["albedo"][0]) > 0.0)
 
 
+@pytest.mark.slow
 def test_refine_keeps_the_maps_form(hdri_case):
     materials, photo, mask, estimate = hdri_case
     maps = {
@@ -141,6 +146,7 @@ def test_refine_keeps_the_maps_form(hdri_case):
     assert float(refinement.psnr_after) >= float(refinement.psnr_before)
 
 
+@pytest.mark.slow
 def test_dirs_objective_matches_nnls(x64):
     materials, mask = sphere(16, jnp.float64)
     photo = bsdf.linear_to_srgb(lighting.render_sh9(materials, known_sh_light(), 64)) * mask
@@ -161,6 +167,7 @@ def test_dirs_objective_matches_nnls(x64):
     assert ours <= best * 1.05 + 1e-12
 
 
+@pytest.mark.slow
 def test_envmap_and_json_exports(x64):
     materials, mask = sphere(16, jnp.float64)
     coeffs = known_sh_light()
@@ -187,6 +194,7 @@ def test_envmap_and_json_exports(x64):
     assert entry["success"] == bool(dirs.success)
 
 
+@pytest.mark.slow
 def test_gradients_through_estimate_are_finite(x64):
     materials, mask = sphere(16, jnp.float64)
     photo = bsdf.linear_to_srgb(lighting.render_sh9(materials, known_sh_light(), 64)) * mask
