@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 
-ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets" / "body"
+ASSETS = pathlib.Path(__file__).resolve().parents[2] / "assets" / "body"
 MAKEHUMAN = ASSETS / "makehuman"
 KEPT_GROUPS = ("body", "helper-l-eye", "helper-r-eye")
 EYE_GROUPS = ("helper-l-eye", "helper-r-eye")
