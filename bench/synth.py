@@ -29,49 +29,51 @@ import numpy as np  # noqa: E402
 
 from bench import _common  # noqa: E402
 from hafmat_jax import relight  # noqa: E402
-from train import body, raster, synth, synth_maps  # noqa: E402
+from hafmat_jax.schema import MAP_NAMES  # noqa: E402
+from train import synth  # noqa: E402
+from train.synth import body, envmaps, guidance, maps, raster, render, subjects, writer  # noqa: E402
 
 
 def stage_times(size, repeats):
     """Median milliseconds of each stage of one view at `size`² (after a warm-up view)."""
     with tempfile.TemporaryDirectory() as folder:
         root = pathlib.Path(folder)
-        meta = {"envmaps": synth.write_envmaps(root)}
+        meta = {"envmaps": envmaps.write_envmaps(root)}
         lights = relight.lights_from_meta(root, meta)
         subject = synth.sample_subject(0, 0)
         built = synth.build_subject(subject)
-        maps, _ = synth.make_view(subject, built, 0, 0, size, lights)
+        files, _ = synth.make_view(subject, built, 0, 0, size, lights)
         assets = body.load_assets()
         rng = np.random.default_rng(0)
-        camera = synth.frame_camera(built.posed, 20.0, rng)
+        camera = subjects.frame_camera(built.posed, 20.0, rng)
         points = camera.points(built.posed)
         normals = camera.directions(body.vertex_normals(built.posed, assets.triangles))
         fragments = raster.rasterize(points, assets.triangles, size, size)
         mask = fragments.triangle >= 0
-        gt = {name: maps[name] for name in synth.GT_MAPS}
-        environment = synth.photo_hdris()[0]
-        photo_lights = synth._photo_lights(environment[1], synth.ENV_SAMPLES, _key(), 0.0)
-        background = synth._background(environment[2], 1.0, 0.0, size)
+        gt = {name: files[name] for name in MAP_NAMES}
+        environment = envmaps.photo_hdris()[0]
+        photo_lights = render.photo_lights(environment[1], envmaps.ENV_SAMPLES, _key(), 0.0)
+        background = envmaps.background(environment[2], 1.0, 0.0, size)
 
         stages = {
             "skin + normals (a view does 2)": lambda: body.vertex_normals(
-                synth._posed_body(subject.shape, subject.pose)[2], assets.triangles
+                subjects.posed_body(subject.shape, subject.pose)[2], assets.triangles
             ),
             "rasterise (a view does 2)": lambda: raster.rasterize(
                 points, assets.triangles, size, size
             ),
-            "GT maps": lambda: synth_maps.material_maps(
+            "GT maps": lambda: maps.material_maps(
                 assets, built.fields, built.look, fragments, normals
             ),
             "DensePose + HM + AFHR": lambda: (
-                synth_maps.densepose_map(fragments),
-                synth_maps.hm_prior(gt, mask, rng),
-                synth_maps.afhr_prior(gt, mask, rng),
+                guidance.densepose_map(fragments),
+                guidance.hm_prior(gt, mask, rng),
+                guidance.afhr_prior(gt, mask, rng),
             ),
-            "render photo + 6 relit": lambda: synth.render_view(
+            "render photo + 6 relit": lambda: render.render_view(
                 gt, mask, photo_lights, lights, background
             ),
-            "write 24 PNGs": lambda: synth._write_maps(root / "bench_view", maps),
+            "write 24 PNGs": lambda: writer.write_maps(root / "bench_view", files),
         }
         rows = []
         for name, function in stages.items():

@@ -1,8 +1,8 @@
 """Write tiny valid datasets in the DESIGN §6 layout for the reader's tests.
 
-The maps are random but valid (unit normals encoded (n+1)/2, a disc mask, DensePose I/24, values
-in [0, 1]) and every value lies on the file's quantisation grid (k / 255, k / 65535, or float32 for
-EXR), so what a correct reader decodes is known exactly: `write_dataset` returns it.
+The maps are random but valid (unit normals through `encode_normal`, a disc mask, DensePose I/24,
+values in [0, 1]) and every value lies on the file's quantisation grid (k / 255, k / 65535, or
+float32 for EXR), so what a correct reader decodes is known exactly: `write_dataset` returns it.
 Pixel (1, 2) of every map except the mask is the known colour `KNOWN_PIXEL` (first C channels).
 """
 
@@ -13,12 +13,21 @@ import pathlib
 
 import numpy as np
 
-from hafmat_jax import guidance, io
+from hafmat_jax import io
+from hafmat_jax.schema import (
+    DATASET_FORMAT,
+    ENVMAP_DIR,
+    ENVMAP_NAMES,
+    FILE_CHANNELS,
+    GUIDANCE_COMPONENTS,
+    GUIDANCE_DIR,
+    GUIDANCE_FILES,
+    MASK,
+    META_FILE,
+    encode_normal,
+)
 
-ENVMAP_NAMES = ("real_1", "real_2", "real_3", "real_4", "syn")
-MAPS = {"image": 3, "mask": 1, "normal": 3, "diffuse": 3, "roughness": 1, "specular": 1, "sss": 1}
-RELIT = {"relit_point": 3, **{f"relit_{name}": 3 for name in ENVMAP_NAMES}}
-GUIDANCE = {name: c for name, c in guidance.COMPONENTS.items() if name != "image"}
+GUIDANCE = {name: GUIDANCE_COMPONENTS[name] for name in GUIDANCE_FILES}
 # Exactly representable on both the 8-bit and the 16-bit grid (51/255 = 13107/65535, ...).
 KNOWN_PIXEL = (0.2, 0.4, 0.6)
 KNOWN_AT = (1, 2)
@@ -34,7 +43,7 @@ def _quantise(values: np.ndarray, bits: int | None) -> np.ndarray:
 def random_map(name: str, channels: int, resolution: int, rng: np.random.Generator) -> np.ndarray:
     """A random valid map for `name` in its stored encoding, float64 [R, R, C]."""
     shape = (resolution, resolution)
-    if name == "mask":
+    if name == MASK:
         rows, cols = np.mgrid[:resolution, :resolution] + 0.5
         radius = resolution * rng.uniform(0.3, 0.45)
         return ((rows - resolution / 2) ** 2 + (cols - resolution / 2) ** 2 < radius**2)[
@@ -44,7 +53,7 @@ def random_map(name: str, channels: int, resolution: int, rng: np.random.Generat
         n = rng.normal(size=(*shape, 3))
         n[..., 2] = np.abs(n[..., 2]) + 0.1  # facing the camera, as normals in a photo do
         n /= np.linalg.norm(n, axis=-1, keepdims=True)
-        return (n + 1) / 2
+        return encode_normal(n)
     if name == "densepose":
         part = rng.integers(0, 25, size=shape) / 24
         return np.stack([part, rng.uniform(size=shape), rng.uniform(size=shape)], axis=-1)
@@ -66,11 +75,10 @@ def write_envmaps(root: pathlib.Path, height: int = 4, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     entries = {}
     for k, name in enumerate(ENVMAP_NAMES):
-        io.write_exr(
-            root / "envmaps" / f"{name}.exr", rng.uniform(0.0, 4.0, (height, 2 * height, 3))
-        )
+        file = f"{ENVMAP_DIR}/{name}.exr"
+        io.write_exr(root / file, rng.uniform(0.0, 4.0, (height, 2 * height, 3)))
         entries[name] = {
-            "file": f"envmaps/{name}.exr",
+            "file": file,
             "source": "synthetic: uniform noise for tests",
             "yaw_deg": 30.0 * k,
             "exposure": 1.0,
@@ -81,7 +89,7 @@ def write_envmaps(root: pathlib.Path, height: int = 4, seed: int = 0) -> dict:
 
 
 def write_meta(root: pathlib.Path, meta: dict) -> None:
-    (root / "meta.json").write_text(json.dumps(meta, indent=1))
+    (root / META_FILE).write_text(json.dumps(meta, indent=1))
 
 
 def write_dataset(
@@ -112,7 +120,7 @@ def write_dataset(
     subjects = subjects or {"train": ("s0", "s1", "s2"), "test": ("t0",)}
     rng = np.random.default_rng(seed)
     meta = {
-        "format": "hafmat-dataset/1",
+        "format": DATASET_FORMAT,
         "resolution": resolution,
         "envmaps": write_envmaps(root, seed=seed),
         "point_light": {"position": [0.9, 1.5, 3.0], "intensity": [9.0, 9.0, 9.0]},
@@ -121,7 +129,11 @@ def write_dataset(
     }
     write_meta(root, meta)
     written = {}
-    layout = {**MAPS, **RELIT, **{f"guidance/{n}": c for n, c in GUIDANCE.items()}}
+    # Every file stem of a view folder, guidance files under guidance/ (schema.FILE_CHANNELS order).
+    layout = {
+        (f"{GUIDANCE_DIR}/{name}" if name in GUIDANCE else name): channels
+        for name, channels in FILE_CHANNELS.items()
+    }
     for split, names in subjects.items():
         (root / split).mkdir(parents=True, exist_ok=True)
         for subject in names:
@@ -129,9 +141,9 @@ def write_dataset(
                 view = root / split / subject / f"v{v}"
                 maps = {}
                 for stem, channels in layout.items():
-                    name = stem.removeprefix("guidance/")
+                    name = stem.removeprefix(f"{GUIDANCE_DIR}/")
                     values = random_map(name, channels, resolution, rng)
-                    if name != "mask":
+                    if name != MASK:
                         values[KNOWN_AT] = KNOWN_PIXEL[:channels]
                     exr = name in exr_maps
                     path = view / (stem + (".exr" if exr else ".png"))

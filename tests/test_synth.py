@@ -1,13 +1,14 @@
-"""The synthetic dataset generator (train/synth.py, body.py, raster.py, synth_maps.py).
+"""The synthetic dataset generator (the train/synth/ package).
 
-One tiny dataset (128², 3 subjects x 2 views) is generated per session and shared by the tests;
-the determinism test adds two 1 x 1 generations.
+One tiny dataset (128², 3 subjects x 2 views) is generated per session and shared by the tests
+(tests/conftest.py); the determinism, overwrite and split tests add small generations of their own.
 """
 
 import argparse
 import hashlib
 import json
 import math
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -17,32 +18,27 @@ import pytest
 import bsdf
 from hafmat_jax import io, relight
 from hafmat_jax.errors import InputError
-from train import body, data, raster, synth, synth_maps
+from hafmat_jax.schema import (
+    DATASET_FORMAT,
+    ENVMAP_NAMES,
+    FILE_CHANNELS,
+    GUIDANCE_DIR,
+    GUIDANCE_FILES,
+    MAP_NAMES,
+    RELIT_NAMES,
+    relit_name,
+)
+from train import cli, data, synth
+from train.synth import body, envmaps, guidance, raster, render, writer
 
 RESOLUTION = 128
 SUBJECTS = 3
 VIEWS = 2
 
-MAP_CHANNELS = {
-    "image": 3,
-    "mask": 1,
-    "normal": 3,
-    "diffuse": 3,
-    "roughness": 1,
-    "specular": 1,
-    "sss": 1,
-    **{f"relit_{name}": 3 for name in synth.RELIT_NAMES},
-    "guidance/pnor": 3,
-    "guidance/densepose": 3,
-    "guidance/hm_normal": 3,
-    "guidance/hm_diffuse": 3,
-    "guidance/hm_roughness": 1,
-    "guidance/hm_specular": 1,
-    "guidance/hm_sss": 1,
-    "guidance/afhr_normal": 3,
-    "guidance/afhr_diffuse": 3,
-    "guidance/afhr_roughness": 1,
-    "guidance/afhr_specular": 1,
+# Every file of a view folder (DESIGN §6): stem -> channels; guidance files live in guidance/.
+VIEW_FILES = {
+    (f"{GUIDANCE_DIR}/{name}" if name in GUIDANCE_FILES else name): channels
+    for name, channels in FILE_CHANNELS.items()
 }
 
 
@@ -80,18 +76,21 @@ def _hashes(folder):
 
 def test_layout_every_file_with_its_channels(dataset):
     meta = _meta(dataset)
-    assert meta["format"] == "hafmat-dataset/1"
+    assert meta["format"] == DATASET_FORMAT
     assert meta["resolution"] == RESOLUTION
-    for name in ("real_1", "real_2", "real_3", "real_4", "syn"):
+    for name in ENVMAP_NAMES:
         env = io.read_exr(dataset / meta["envmaps"][name]["file"])
         assert env.shape == (128, 256, 3)
     views = _views(dataset)
     assert len(views) == SUBJECTS * VIEWS
-    for view in views:
-        for name, channels in MAP_CHANNELS.items():
-            image = io.read_image(view / f"{name}.png")
-            assert image.shape == (RESOLUTION, RESOLUTION, channels), (view, name)
-        mask = io.read_image(view / "mask.png")
+    assert len(VIEW_FILES) == 24  # photo, mask, 5 maps, 6 relit, 11 guidance (DESIGN §6)
+    for folder in views:
+        files = {str(p.relative_to(folder)) for p in folder.rglob("*.png")}
+        assert files == {f"{stem}.png" for stem in VIEW_FILES}, folder
+        for name, channels in VIEW_FILES.items():
+            image = io.read_image(folder / f"{name}.png")
+            assert image.shape == (RESOLUTION, RESOLUTION, channels), (folder, name)
+        mask = io.read_image(folder / "mask.png")
         assert set(np.unique(mask)) <= {0.0, 1.0}
         assert 0.05 < mask.mean() < 0.6
 
@@ -100,9 +99,7 @@ def test_the_reader_accepts_it(dataset):
     meta = data.read_meta(dataset)
     assert set(meta["splits"]) == {"train", "test"}
     for split in ("train", "test"):
-        ds = data.Dataset(
-            dataset, split, components=(*synth.GUIDANCE_MAPS, "image"), with_relit=True
-        )
+        ds = data.Dataset(dataset, split, components=(*GUIDANCE_FILES, "image"), with_relit=True)
         sample = ds.load(0)
         assert sample["pnor"].shape == (RESOLUTION, RESOLUTION, 3)
         assert sample["hm_sss"].shape == (RESOLUTION, RESOLUTION, 1)
@@ -128,18 +125,19 @@ def test_gt_normals_are_unit_inside_the_mask(dataset):
         assert np.mean(normal[mask][:, 2] > 0) > 0.97  # seen surfaces face the camera
 
 
+@pytest.mark.slow
 def test_relit_images_re_render_from_meta(dataset):
     """Stored relit images == bsdf.render of the stored GT maps under the lights of meta.json."""
     meta = _meta(dataset)
     lights = relight.lights_from_meta(dataset, meta)
-    view = _views(dataset)[0]
-    maps = {name: io.read_image(view / f"{name}.png")[None] for name in synth.GT_MAPS}
-    materials = bsdf.materials_from_encoded(*(maps[name] for name in synth.GT_MAPS))
-    mask = io.read_image(view / "mask.png")[None]
+    folder = _views(dataset)[0]
+    maps = {name: io.read_image(folder / f"{name}.png")[None] for name in MAP_NAMES}
+    materials = bsdf.materials_from_maps(maps)
+    mask = io.read_image(folder / "mask.png")[None]
     render = jax.jit(lambda m, lights: bsdf.linear_to_srgb(bsdf.render(m, lights) * mask))
-    for name in synth.RELIT_NAMES:
+    for name in RELIT_NAMES:
         expected = np.asarray(render(materials, lights[name]))[0]
-        stored = io.read_image(view / f"relit_{name}.png")
+        stored = io.read_image(folder / f"{relit_name(name)}.png")
         assert np.max(np.abs(stored - expected)) <= 2 / 255 + 1e-6, name
         assert stored[mask[0, ..., 0] > 0].mean() > 0.02, name  # lit, not black
 
@@ -178,13 +176,18 @@ def test_guidance_is_degraded_ground_truth(dataset):
     densepose = io.read_image(view / "guidance/densepose.png")
     parts = np.unique(np.rint(densepose[..., 0] * 24)[mask])
     assert parts.min() >= 1 and parts.max() <= 24 and len(parts) >= 8
-    pnor = 2 * io.read_image(view / "guidance/pnor.png") - 1
+    stored_pnor = io.read_image(view / "guidance/pnor.png")
+    # The fit's silhouette: P-Nor is 0 outside it (which decodes to norm 1.73, not to zero).
+    fit_silhouette = stored_pnor.max(axis=-1) > 0
+    assert 0.7 < np.mean(fit_silhouette[mask]) < 0.995  # nearly the GT body, not exactly
+    both = mask & fit_silhouette
+    pnor = 2 * stored_pnor - 1
     normal = 2 * io.read_image(view / "normal.png") - 1
-    both = mask & (np.linalg.norm(pnor, axis=-1) > 0.5)
     cosine = np.sum(pnor[both] * normal[both], axis=-1)
     assert 0.8 < np.median(cosine) < 0.9999  # the same body, slightly off
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes(dataset, tmp_path):
     first = synth.generate(tmp_path / "a", subjects=1, views=1, resolution=RESOLUTION, seed=3)
     second = synth.generate(tmp_path / "b", subjects=1, views=1, resolution=RESOLUTION, seed=3)
@@ -201,30 +204,150 @@ def test_preview_sheet(dataset, tmp_path):
     out = synth.preview_sheet(dataset, tmp_path / "sheet.png", count=2)
     sheet = io.read_image(out)
     columns = len(synth.PREVIEW_COLUMNS)
+    assert sorted(name for name, _ in synth.PREVIEW_COLUMNS) == sorted(VIEW_FILES)  # one each
     assert sheet.shape[0] > 2 * RESOLUTION and sheet.shape[0] < 3 * RESOLUTION
     assert columns * RESOLUTION < sheet.shape[1] < columns * (RESOLUTION + 16) + 200
     assert sheet.std() > 0.05
 
 
+def test_preview_sheet_of_the_test_split_and_its_count(dataset, tmp_path):
+    test_views = len(_meta(dataset)["splits"]["test"]) * VIEWS  # 2
+    one = io.read_image(synth.preview_sheet(dataset, tmp_path / "1.png", count=1, split="test"))
+    every = io.read_image(synth.preview_sheet(dataset, tmp_path / "n.png", count=99, split="test"))
+    assert one.shape[1] == every.shape[1]
+    assert RESOLUTION < one.shape[0] < 2 * RESOLUTION
+    assert test_views * RESOLUTION < every.shape[0] < (test_views + 1) * RESOLUTION
+    for kwargs in ({"split": "val"}, {"count": 0}, {"count": True}):
+        with pytest.raises(InputError):
+            synth.preview_sheet(dataset, tmp_path / "bad.png", **kwargs)
+    assert not (tmp_path / "bad.png").exists()
+
+
 # -------------------------------------------------------------------------------------------------
-# Arguments and the command line
+# Arguments, the output folder and the command line
 
 
 @pytest.mark.parametrize(
-    "kwargs",
-    [{"subjects": 0}, {"views": -1}, {"resolution": 16}, {"seed": -2}, {"test_fraction": 1.0}],
+    ("kwargs", "named"),
+    [
+        ({"subjects": 0}, "--subjects"),
+        ({"subjects": True}, "--subjects"),
+        ({"views": -1}, "--views"),
+        ({"views": 1.5}, "--views"),
+        ({"seed": -2}, "--seed"),
+        ({"resolution": 16}, "--resolution"),
+        ({"resolution": 100}, "--resolution"),
+        ({"resolution": 200}, "--resolution"),
+        ({"resolution": 0}, "--resolution"),
+        ({"resolution": 8192}, "--resolution"),
+        ({"test_fraction": 1.0}, "--test-fraction"),
+        ({"test_fraction": 0.0}, "--test-fraction"),
+        ({"test_fraction": -0.2}, "--test-fraction"),
+        ({"test_fraction": math.nan}, "--test-fraction"),
+        ({"test_fraction": "0.2"}, "--test-fraction"),
+    ],
 )
-def test_bad_arguments_are_input_errors(tmp_path, kwargs):
-    with pytest.raises(InputError):
+def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, kwargs, named):
+    with pytest.raises(InputError, match=named) as error:
         synth.generate(tmp_path / "out", **kwargs)
+    assert "\n" not in str(error.value)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_resolution_no_preset_can_use_is_refused_in_an_existing_empty_folder(tmp_path):
+    with pytest.raises(InputError, match="no preset") as error:
+        synth.generate(tmp_path, resolution=100)
+    assert "multiples of 128" in str(error.value)
+    for name in ("paper", "small", "tiny"):
+        assert name in str(error.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_presets_for_a_resolution():
+    assert synth.presets_for(256) == ["paper", "small", "tiny"]
+    assert synth.presets_for(384) == ["paper", "small", "tiny"]
+    assert synth.presets_for(100) == []
+    assert synth.presets_for(64) == []
 
 
 def test_refuses_a_non_empty_folder_that_is_not_a_dataset(tmp_path):
     (tmp_path / "notes.txt").write_text("mine")
-    with pytest.raises(InputError, match="not a hafmat dataset"):
-        synth.generate(tmp_path, subjects=1, views=1)
+    for overwrite in (False, True):
+        with pytest.raises(InputError, match="not a hafmat dataset"):
+            synth.generate(tmp_path, subjects=1, views=1, overwrite=overwrite)
+    assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_refuses_a_dataset_without_overwrite_and_leaves_it_intact(dataset, tmp_path):
+    target = tmp_path / "data"
+    shutil.copytree(dataset, target)
+    before = _hashes(target)
+    with pytest.raises(InputError, match="--overwrite") as error:
+        synth.generate(target, subjects=1, views=1, resolution=RESOLUTION, seed=3)
+    assert str(target) in str(error.value) and "\n" not in str(error.value)
+    assert _hashes(target) == before
+
+
+def test_a_failed_run_leaves_the_old_dataset_whole(dataset, tmp_path, monkeypatch):
+    target = tmp_path / "data"
+    shutil.copytree(dataset, target)
+    before = _hashes(target)
+
+    def fail(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(writer, "write_maps", fail)
+    with pytest.raises(OSError, match="No space"):
+        synth.generate(target, subjects=1, views=1, resolution=RESOLUTION, seed=3, overwrite=True)
+    assert _hashes(target) == before
+    assert not (target / writer.STAGING).exists()
+
+
+def test_a_failed_run_in_a_new_folder_leaves_nothing(tmp_path, monkeypatch):
+    monkeypatch.setattr(render, "render_view", lambda *args: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        synth.generate(tmp_path / "new", subjects=1, views=1, resolution=RESOLUTION, seed=3)
+    assert not (tmp_path / "new").exists()
+
+
+def test_overwrite_replaces_the_dataset(dataset, tmp_path):
+    target = tmp_path / "data"
+    shutil.copytree(dataset, target)
+    (target / "notes.txt").write_text("kept")  # not the dataset's: left alone
+    (target / writer.STAGING).mkdir()  # a crashed run's leftovers: cleared
+    (target / writer.STAGING / "junk.png").write_bytes(b"x")
+    synth.generate(target, subjects=1, views=1, resolution=RESOLUTION, seed=3, overwrite=True)
+    fresh = synth.generate(tmp_path / "fresh", subjects=1, views=1, resolution=RESOLUTION, seed=3)
+    assert _hashes(target) == {**_hashes(fresh), "notes.txt": _hashes(target)["notes.txt"]}
+    assert (target / "notes.txt").read_text() == "kept"
+    assert _meta(target)["splits"] == {"train": ["subject_0000"], "test": []}
+
+
+@pytest.mark.parametrize(
+    ("count", "fraction", "test_count"),
+    [(1, 0.25, 0), (2, 0.25, 1), (2, 0.9, 1), (4, 0.25, 1), (4, 0.5, 2), (4, 0.75, 3),
+     (8, 0.25, 2), (10, 0.01, 1), (10, 0.99, 9)],
+)  # fmt: skip
+def test_split_subjects(count, fraction, test_count):
+    names = [f"subject_{i:04d}" for i in range(count)]
+    splits = synth.split_subjects(names, 0, fraction)
+    assert len(splits["test"]) == test_count
+    assert sorted(splits["train"] + splits["test"]) == names
+    assert splits == synth.split_subjects(names, 0, fraction)  # the seed decides
+
+
+def test_test_fraction_is_honoured_and_the_split_reported(tmp_path, capsys):
+    root = synth.generate(
+        tmp_path / "d", subjects=4, views=1, resolution=RESOLUTION, seed=1, test_fraction=0.75
+    )
+    meta = _meta(root)
+    assert (len(meta["splits"]["train"]), len(meta["splits"]["test"])) == (1, 3)
+    assert meta["generator"]["test_fraction"] == 0.75
+    for split, names in meta["splits"].items():
+        assert sorted(p.name for p in (root / split).iterdir()) == names
+    assert "split: 1 train subjects, 3 test subjects" in capsys.readouterr().err
+    assert synth.describe_split(meta["splits"]) == "split: 1 train subjects, 3 test subjects"
 
 
 def test_command_line_flags():
@@ -233,6 +356,22 @@ def test_command_line_flags():
     args = parser.parse_args(["OUT", "--subjects", "5", "--views", "3", "--resolution", "64"])
     assert (args.out, args.subjects, args.views, args.resolution) == ("OUT", 5, 3, 64)
     assert args.seed == 0 and args.preview is None
+    assert args.test_fraction == synth.TEST_FRACTION and args.overwrite is False
+    args = parser.parse_args(["OUT", "--test-fraction", "0.5", "--overwrite"])
+    assert args.test_fraction == 0.5 and args.overwrite is True
+
+
+def test_command_line_refuses_a_dataset_without_overwrite(dataset, tmp_path, capsys):
+    target = tmp_path / "data"
+    shutil.copytree(dataset, target)
+    before = _hashes(target)
+    assert cli.main(["synth", str(target), "--subjects", "1", "--resolution", "128"]) == 2
+    err = capsys.readouterr().err
+    assert "--overwrite" in err and "Traceback" not in err
+    assert _hashes(target) == before
+    assert cli.main(["synth", str(tmp_path / "new"), "--resolution", "100"]) == 2
+    assert "no preset" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()
 
 
 # -------------------------------------------------------------------------------------------------
@@ -285,7 +424,8 @@ def test_skinning_rest_is_identity_and_a_rotation_moves_only_its_limb():
     assets = body.load_assets()
     heads, _ = body.joint_positions(assets, assets.vertices)
     rest = body.skin(assets, assets.vertices, body.bone_transforms(assets, heads, {}))
-    np.testing.assert_allclose(rest, assets.vertices, atol=1e-5)  # float32 skin weights
+    extent = np.abs(assets.vertices).max()  # float32 skin weights: errors scale with the body
+    np.testing.assert_allclose(rest, assets.vertices, rtol=1e-6, atol=1e-6 * extent)
     bend = {"lowerarm01.L": body.axis_angle([0, 0, 1], 0.5)}
     posed = body.skin(assets, assets.vertices, body.bone_transforms(assets, heads, bend))
     moved = np.linalg.norm(posed - assets.vertices, axis=1) > 1e-4
@@ -298,7 +438,7 @@ def test_skinning_rest_is_identity_and_a_rotation_moves_only_its_limb():
     np.testing.assert_allclose(
         np.linalg.norm(posed[forearm] - elbow, axis=1),
         np.linalg.norm(assets.vertices[forearm] - elbow, axis=1),
-        atol=1e-5,
+        rtol=1e-6,
     )
 
 
@@ -308,16 +448,16 @@ def test_background_looks_up_the_map_with_the_lights_yaw():
     env[62:66, 240:244] = 100.0  # a spot near phi = +160 deg on the horizon
     yaw = math.radians(40.0)  # a Python float, as the generator passes it
     # The generator's own jitted sampler (same shapes and types: compiled once per session).
-    lights = synth._photo_lights(jnp.asarray(env), synth.ENV_SAMPLES, jax.random.key(0), yaw)
+    lights = render.photo_lights(jnp.asarray(env), envmaps.ENV_SAMPLES, jax.random.key(0), yaw)
     # The spot holds ~99% of the power, so nearly every importance-sampled light aims at it.
     brightest = np.asarray(lights.direction).mean(axis=0)
     brightest /= np.linalg.norm(brightest)
     phi = np.arctan2(brightest[0], brightest[2])
     assert np.cos(phi) < -0.5  # behind the body, so the -z pinhole sees it
-    background = synth._background(env, 1.0, yaw, 64)
+    background = envmaps.background(env, 1.0, yaw, 64)
     row, column = np.unravel_index(np.argmax(background[..., 0]), (64, 64))
     positions = np.asarray(bsdf.pixel_positions(64, 64))[row, column]
-    half = np.tan(np.radians(synth.BACKGROUND_FOV_DEG) / 2)
+    half = np.tan(np.radians(envmaps.BACKGROUND_FOV_DEG) / 2)
     ray = np.asarray([positions[0] * half, positions[1] * half, -1.0])
     ray /= np.linalg.norm(ray)
     assert ray @ brightest > 0.98
@@ -325,7 +465,7 @@ def test_background_looks_up_the_map_with_the_lights_yaw():
 
 def test_densepose_parts_follow_the_body_sides():
     """DensePose's left/right are the person's: MakeHuman's +x (the .L bones) is the body's left."""
-    index, uv = synth_maps.densepose_tables()
+    index, uv = guidance.densepose_tables()
     vertices = body.load_assets().vertices
     centroid = vertices[body.load_assets().triangles].mean(axis=1)
     left = {4, 5, 8, 10, 12, 14, 15, 17, 19, 21, 24}
