@@ -1,62 +1,55 @@
-"""Image files: EXR and PNG/JPEG read & write, the stored map encodings, masks (DESIGN §3, §6, §9).
+"""Image files: EXR and PNG/JPEG read & write, image headers, masks (DESIGN §3, §6, §9).
 
 Everything here is NumPy on the host; arrays are channels-last float32 `[H, W, C]`.
 
 - EXR (OpenEXR 3.x) holds linear HDR data: environment maps, or any map at full precision.
 - PNG (8 or 16 bit) and JPEG hold values in [0, 1]: photos (sRGB) and the stored material encodings.
-  Pillow (behind scikit-image) reads 16-bit colour PNGs as 8 bit, so those are decoded here, and all
-  16-bit PNGs are written here (a few lines of zlib); everything else goes through `skimage.io`.
-- Stored encodings (DESIGN §3): normal `(n + 1) / 2`, diffuse albedo sRGB, scalar maps linear.
+  PNGs are decoded and encoded by libpng through `imagecodecs` (Pillow would truncate 16-bit colour
+  PNGs to 8 bit); JPEG and other formats go through `skimage.io`.
+- `read_header` reads size, channels and format from a PNG or EXR header without decoding pixels.
+- The stored encodings (normal `(n + 1) / 2`, diffuse sRGB, scalars linear) and the channel count
+  of every file stem come from `hafmat_jax.schema`.
 
 Every problem with a file raises `InputError` with one line naming the file and what is wrong; no
-raw library exception escapes for a bad file.
+raw library exception escapes for a bad file. An image whose header claims more than `MAX_PIXELS`
+pixels is refused before anything is allocated for it.
 """
 
+import os
 import pathlib
 import struct
 import warnings
 import zlib
+from typing import NamedTuple
 
-import imageio.v3
+import imagecodecs
 import jax
 import numpy as np
 import OpenEXR
 import skimage.io
 
-import bsdf
-from bsdf import vec
+from bsdf.srgb import linear_to_srgb, srgb_to_linear
+from hafmat_jax import schema
 from hafmat_jax.errors import InputError
 
 PNG_SUFFIXES = (".png",)
 JPEG_SUFFIXES = (".jpg", ".jpeg")
 EXR_SUFFIXES = (".exr",)
 
-# Channel count of each stored map kind. Guidance priors ("hm_*", "afhr_*") take the count of the
-# map they imitate; relit images ("relit_*") are colour images.
-MAP_CHANNELS = {
-    "normal": 3,
-    "diffuse": 3,
-    "roughness": 1,
-    "specular": 1,
-    "sss": 1,
-    "image": 3,
-    "mask": 1,
-    "densepose": 3,
-    "pnor": 3,
-    "relit": 3,
-}
-_PRIOR_PREFIXES = ("hm_", "afhr_")
+MAX_PIXELS = 1 << 28
+"""The largest image (H * W) read: 16384 x 16384; a bigger header is refused before decoding."""
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-# PNG colour type -> channels (grey, RGB, grey + alpha, RGBA); palette images go through Pillow.
+# A complete PNG ends with an empty IEND chunk and its fixed CRC: a cheap truncation test.
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+# PNG colour type -> channels (grey, RGB, grey + alpha, RGBA); 3 is a palette.
 _PNG_COLOUR_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}
-_CHANNELS_PNG_COLOUR = {v: k for k, v in _PNG_COLOUR_CHANNELS.items()}
+_PNG_PALETTE = 3
 _HALF_MAX = float(np.finfo(np.float16).max)
 
 # One compiled kernel per shape instead of one dispatch (and compile) per primitive.
-_safe_normalize = jax.jit(vec.safe_normalize)
-_linear_to_srgb = jax.jit(bsdf.linear_to_srgb)
-_srgb_to_linear = jax.jit(bsdf.srgb_to_linear)
+_linear_to_srgb = jax.jit(linear_to_srgb)
+_srgb_to_linear = jax.jit(srgb_to_linear)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -122,6 +115,7 @@ def read_exr(path):
             one; NaN or inf pixels.
     """
     path = _existing_file(path)
+    _exr_header(path)  # refuses a huge image before its pixels are allocated
     try:
         with OpenEXR.File(str(path), separate_channels=True) as exr_file:
             channels = {name: np.asarray(c.pixels) for name, c in exr_file.channels().items()}
@@ -176,166 +170,141 @@ def write_exr(path, array, half=False):
 
 
 # -------------------------------------------------------------------------------------------------
-# PNG chunks and scanlines (16-bit colour PNGs, which Pillow would truncate to 8 bit)
+# Headers, read without decoding pixels
 
 
-def _png_chunk(kind, data):
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+class ImageHeader(NamedTuple):
+    """What a file header says about an image.
+
+    Attributes:
+        height: rows.
+        width: columns.
+        channels: 1 grey, 2 grey + alpha, 3 RGB, 4 RGBA (EXR: the number of channels).
+        format: "png8", "png16" or "exr".
+    """
+
+    height: int
+    width: int
+    channels: int
+    format: str
+
+
+def _check_pixel_count(path, height, width):
+    """InputError for a header that claims more than MAX_PIXELS pixels (or none)."""
+    if height < 1 or width < 1:
+        raise InputError(f"{path}: image header claims {height}x{width} (HxW) pixels")
+    if height * width > MAX_PIXELS:
+        raise InputError(
+            f"{path}: image header claims {height}x{width} (HxW) pixels, more than the "
+            f"{MAX_PIXELS} this reader accepts"
+        )
+
+
+def _png_ihdr(path, head):
+    """(height, width, bit depth, colour type) from the first 33 bytes of a PNG.
+
+    Raises:
+        InputError: not a PNG, a corrupt IHDR chunk, or an image over MAX_PIXELS.
+    """
+    if head[:8] != _PNG_SIGNATURE:
+        raise InputError(f"{path}: not a PNG file (bad signature)")
+    if len(head) < 33 or head[12:16] != b"IHDR" or struct.unpack(">I", head[8:12])[0] != 13:
+        raise InputError(f"{path}: corrupt PNG (no IHDR chunk)")
+    if zlib.crc32(head[12:29]) != struct.unpack(">I", head[29:33])[0]:
+        raise InputError(f"{path}: corrupt PNG (IHDR checksum mismatch)")
+    width, height, bit_depth, colour_type = struct.unpack(">IIBB", head[16:26])
+    _check_pixel_count(path, height, width)
+    return height, width, bit_depth, colour_type
 
 
 def _png_header(path):
-    """(bit depth, colour type, interlace) from the IHDR chunk, or None if not a PNG."""
-    with open(path, "rb") as file:
-        head = file.read(33)
-    if len(head) < 33 or not head.startswith(_PNG_SIGNATURE) or head[12:16] != b"IHDR":
-        return None
-    bit_depth, colour_type, _, _, interlace = struct.unpack(">BBBBB", head[24:29])
-    return bit_depth, colour_type, interlace
+    try:
+        with open(path, "rb") as file:
+            head = file.read(33)
+            size = file.seek(0, os.SEEK_END)
+            file.seek(max(size - len(_PNG_IEND), 0))
+            tail = file.read()
+    except OSError as error:
+        raise InputError(f"{path}: cannot read ({error.strerror or error})") from None
+    height, width, bit_depth, colour_type = _png_ihdr(path, head)
+    if tail != _PNG_IEND:
+        raise InputError(f"{path}: truncated PNG (file does not end with the IEND chunk)")
+    if colour_type not in _PNG_COLOUR_CHANNELS:
+        raise InputError(
+            f"{path}: palette or unknown PNG colour type {colour_type}; use grey or RGB"
+        )
+    if bit_depth not in (8, 16):
+        raise InputError(f"{path}: {bit_depth}-bit PNG; expected 8 or 16 bits per channel")
+    return ImageHeader(height, width, _PNG_COLOUR_CHANNELS[colour_type], f"png{bit_depth}")
 
 
-def _png_chunks(path):
-    """[(kind, data)] of a PNG file, checking lengths and CRCs."""
-    blob = pathlib.Path(path).read_bytes()
-    chunks, offset = [], len(_PNG_SIGNATURE)
-    while offset < len(blob):
-        if offset + 8 > len(blob):
-            raise InputError(f"{path}: truncated PNG (cut inside a chunk header)")
-        (length,) = struct.unpack(">I", blob[offset : offset + 4])
-        kind = blob[offset + 4 : offset + 8]
-        end = offset + 12 + length
-        if end > len(blob):
-            raise InputError(f"{path}: truncated PNG (chunk {kind!r} is cut short)")
-        data = blob[offset + 8 : offset + 8 + length]
-        if struct.unpack(">I", blob[end - 4 : end])[0] != zlib.crc32(kind + data):
-            raise InputError(f"{path}: corrupt PNG (bad CRC in chunk {kind!r})")
-        chunks.append((kind, data))
-        offset = end
-        if kind == b"IEND":
-            break
-    if not chunks or chunks[-1][0] != b"IEND":
-        raise InputError(f"{path}: truncated PNG (no IEND chunk)")
-    return chunks
+def _exr_header(path):
+    try:
+        # The header is only valid while the file is open: read what is needed inside.
+        with OpenEXR.File(str(path), header_only=True) as exr_file:
+            header = exr_file.header()
+            (x_min, y_min), (x_max, y_max) = header["dataWindow"]
+            channels = len(header["channels"])
+    except Exception as error:  # the bindings raise RuntimeError for anything unreadable
+        raise InputError(f"{path}: not a readable EXR file ({_one_line(error)})") from None
+    height, width = int(y_max - y_min + 1), int(x_max - x_min + 1)
+    _check_pixel_count(path, height, width)
+    return ImageHeader(height, width, channels, "exr")
 
 
-def _unfilter_scanlines(path, raw, height, stride, bytes_per_pixel):
-    """Undo PNG scanline filters (PNG spec §9: None, Sub, Up, Average, Paeth).
+def read_header(path):
+    """Size, channel count and format of a PNG or EXR file, from its header only.
+
+    A PNG must be 8 or 16 bit, grey / grey+alpha / RGB / RGBA (not palette), and complete (ending
+    with IEND). An EXR must be openable by OpenEXR. Neither may claim more than MAX_PIXELS pixels.
 
     Args:
-        path: file path, for error messages.
-        raw: decompressed IDAT bytes, height * (1 + stride) long.
-        height: number of scanlines.
-        stride: bytes per scanline, without the filter byte.
-        bytes_per_pixel: filter distance in bytes.
+        path: a ``.png`` or ``.exr`` file.
 
     Returns:
-        [height, stride] uint8 array of reconstructed bytes.
+        Its `ImageHeader`.
+
+    Raises:
+        InputError: naming the file, for a missing, unreadable, truncated or unsupported file.
     """
-    if len(raw) != height * (stride + 1):
-        raise InputError(f"{path}: truncated or corrupt PNG (pixel data has the wrong length)")
-    rows = np.frombuffer(raw, np.uint8).reshape(height, stride + 1)
-    out = np.zeros((height, stride), np.int32)
-    previous = np.zeros(stride, np.int32)
-    for y in range(height):
-        kind, line = rows[y, 0], rows[y, 1:].astype(np.int32)
-        if kind == 0:
-            current = line
-        elif kind == 1:  # Sub: a running sum per byte lane, modulo 256
-            current = np.cumsum(line.reshape(-1, bytes_per_pixel), axis=0).reshape(-1) & 255
-        elif kind == 2:  # Up
-            current = (line + previous) & 255
-        elif kind in (3, 4):  # Average / Paeth depend on the pixel just decoded: go pixel by pixel
-            current = _unfilter_sequential(kind, line, previous, bytes_per_pixel)
-        else:
-            raise InputError(f"{path}: corrupt PNG (unknown filter type {kind} on row {y})")
-        out[y] = previous = current
-    return out.astype(np.uint8)
-
-
-def _unfilter_sequential(kind, line, previous, bytes_per_pixel):
-    """Average (3) or Paeth (4) reconstruction of one scanline.
-
-    Each byte depends on the one just decoded, so this is a plain loop; on Python ints it is several
-    times faster than NumPy calls on one pixel at a time.
-    """
-    line, above = line.tolist(), previous.tolist()
-    current = [0] * len(line)
-    for i, value in enumerate(line):
-        left = current[i - bytes_per_pixel] if i >= bytes_per_pixel else 0
-        up = above[i]
-        if kind == 3:
-            predictor = (left + up) >> 1
-        else:
-            upper_left = above[i - bytes_per_pixel] if i >= bytes_per_pixel else 0
-            estimate = left + up - upper_left
-            to_left, to_up = abs(estimate - left), abs(estimate - up)
-            to_corner = abs(estimate - upper_left)
-            if to_left <= to_up and to_left <= to_corner:
-                predictor = left
-            elif to_up <= to_corner:
-                predictor = up
-            else:
-                predictor = upper_left
-        current[i] = (value + predictor) & 255
-    return np.asarray(current, np.int32)
-
-
-def _read_png_direct(path):
-    """Decode a non-interlaced 8/16-bit grey/RGB/grey+alpha/RGBA PNG without Pillow.
-
-    Returns:
-        [H, W, C] uint8 or uint16 array.
-    """
-    chunks = _png_chunks(path)
-    width, height, bit_depth, colour_type, _, _, interlace = struct.unpack(">IIBBBBB", chunks[0][1])
-    if colour_type not in _PNG_COLOUR_CHANNELS or bit_depth not in (8, 16) or interlace:
-        raise InputError(
-            f"{path}: unsupported PNG (bit depth {bit_depth}, colour type {colour_type}, "
-            f"interlace {interlace}) for direct decoding"
-        )
-    channels = _PNG_COLOUR_CHANNELS[colour_type]
-    bytes_per_pixel = channels * bit_depth // 8
-    try:
-        raw = zlib.decompress(b"".join(data for kind, data in chunks if kind == b"IDAT"))
-    except zlib.error as error:
-        raise InputError(f"{path}: corrupt PNG pixel data ({_one_line(error)})") from None
-    rows = _unfilter_scanlines(path, raw, height, width * bytes_per_pixel, bytes_per_pixel)
-    if bit_depth == 8:
-        return rows.reshape(height, width, channels)
-    return rows.view(">u2").reshape(height, width, channels).astype(np.uint16)
-
-
-def _write_png16(path, image, compress_level=6):
-    """Write a [H, W, C] uint16 array (C in 1..4) as a 16-bit PNG, Up filter on every row."""
-    height, width, channels = image.shape
-    rows = image.astype(">u2").view(np.uint8).reshape(height, width * channels * 2)
-    # Up filter: each byte minus the byte above (mod 256); smooth images compress much better.
-    filtered = (rows.astype(np.int16) - np.vstack([np.zeros_like(rows[:1]), rows[:-1]])) & 255
-    scanlines = np.hstack([np.full((height, 1), 2, np.uint8), filtered.astype(np.uint8)])
-    header = struct.pack(">IIBBBBB", width, height, 16, _CHANNELS_PNG_COLOUR[channels], 0, 0, 0)
-    blob = (
-        _PNG_SIGNATURE
-        + _png_chunk(b"IHDR", header)
-        + _png_chunk(b"IDAT", zlib.compress(scanlines.tobytes(), compress_level))
-        + _png_chunk(b"IEND", b"")
-    )
-    path.write_bytes(blob)
+    path = os.fspath(path)
+    suffix = os.path.splitext(path)[1].lower()
+    if suffix in PNG_SUFFIXES:
+        return _png_header(path)
+    if suffix in EXR_SUFFIXES:
+        return _exr_header(path)
+    raise InputError(f"{path}: not a PNG or EXR file")
 
 
 # -------------------------------------------------------------------------------------------------
 # PNG / JPEG / any image
 
 
+def _read_png(path):
+    """A PNG as stored: [H, W, C] uint8 or uint16 (palette images expanded to RGB(A))."""
+    try:
+        blob = path.read_bytes()
+    except OSError as error:
+        raise InputError(f"{path}: cannot read ({error.strerror or error})") from None
+    _png_ihdr(path, blob[:33])
+    try:
+        image = np.asarray(imagecodecs.png_decode(blob))
+    except Exception as error:  # libpng reports corrupt data as PngError, ValueError, ...
+        raise InputError(f"{path}: truncated or corrupt PNG ({_one_line(error)})") from None
+    return image
+
+
 def _read_integer_image(path):
     """A PNG or JPEG as stored: [H, W, C] bool, uint8 or uint16."""
-    header = _png_header(path) if path.suffix.lower() in PNG_SUFFIXES else None
-    if header is not None and header[0] == 16 and header[1] in (2, 4, 6) and not header[2]:
-        return _read_png_direct(path)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            image = np.asarray(skimage.io.imread(str(path)))
-    except Exception as error:  # Pillow/imageio raise OSError, ValueError, SyntaxError, ...
-        raise InputError(f"{path}: not a readable image ({_one_line(error)})") from None
+    if path.suffix.lower() in PNG_SUFFIXES:
+        image = _read_png(path)
+    else:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                image = np.asarray(skimage.io.imread(str(path)))
+        except Exception as error:  # Pillow/imageio raise OSError, ValueError, SyntaxError, ...
+            raise InputError(f"{path}: not a readable image ({_one_line(error)})") from None
     if image.ndim == 2:
         image = image[..., None]
     if image.ndim != 3:
@@ -411,49 +380,19 @@ def write_png(path, array, bits=8, compress_level=6):
     if bits not in (8, 16):
         raise InputError(f"{path}: unsupported PNG bit depth {bits} (use 8 or 16)")
     image = _as_hwc(path, array)
-    if image.shape[-1] not in _CHANNELS_PNG_COLOUR:
+    if image.shape[-1] not in _PNG_COLOUR_CHANNELS.values():
         raise InputError(f"{path}: PNG needs 1 to 4 channels, got {image.shape[-1]}")
     scale = 2**bits - 1
     quantised = np.rint(np.clip(np.nan_to_num(image.astype(np.float64)), 0.0, 1.0) * scale)
+    pixels = quantised.astype(np.uint16 if bits == 16 else np.uint8)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if bits == 16:
-        _write_png16(path, quantised.astype(np.uint16), compress_level)
-        return
-    pixels = quantised.astype(np.uint8)
-    # imageio is scikit-image's I/O backend; it is called directly because skimage.io no longer
-    # forwards writer options such as the zlib level.
-    imageio.v3.imwrite(
-        str(path), pixels[..., 0] if pixels.shape[-1] == 1 else pixels, extension=".png",
-        compress_level=compress_level,
-    )  # fmt: skip
+    path.write_bytes(
+        imagecodecs.png_encode(pixels[..., 0] if pixels.shape[-1] == 1 else pixels, compress_level)
+    )
 
 
 # -------------------------------------------------------------------------------------------------
-# map encodings (DESIGN §3)
-
-
-def encode_normal(normal):
-    """Unit normal -> stored encoding `(n + 1) / 2` (linear, not sRGB).
-
-    Args:
-        normal: [..., 3] unit vectors.
-
-    Returns:
-        [..., 3] float32 in [0, 1].
-    """
-    return ((np.asarray(normal, np.float32) + 1.0) * 0.5).astype(np.float32)
-
-
-def decode_normal(encoded):
-    """Stored encoding -> unit normal `normalize(2 x - 1)`; a zero vector stays zero (no NaN).
-
-    Args:
-        encoded: [..., 3] values in [0, 1].
-
-    Returns:
-        [..., 3] float32 unit vectors (zero where the encoding is exactly 0.5 gray).
-    """
-    return np.asarray(_safe_normalize(2.0 * np.asarray(encoded, np.float32) - 1.0), np.float32)
+# maps (DESIGN §3): the normal encoding is `schema.encode_normal` / `schema.decode_normal`
 
 
 def encode_albedo(linear):
@@ -481,29 +420,24 @@ def decode_albedo(encoded):
 
 
 def map_channels(kind):
-    """Channel count of a stored map kind ("normal", "roughness", "hm_diffuse", "relit_syn", ...).
+    """Channel count of a sample file stem ("normal", "mask", "hm_diffuse", "relit_syn", ...).
 
     Raises:
-        InputError: unknown kind.
+        InputError: a stem `schema.FILE_CHANNELS` does not list.
     """
-    base = kind
-    for prefix in _PRIOR_PREFIXES:
-        if kind.startswith(prefix):
-            base = kind[len(prefix) :]
-    if base.startswith("relit"):
-        base = "relit"
-    if base not in MAP_CHANNELS:
-        raise InputError(f"kind: unknown map kind {kind!r} (known: {', '.join(MAP_CHANNELS)})")
-    return MAP_CHANNELS[base]
+    if kind not in schema.FILE_CHANNELS:
+        known = ", ".join(schema.FILE_CHANNELS)
+        raise InputError(f"kind: unknown map kind {kind!r} (known: {known})")
+    return schema.FILE_CHANNELS[kind]
 
 
 def read_map(path, kind, expected_size=None):
     """Read a stored map (PNG/JPEG/EXR) in its [0, 1] encoding, checking channels and size.
 
     Values are returned as stored (normal `(n+1)/2`, diffuse sRGB, scalars linear): decode them
-    with `decode_normal` / `decode_albedo` or `bsdf.materials_from_encoded`. Three-channel kinds
-    ignore an alpha channel; one-channel kinds accept grey stored as equal RGB channels. A grey
-    "image" (photo) is repeated to three channels. Masks are better read with `read_mask`.
+    with `schema.decode_normal` / `decode_albedo` or `schema.materials_from_encoded`. Three-channel
+    kinds ignore an alpha channel; one-channel kinds accept grey stored as equal RGB channels. A
+    grey "image" (photo) is repeated to three channels. Masks are better read with `read_mask`.
 
     Args:
         path: file path.
@@ -531,7 +465,7 @@ def read_map(path, kind, expected_size=None):
     _check_size(path, stored, expected_size)
     stored_channels = stored.shape[-1]
     grey = stored_channels in (1, 2)
-    if channels == 3 and grey and kind != "image":
+    if channels == 3 and grey and kind != schema.IMAGE:
         raise InputError(f"{path}: {kind} map needs 3 channels, file has {stored_channels}")
     try:
         return _convert_channels(path, stored, channels)

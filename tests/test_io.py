@@ -1,4 +1,4 @@
-"""hafmat_jax.io: EXR/PNG round trips, the PNG scanline decoder, map encodings and bad-file errors.
+"""hafmat_jax.io: EXR/PNG round trips, PNG filters, headers, map encodings and bad-file errors.
 
 References are independent of the code under test: exact quantisation arithmetic, Pillow's own PNG
 encoder/decoder, filter encoders written here from the PNG spec, and closed-form sRGB values.
@@ -13,7 +13,7 @@ import OpenEXR
 import pytest
 from PIL import Image
 
-from hafmat_jax import io
+from hafmat_jax import io, schema
 from hafmat_jax.errors import InputError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -144,6 +144,25 @@ def test_png_16bit_grey_from_pillow_matches_pillow(tmp_path):
     np.testing.assert_array_equal(np.rint(io.read_image(path)[..., 0] * 65535), levels)
 
 
+@pytest.mark.parametrize("bits", [8, 16])
+def test_png_written_here_decodes_in_pillow(tmp_path, bits):
+    levels = np.random.default_rng(bits).integers(0, 2**bits, (13, 17))
+    path = tmp_path / f"grey{bits}.png"
+    io.write_png(path, levels / (2**bits - 1), bits=bits)
+    np.testing.assert_array_equal(np.asarray(Image.open(path)), levels)
+    colour = np.random.default_rng(1).integers(0, 256, (5, 6, 3))
+    io.write_png(tmp_path / "colour.png", colour / 255.0)
+    np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / "colour.png")), colour)
+
+
+def test_palette_png_reads_as_rgb(tmp_path):
+    colour = np.random.default_rng(2).integers(0, 256, (6, 7, 3)).astype(np.uint8)
+    palette = Image.fromarray(colour).convert("P")
+    palette.save(tmp_path / "palette.png")
+    expected = np.asarray(palette.convert("RGB")) / 255.0
+    np.testing.assert_allclose(io.read_image(tmp_path / "palette.png"), expected, atol=1e-7)
+
+
 def test_png_write_clips_to_unit_range(tmp_path):
     path = tmp_path / "clip.png"
     io.write_png(path, np.array([[-0.5, 0.25, 2.0]], np.float32))
@@ -222,6 +241,69 @@ def test_read_image_channel_conversion(tmp_path):
     _assert_input_error(rgba, lambda: io.read_image(rgba, channels=1), "4 channels")
 
 
+# --------------------------------------------------------------------------------------- headers
+
+
+def test_read_header_png_and_exr(tmp_path):
+    for bits, channels in ((8, 1), (8, 3), (16, 3), (16, 2), (8, 4)):
+        path = tmp_path / f"h{bits}_{channels}.png"
+        io.write_png(path, np.zeros((3, 5, channels)), bits=bits)
+        assert io.read_header(path) == io.ImageHeader(3, 5, channels, f"png{bits}")
+    io.write_exr(tmp_path / "env.exr", np.zeros((4, 8, 3)))
+    assert io.read_header(tmp_path / "env.exr") == io.ImageHeader(4, 8, 3, "exr")
+    io.write_exr(tmp_path / "grey.exr", np.zeros((2, 3, 1)))
+    assert io.read_header(tmp_path / "grey.exr") == io.ImageHeader(2, 3, 1, "exr")
+
+
+def _png_with_ihdr(path, width, height, bits=8, colour_type=2):
+    """A PNG whose IHDR claims width x height, followed by a tiny (inconsistent) body."""
+
+    def chunk(kind, data):
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
+    header = struct.pack(">IIBBBBB", width, height, bits, colour_type, 0, 0, 0)
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(b"\x00" * 16))
+        + chunk(b"IEND", b"")
+    )
+
+
+def test_huge_header_is_refused_before_decoding(tmp_path):
+    path = tmp_path / "huge.png"
+    _png_with_ihdr(path, 50000, 50000)
+    _assert_input_error(path, lambda: io.read_header(path), "50000x50000")
+    _assert_input_error(path, lambda: io.read_image(path), "50000x50000")
+    _assert_input_error(path, lambda: io.read_mask(path), "50000x50000")
+
+
+def test_header_errors(tmp_path):
+    good = tmp_path / "good.png"
+    io.write_png(good, _random_image((8, 8, 3)))
+    cut = tmp_path / "cut.png"
+    cut.write_bytes(good.read_bytes()[:-4])
+    _assert_input_error(cut, lambda: io.read_header(cut), "IEND")
+    bad_crc = tmp_path / "crc.png"
+    blob = bytearray(good.read_bytes())
+    blob[20] ^= 1  # inside IHDR's width
+    bad_crc.write_bytes(bytes(blob))
+    _assert_input_error(bad_crc, lambda: io.read_header(bad_crc), "IHDR checksum")
+    _assert_input_error(bad_crc, lambda: io.read_image(bad_crc), "IHDR checksum")
+    text = tmp_path / "text.png"
+    text.write_text("not a png")
+    _assert_input_error(text, lambda: io.read_header(text), "signature")
+    palette = tmp_path / "palette.png"
+    Image.fromarray(np.zeros((4, 4, 3), np.uint8)).convert("P").save(palette)
+    _assert_input_error(palette, lambda: io.read_header(palette), "palette")
+    jpeg = tmp_path / "photo.jpg"
+    _assert_input_error(jpeg, lambda: io.read_header(jpeg), "not a PNG or EXR")
+    missing = tmp_path / "missing.exr"
+    _assert_input_error(missing, lambda: io.read_header(missing), "EXR")
+
+
 # ------------------------------------------------------------------------------------- bad files
 
 
@@ -244,6 +326,16 @@ def test_truncated_exr_errors(tmp_path):
     io.write_exr(path, _random_image((64, 64, 3)))
     path.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.8)])
     _assert_input_error(path, lambda: io.read_exr(path), "EXR")
+
+
+def test_corrupt_png_pixel_data_errors(tmp_path):
+    path = tmp_path / "corrupt.png"
+    io.write_png(path, _random_image((32, 32, 3)), bits=16)
+    blob = bytearray(path.read_bytes())
+    middle = len(blob) // 2
+    blob[middle : middle + 64] = bytes(64)  # zeroes inside the compressed pixel data
+    path.write_bytes(bytes(blob))
+    _assert_input_error(path, lambda: io.read_image(path), "PNG")
 
 
 @pytest.mark.parametrize("name", ["notes.png", "notes.jpg", "notes.exr"])
@@ -286,15 +378,17 @@ def test_unsupported_bit_depth_and_kind_errors(tmp_path):
 def test_normal_encoding_round_trip_and_zero_safety():
     normal = np.random.default_rng(0).normal(size=(50, 3))
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-    encoded = io.encode_normal(normal)
+    encoded = schema.encode_normal(normal.astype(np.float32))
     assert encoded.min() >= 0.0 and encoded.max() <= 1.0
-    np.testing.assert_allclose(io.decode_normal(encoded), normal, atol=1e-6)
-    np.testing.assert_array_equal(io.encode_normal([0.0, 0.0, 1.0]), [0.5, 0.5, 1.0])
-    zero = io.decode_normal(np.full((2, 3), 0.5))
+    np.testing.assert_allclose(schema.decode_normal(encoded), normal, atol=1e-6)
+    np.testing.assert_array_equal(schema.encode_normal(np.array([0.0, 0.0, 1.0])), [0.5, 0.5, 1.0])
+    zero = schema.decode_normal(np.full((2, 3), 0.5, np.float32))
     np.testing.assert_array_equal(zero, np.zeros((2, 3)))
     # An 8-bit stored normal is not unit length; decoding renormalises it.
     np.testing.assert_allclose(
-        np.linalg.norm(io.decode_normal([0.2, 0.7, 0.9]), axis=-1), 1.0, 1e-6
+        np.linalg.norm(schema.decode_normal(np.array([0.2, 0.7, 0.9], np.float32)), axis=-1),
+        1.0,
+        rtol=1e-6,
     )
 
 
