@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 from datasets import GUIDANCE, KNOWN_AT, KNOWN_PIXEL, write_dataset, write_map
 
-from hafmat_jax import guidance, io
+from hafmat_jax import guidance, io, schema
 from hafmat_jax.errors import InputError
 from train import data
+from train.prefetch import Prefetcher
 
 ALL_COMPONENTS = tuple(guidance.COMPONENTS)
 TRAIN_VIEWS = 6  # 3 subjects x 2 views in the default write_dataset
@@ -85,7 +86,7 @@ def test_load_values_16bit_and_exr(tmp_path, bits, exr_maps):
     written = write_dataset(root, bits=bits, exr_maps=exr_maps)
     dataset = data.Dataset(root, components=ALL_COMPONENTS, with_relit=True)
     formats = {
-        data.read_header(path).format for _, files in dataset.samples for path in files.values()
+        io.read_header(path).format for _, files in dataset.samples for path in files.values()
     }
     assert formats == ({"png8", "exr"} if exr_maps else {"png16"})
     _check_values(dataset, written, root)
@@ -94,11 +95,11 @@ def test_load_values_16bit_and_exr(tmp_path, bits, exr_maps):
 def test_read_header(base, tmp_path):
     root, _ = base
     view = root / "train" / "s0" / "v0"
-    assert data.read_header(view / "normal.png") == data.ImageHeader(16, 16, 3, "png8")
-    assert data.read_header(view / "mask.png") == data.ImageHeader(16, 16, 1, "png8")
-    assert data.read_header(root / "envmaps" / "syn.exr") == data.ImageHeader(4, 8, 3, "exr")
+    assert io.read_header(view / "normal.png") == io.ImageHeader(16, 16, 3, "png8")
+    assert io.read_header(view / "mask.png") == io.ImageHeader(16, 16, 1, "png8")
+    assert io.read_header(root / "envmaps" / "syn.exr") == io.ImageHeader(4, 8, 3, "exr")
     io.write_png(tmp_path / "wide16.png", np.zeros((3, 5, 3)), bits=16)
-    assert data.read_header(tmp_path / "wide16.png") == data.ImageHeader(3, 5, 3, "png16")
+    assert io.read_header(tmp_path / "wide16.png") == io.ImageHeader(3, 5, 3, "png16")
 
 
 def test_envmap_and_meta(base):
@@ -375,7 +376,9 @@ def test_components_select_what_is_loaded(broken):
     chosen = ("pnor", "hm_specular", "afhr_diffuse")
     assert set(data.Dataset(broken, components=chosen).load(0)) == materials | set(chosen)
     with_relit = data.Dataset(broken, with_relit=True).load(0)
-    assert {k for k in with_relit if k.startswith("relit_")} == set(data.RELIT_MAPS)
+    assert {k for k in with_relit if k.startswith("relit_")} == {
+        schema.relit_name(n) for n in schema.RELIT_NAMES
+    }
 
     # A missing guidance map matters only to a dataset that uses it.
     (broken / VIEW / "guidance" / "hm_sss.png").unlink()
@@ -491,6 +494,30 @@ def test_prefetch_matches_no_prefetch(base):
                 assert a.keys() == b.keys()
                 for name in a:
                     np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_prefetcher_keeps_order_and_raises_at_the_failing_batch():
+    """Items finish out of order (later ones first) but batches come back in plan order."""
+    import time
+
+    def load(item):
+        time.sleep(0.002 * (5 - item % 5))
+        if item == 13:
+            raise InputError("item 13 is bad")
+        return item * 10
+
+    jobs = [list(range(k, k + 3)) for k in range(0, 12, 3)]
+    prefetcher = Prefetcher(workers=3)
+    for depth in (0, 1, 3):
+        got = list(prefetcher.stream(jobs, list, load, lambda job, items: items, depth))
+        assert got == [(job, [10 * i for i in job]) for job in jobs]
+    stream = prefetcher.stream([[0, 1], [12, 13], [2]], list, load, lambda j, x: x, 2)
+    assert next(stream) == ([0, 1], [0, 10])
+    with pytest.raises(InputError, match="item 13"):
+        next(stream)
+    prefetcher.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        next(prefetcher.stream(jobs, list, load, lambda j, x: x, 1))
 
 
 def _data_threads():

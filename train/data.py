@@ -1,4 +1,5 @@
-"""Dataset reader for the DESIGN §6 layout: validation, loading, shuffled sharded batches, prefetch.
+"""Dataset reader for the DESIGN §6 layout: meta.json validation and `Dataset` (shuffled, sharded,
+prefetched batches).
 
 A dataset is a folder ``ROOT`` with ``meta.json``, ``envmaps/`` and one folder per split holding
 ``SUBJECT/VIEW/`` samples. Every map may be PNG (8 or 16 bit) or EXR and is returned as float32 in
@@ -8,8 +9,8 @@ mask {0, 1}, image and relit images sRGB, guidance maps as DESIGN §5 lists them
 Validation happens in two stages so that thousands of samples open quickly:
 
 * on construction (``validate=True``): ``meta.json`` and, for every sample, that each needed file
-  exists and that its header (PNG IHDR + IEND tail, EXR header) gives the right size, channel count
-  and bit depth, without decoding pixels;
+  exists and that its header (`hafmat_jax.io.read_header`: PNG IHDR + IEND tail, EXR header) gives
+  the right size, channel count and bit depth, without decoding pixels;
 * on load: the decoded pixels are finite and in [0, 1] and the mask is binary (anti-aliased edges
   allowed).
 
@@ -23,7 +24,10 @@ Batching and multi-host sharding: ``batch_size`` is the per-process batch. With 
 samples, the ``position``-th global batch of an epoch is the slice
 ``order[position * batch_size * c : (position + 1) * batch_size * c]`` of the epoch's permutation,
 and process ``i`` takes its ``i``-th contiguous sub-slice of ``batch_size`` samples. The epoch
-permutation depends only on ``(seed, epoch)``, so every process agrees on it.
+permutation depends only on ``(seed, epoch)``, so every process agrees on it. Batches are decoded
+ahead in background threads by `train.prefetch.Prefetcher`.
+
+File names, map names and channel counts come from `hafmat_jax.schema`.
 """
 
 from __future__ import annotations
@@ -33,29 +37,22 @@ import json
 import logging
 import math
 import os
-import struct
 import threading
-import zlib
-from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from hafmat_jax import guidance, io
+from hafmat_jax import guidance, io, schema
 from hafmat_jax.errors import InputError
+from train.prefetch import Prefetcher
 
 log = logging.getLogger(__name__)
 
-FORMAT = "hafmat-dataset/1"
-SPLITS = ("train", "test")
-ENVMAP_NAMES = ("real_1", "real_2", "real_3", "real_4", "syn")
-# Map name -> channels. Every sample has these; relit maps only when asked for.
-MATERIAL_MAPS = {"normal": 3, "diffuse": 3, "roughness": 1, "specular": 1, "sss": 1}
-BASE_MAPS = {"image": 3, "mask": 1, **MATERIAL_MAPS}
-RELIT_MAPS = {"relit_point": 3, **{f"relit_{name}": 3 for name in ENVMAP_NAMES}}
-EXTENSIONS = (".png", ".exr")
+# Every sample has the photo, the mask and the five maps; the relit images only when asked for.
+_BASE_FILES = (schema.IMAGE, schema.MASK, *schema.MAP_NAMES)
+_RELIT_FILES = tuple(schema.relit_name(name) for name in schema.RELIT_NAMES)
 # Batch entries that are not pixel maps (drop "path" before handing a batch to jax).
 METADATA_KEYS = ("path", "valid")
 
@@ -65,97 +62,6 @@ MASK_SOFT_DISTANCE = 0.05
 MASK_MAX_SOFT_FRACTION = 0.05
 # Lossy EXR codecs overshoot [0, 1] by a little; beyond this the map is wrong, not noisy.
 EXR_RANGE_TOLERANCE = 1e-3
-
-
-# --------------------------------------------------------------------------------------------------
-# File headers, read without decoding pixels.
-
-
-class ImageHeader(NamedTuple):
-    """What a file header says about an image.
-
-    Attributes:
-        height: rows.
-        width: columns.
-        channels: 1 grey, 2 grey + alpha, 3 RGB, 4 RGBA (EXR: the number of channels).
-        format: "png8", "png16" or "exr".
-    """
-
-    height: int
-    width: int
-    channels: int
-    format: str
-
-
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-# A complete PNG ends with an empty IEND chunk and its fixed CRC: a cheap truncation test.
-_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
-_PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> channels; 3 (palette) is refused
-
-
-def _png_header(path: str) -> ImageHeader:
-    try:
-        with open(path, "rb") as f:
-            head = f.read(33)
-            size = f.seek(0, os.SEEK_END)
-            f.seek(max(size - len(_PNG_IEND), 0))
-            tail = f.read()
-    except OSError as e:
-        raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
-    if head[:8] != _PNG_SIGNATURE:
-        raise InputError(f"{path}: not a PNG file (bad signature)")
-    if len(head) < 33 or head[12:16] != b"IHDR" or struct.unpack(">I", head[8:12])[0] != 13:
-        raise InputError(f"{path}: corrupt PNG (no IHDR chunk)")
-    if zlib.crc32(head[12:29]) != struct.unpack(">I", head[29:33])[0]:
-        raise InputError(f"{path}: corrupt PNG (IHDR checksum mismatch)")
-    width, height, bit_depth, colour_type = struct.unpack(">IIBB", head[16:26])
-    if tail != _PNG_IEND:
-        raise InputError(f"{path}: truncated PNG (file does not end with the IEND chunk)")
-    if colour_type not in _PNG_CHANNELS:
-        raise InputError(
-            f"{path}: palette or unknown PNG colour type {colour_type}; use grey or RGB"
-        )
-    if bit_depth not in (8, 16):
-        raise InputError(f"{path}: {bit_depth}-bit PNG; expected 8 or 16 bits per channel")
-    return ImageHeader(height, width, _PNG_CHANNELS[colour_type], f"png{bit_depth}")
-
-
-def _exr_header(path: str) -> ImageHeader:
-    import OpenEXR  # only EXR files need it
-
-    try:
-        # The header is only valid while the file is open: read what we need inside.
-        with OpenEXR.File(path, header_only=True) as exr:
-            header = exr.header()
-            (x_min, y_min), (x_max, y_max) = header["dataWindow"]
-            channels = len(header["channels"])
-    except Exception as e:  # the binding raises RuntimeError for anything unreadable
-        raise InputError(f"{path}: not a readable EXR file ({e})") from None
-    return ImageHeader(int(y_max - y_min + 1), int(x_max - x_min + 1), channels, "exr")
-
-
-def read_header(path: str | os.PathLike) -> ImageHeader:
-    """Size, channel count and format of a PNG or EXR file, from its header only.
-
-    A PNG must be 8 or 16 bit, grey / grey+alpha / RGB / RGBA (not palette), and complete (ending
-    with IEND). An EXR must be openable by OpenEXR.
-
-    Args:
-        path: a ``.png`` or ``.exr`` file.
-
-    Returns:
-        Its `ImageHeader`.
-
-    Raises:
-        InputError: naming the file, for a missing, unreadable, truncated or unsupported file.
-    """
-    path = os.fspath(path)
-    suffix = os.path.splitext(path)[1].lower()
-    if suffix == ".png":
-        return _png_header(path)
-    if suffix == ".exr":
-        return _exr_header(path)
-    raise InputError(f"{path}: not a PNG or EXR file")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -188,7 +94,7 @@ def _check_envmap(root: Path, meta_path: Path, name: str, entry: Any) -> None:
     path = root / file
     if not path.is_file():
         raise InputError(f"{path}: envmap file not found (named by {where}.file)")
-    header = read_header(path)
+    header = io.read_header(path)
     if header.format != "exr" or header.width != 2 * header.height or header.channels != 3:
         raise InputError(
             f"{path}: envmap must be an H x 2H x 3 EXR, got "
@@ -220,7 +126,7 @@ def read_meta(root: str | os.PathLike) -> dict[str, Any]:
         InputError: naming meta.json (or the envmap file) and the problem.
     """
     root = Path(root)
-    meta_path = root / "meta.json"
+    meta_path = root / schema.META_FILE
     try:
         text = meta_path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -233,8 +139,10 @@ def read_meta(root: str | os.PathLike) -> dict[str, Any]:
         raise InputError(f"{meta_path}: not valid JSON ({e})") from None
     if not isinstance(meta, dict):
         raise InputError(f"{meta_path}: must hold a JSON object, got {type(meta).__name__}")
-    if meta.get("format") != FORMAT:
-        raise InputError(f"{meta_path}: format is {meta.get('format')!r}, expected {FORMAT!r}")
+    if meta.get("format") != schema.DATASET_FORMAT:
+        raise InputError(
+            f"{meta_path}: format is {meta.get('format')!r}, expected {schema.DATASET_FORMAT!r}"
+        )
     resolution = meta.get("resolution")
     if not (_is_int(resolution) and resolution > 0):
         raise InputError(f"{meta_path}: resolution must be a positive integer, got {resolution!r}")
@@ -242,10 +150,10 @@ def read_meta(root: str | os.PathLike) -> dict[str, Any]:
     envmaps = meta.get("envmaps")
     if not isinstance(envmaps, dict):
         raise InputError(f"{meta_path}: envmaps is missing or not an object")
-    missing = [name for name in ENVMAP_NAMES if name not in envmaps]
+    missing = [name for name in schema.ENVMAP_NAMES if name not in envmaps]
     if missing:
         raise InputError(f"{meta_path}: envmaps is missing {', '.join(missing)}")
-    for name in ENVMAP_NAMES:
+    for name in schema.ENVMAP_NAMES:
         _check_envmap(root, meta_path, name, envmaps[name])
 
     if "point_light" in meta:
@@ -296,18 +204,14 @@ def _find_files(
                 listings[subfolder] = set(os.listdir(os.path.join(view, subfolder)))
             except OSError:
                 listings[subfolder] = set()
-        found = next((base + ext for ext in EXTENSIONS if base + ext in listings[subfolder]), None)
+        found = next(
+            (base + ext for ext in schema.MAP_EXTENSIONS if base + ext in listings[subfolder]), None
+        )
         if found is None:
             missing.append(name)
         else:
             files[name] = os.path.join(view, subfolder, found)
     return files, missing
-
-
-def _stem(relative: str) -> tuple[str, str]:
-    """ "guidance/pnor.png" -> ("guidance", "pnor"); "image.png" -> ("", "image")."""
-    folder, file = os.path.split(relative)
-    return folder, os.path.splitext(file)[0]
 
 
 def _decode(path: str) -> np.ndarray:
@@ -404,15 +308,13 @@ class Dataset:
         self.components = self._check_components(components)
         self.with_relit = with_relit
         # Map name -> channels, and map name -> file stem inside a view folder.
-        self.channels: dict[str, int] = dict(BASE_MAPS)
-        stems = {name: ("", name) for name in BASE_MAPS}
+        files = [*_BASE_FILES, *(_RELIT_FILES if with_relit else ())]
+        self.channels: dict[str, int] = {name: schema.FILE_CHANNELS[name] for name in files}
+        stems = {name: ("", name) for name in files}
         for name in self.components:
-            if name != "image":
-                self.channels[name] = guidance.COMPONENTS[name]
-                stems[name] = _stem(guidance.path_in_view(name))
-        if with_relit:
-            self.channels.update(RELIT_MAPS)
-            stems.update({name: ("", name) for name in RELIT_MAPS})
+            if name != schema.IMAGE:
+                self.channels[name] = schema.FILE_CHANNELS[name]
+                stems[name] = (schema.GUIDANCE_DIR, name)
         self._stems = stems
         if workers is not None and (not _is_int(workers) or workers < 1):
             raise InputError(f"workers must be a positive integer, got {workers!r}")
@@ -421,9 +323,7 @@ class Dataset:
         self._bad_lock = threading.Lock()
         self._reported: set[str] = set()
         self._bad_indices: set[int] = set()
-        self._pool_lock = threading.Lock()
-        self._pools: tuple[concurrent.futures.ThreadPoolExecutor, ...] | None = None
-        self._closed = False
+        self._prefetcher = Prefetcher(self.workers, owner=f"Dataset({str(self.root)!r})")
         self.samples: list[Sample] = self._collect(validate)
 
     # --- construction ---------------------------------------------------------------------------
@@ -447,7 +347,7 @@ class Dataset:
             log.warning("skipping bad sample %s: %s", path, error)
 
     def _collect(self, validate: bool) -> list[Sample]:
-        meta_path = self.root / "meta.json"
+        meta_path = self.root / schema.META_FILE
         splits = self.meta["splits"]
         if self.split not in splits:
             raise InputError(
@@ -512,7 +412,7 @@ class Dataset:
 
     def _check_headers(self, files: Mapping[str, str]) -> None:
         for name, path in files.items():
-            header = read_header(path)
+            header = io.read_header(path)
             size = (header.height, header.width)
             if size != (self.resolution, self.resolution):
                 raise InputError(
@@ -558,7 +458,7 @@ class Dataset:
         for name, channels in self.channels.items():
             path = sample.files[name]
             array = _check_pixels(path, _decode(path), self.resolution, channels)
-            out[name] = _binary_mask(path, array) if name == "mask" else array
+            out[name] = _binary_mask(path, array) if name == schema.MASK else array
         out["path"] = sample.path
         return out
 
@@ -581,8 +481,9 @@ class Dataset:
 
         Its settings (yaw_deg, exposure, samples, seed) are ``self.meta["envmaps"][name]``.
         """
-        if name not in ENVMAP_NAMES:
-            raise InputError(f"envmap: unknown name {name!r} (known: {', '.join(ENVMAP_NAMES)})")
+        if name not in schema.ENVMAP_NAMES:
+            known = ", ".join(schema.ENVMAP_NAMES)
+            raise InputError(f"envmap: unknown name {name!r} (known: {known})")
         return io.read_exr(self.root / self.meta["envmaps"][name]["file"])
 
     # --- batching -------------------------------------------------------------------------------
@@ -660,52 +561,20 @@ class Dataset:
         batch["valid"] = planned.valid.copy()
         return batch
 
-    def _executors(self) -> tuple[concurrent.futures.ThreadPoolExecutor, ...]:
-        with self._pool_lock:
-            if self._closed:
-                raise RuntimeError(f"{self!r} is closed")
-            if self._pools is None:
-                self._pools = (
-                    concurrent.futures.ThreadPoolExecutor(self.workers, "hafmat-data-load"),
-                    concurrent.futures.ThreadPoolExecutor(1, "hafmat-data-stack"),
-                )
-            return self._pools
-
-    def _submit(self, planned: _Planned) -> tuple[concurrent.futures.Future, list]:
-        load_pool, stack_pool = self._executors()
-        loads = [load_pool.submit(self._load_or_substitute, int(i)) for i in planned.indices]
-        # Stacking runs off the caller's thread too, so the training loop only picks batches up.
-        batch = stack_pool.submit(lambda: self._assemble(planned, [f.result() for f in loads]))
-        return batch, loads
-
     def _stream(self, plan: Iterator[_Planned], prefetch: int) -> Iterator[tuple[int, int, dict]]:
         """(epoch, position, batch) for each planned batch, `prefetch` batches decoded ahead."""
-        if prefetch == 0:
-            for planned in plan:
-                samples = [self._load_or_substitute(int(i)) for i in planned.indices]
-                yield planned.epoch, planned.position, self._assemble(planned, samples)
-            return
-        pending: deque = deque()
+        stream = self._prefetcher.stream(
+            plan,
+            items=lambda planned: [int(i) for i in planned.indices],
+            load=self._load_or_substitute,
+            assemble=self._assemble,
+            depth=prefetch,
+        )
         try:
-
-            def fill() -> None:
-                # The batch being handed out plus `prefetch` more are in flight.
-                while len(pending) <= prefetch:
-                    planned = next(plan, None)
-                    if planned is None:
-                        return
-                    pending.append((planned, *self._submit(planned)))
-
-            fill()
-            while pending:
-                planned, batch, _ = pending.popleft()
-                fill()
-                yield planned.epoch, planned.position, batch.result()
+            for planned, batch in stream:
+                yield planned.epoch, planned.position, batch
         finally:
-            for _, batch, loads in pending:
-                batch.cancel()
-                for future in loads:
-                    future.cancel()
+            stream.close()  # cancels the prefetch at once, not when the stream is collected
 
     def batches(
         self,
@@ -748,11 +617,7 @@ class Dataset:
 
     def close(self) -> None:
         """Stop the prefetch threads, cancelling pending loads (`load` still works)."""
-        with self._pool_lock:
-            self._closed = True
-            pools, self._pools = self._pools, None
-        for pool in pools or ():
-            pool.shutdown(wait=True, cancel_futures=True)
+        self._prefetcher.close()
 
     def __enter__(self) -> Dataset:
         return self
