@@ -3,12 +3,22 @@
 A photo is resized so its longer side is the model resolution, padded (centred, mask 0) to
 multiples of 128, run through the network, and the five maps are cropped and resized back to the
 photo's own size.
+
+An output folder holds one consistent result: `write_prediction` writes every file of a run (maps,
+mask, sheet and, when given, the fitted light) into a temporary sibling folder and swaps it in
+for the old one, so no file of an earlier run survives beside new maps. It refuses a non-empty
+folder unless asked to overwrite, and even then one that is not a previous prediction. The maps
+follow the dataset's convention: zero outside the mask, which is written as `mask.png`.
 """
 
 from __future__ import annotations
 
 import functools
+import json
+import os
 import pathlib
+import shutil
+import tempfile
 import warnings
 from collections.abc import Mapping
 from typing import NamedTuple
@@ -19,14 +29,21 @@ from skimage.transform import resize
 
 import bsdf
 from hafmat_jax import config as config_lib
-from hafmat_jax import figures, guidance, io, model
+from hafmat_jax import figures, guidance, io, model, schema
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import render_srgb
 
-MAP_NAMES = ("normal", "diffuse", "roughness", "specular", "sss")
-MAP_CHANNELS = {"normal": 3, "diffuse": 3, "roughness": 1, "specular": 1, "sss": 1}
 MULTIPLE = 128
 MIN_SIZE = 16
+
+PREDICTION_FILE = "prediction.json"
+"""The record that marks a folder as `write_prediction`'s output (and lists its files)."""
+PREDICTION_FORMAT = "hafmat-prediction/1"
+LIGHT_FILES = ("light.json", "light.exr", "rerender.png")
+REFINED_DIR = "refined"
+REFINED_RERENDER = "rerender_refined.png"
+SHEET = "sheet.png"
+MASK_THRESHOLD = 0.5
 
 
 class Layout(NamedTuple):
@@ -40,6 +57,20 @@ class Layout(NamedTuple):
     left: int
     canvas_height: int
     canvas_width: int
+
+
+class LightFit(NamedTuple):
+    """The light fitted to a photo (`fit_light`), and the optional test-time refinement.
+
+    Attributes:
+        estimate: `hafmat_jax.lighting.Estimate`.
+        refinement: `hafmat_jax.lighting.Refinement`, or None without refinement.
+        refined: the refined maps [H, W, C] in stored encodings, or None.
+    """
+
+    estimate: object
+    refinement: object | None
+    refined: dict[str, np.ndarray] | None
 
 
 def plan_layout(height: int, width: int, resolution: int, multiple: int = MULTIPLE) -> Layout:
@@ -119,8 +150,8 @@ def photo_and_mask(image_path, mask_path=None, warn=None) -> tuple[np.ndarray, n
 
 def find_guidance_file(folder: pathlib.Path, name: str) -> pathlib.Path | None:
     """NAME.png / NAME.exr in `folder` or in `folder/guidance` (a dataset view), else None."""
-    for candidate in (folder / name, folder / "guidance" / name):
-        for suffix in (".png", ".exr"):
+    for candidate in (folder / name, folder / schema.GUIDANCE_DIR / name):
+        for suffix in schema.MAP_EXTENSIONS:
             if candidate.with_suffix(suffix).is_file():
                 return candidate.with_suffix(suffix)
     return None
@@ -130,7 +161,7 @@ def ablations_without(cfg: config_lib.ModelConfig, available: set[str]) -> list[
     """The Table 2 ablations of `cfg` whose guidance needs only `available` components."""
     names = []
     for name in config_lib.ABLATIONS:
-        needed = set(guidance.components_for(config_lib.ablation(cfg, name))) - {"image"}
+        needed = set(guidance.components_for(config_lib.ablation(cfg, name))) - {schema.IMAGE}
         if needed <= available:
             names.append(name)
     return names
@@ -144,7 +175,7 @@ def load_guidance(
     Raises:
       InputError: components are missing; the message names them and the ablations without them.
     """
-    needed = [name for name in guidance.components_for(cfg) if name != "image"]
+    needed = [name for name in guidance.components_for(cfg) if name != schema.IMAGE]
     if not needed:
         return {}
     if folder is None:
@@ -166,7 +197,7 @@ def load_guidance(
     maps = {}
     for name, path in found.items():
         array = io.read_image(path)
-        want = guidance.COMPONENTS[name]
+        want = schema.GUIDANCE_COMPONENTS[name]
         if array.shape[-1] != want:
             raise InputError(
                 f"{path}: guidance {name} needs {want} channels, got {array.shape[-1]}"
@@ -215,22 +246,23 @@ def predict_photo(
     for name, array in (guidance_maps or {}).items():
         inputs[name] = to_canvas(array, layout, order=0 if name == "densepose" else 1)[None]
     maps = jax.device_get(_apply(params, inputs, cfg))
-    result = {name: from_canvas(np.asarray(maps[name][0]), layout) for name in MAP_NAMES}
-    normal = result["normal"] * 2.0 - 1.0  # resampling shortens normals: re-normalise
-    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-6)
-    result["normal"] = (normal + 1.0) / 2.0
-    return {name: np.clip(result[name], 0.0, 1.0) for name in MAP_NAMES}
+    result = {name: from_canvas(np.asarray(maps[name][0]), layout) for name in schema.MAP_NAMES}
+    # Resampling shortens normals: re-normalise.
+    result["normal"] = np.asarray(schema.encode_normal(schema.decode_normal(result["normal"])))
+    return {name: np.clip(result[name], 0.0, 1.0) for name in schema.MAP_NAMES}
 
 
 def materials_of(maps: Mapping[str, np.ndarray]) -> bsdf.Materials:
     """Stored-encoding maps ([..., H, W, C]) -> shader-ready Materials."""
-    return bsdf.materials_from_encoded(*(np.asarray(maps[name], np.float32) for name in MAP_NAMES))
+    return schema.materials_from_maps(
+        {k: np.asarray(maps[k], np.float32) for k in schema.MAP_NAMES}
+    )
 
 
 def preview_relit(maps: Mapping[str, np.ndarray], mask: np.ndarray, lights=None) -> np.ndarray:
     """An sRGB [H, W, 3] render of the maps under `lights` (default: the Table 1 point light)."""
     lights = bsdf.eval_point_light() if lights is None else lights
-    batch = {name: np.asarray(maps[name])[None] for name in MAP_NAMES}
+    batch = {name: np.asarray(maps[name])[None] for name in schema.MAP_NAMES}
     return np.asarray(render_srgb(materials_of(batch), np.asarray(mask)[None], lights))[0]
 
 
@@ -238,15 +270,147 @@ def linear_maps(maps: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Stored encodings -> float maps for EXR: linear albedo instead of sRGB; the rest as stored.
 
     Normals stay (n+1)/2 (a linear encoding, the usual one for normal maps; EXR readers here clamp
-    negative pixels, DESIGN §3), re-normalised to unit length.
+    negative pixels, DESIGN §3), re-normalised to unit length. A pixel whose stored normal is zero
+    (outside the mask) stays zero.
     """
     materials = materials_of(maps)
+    normal = np.asarray(maps["normal"])
     return {
-        "normal": (np.asarray(materials.normal) + 1.0) / 2.0,
+        "normal": np.where(normal.any(axis=-1, keepdims=True),
+                           np.asarray(schema.encode_normal(materials.normal)), 0.0),
         "diffuse": np.asarray(materials.diffuse),
         "roughness": np.asarray(maps["roughness"]), "specular": np.asarray(maps["specular"]),
         "sss": np.asarray(maps["sss"]),
     }  # fmt: skip
+
+
+def binary_mask(mask: np.ndarray) -> np.ndarray:
+    """[H, W, 1] {0, 1} float32: the pixels where `mask` > MASK_THRESHOLD."""
+    return (np.asarray(mask) > MASK_THRESHOLD).astype(np.float32)
+
+
+def masked_maps(maps: Mapping[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
+    """The five maps zeroed outside the mask (the dataset's convention), float32."""
+    inside = binary_mask(mask)
+    return {name: (np.asarray(maps[name]) * inside).astype(np.float32) for name in schema.MAP_NAMES}
+
+
+def _is_previous_prediction(folder: pathlib.Path) -> bool:
+    """True when `folder` holds a `write_prediction` record of the expected format."""
+    try:
+        record = json.loads((folder / PREDICTION_FILE).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(record, dict) and record.get("format") == PREDICTION_FORMAT
+
+
+def check_output_folder(out_dir, overwrite: bool = False) -> pathlib.Path:
+    """Where a prediction may be written: a new or empty folder, or with `overwrite` an old one.
+
+    Called by `write_prediction` before anything is written; call it yourself to refuse a folder
+    before the (slow) prediction runs.
+
+    Args:
+        out_dir: the output folder.
+        overwrite: allow replacing a folder that holds a previous prediction.
+
+    Returns:
+        `out_dir` as a Path.
+
+    Raises:
+        InputError: `out_dir` is a file; it is not empty and `overwrite` is False; or it is not
+            empty and not a previous prediction (no `prediction.json`), whatever `overwrite` says.
+    """
+    out = pathlib.Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return out
+    if not _is_previous_prediction(out):
+        raise InputError(
+            f"--out {out}: folder is not empty and holds no previous prediction "
+            f"({PREDICTION_FILE}); refusing to replace it even with --overwrite"
+        )
+    if not overwrite:
+        raise InputError(
+            f"--out {out}: folder holds a previous prediction; pass --overwrite to replace it"
+        )
+    return out
+
+
+def _swap_in(staging: pathlib.Path, out: pathlib.Path) -> None:
+    """Put the finished `staging` folder at `out`, replacing (and deleting) whatever was there.
+
+    An empty or missing `out` is replaced by one rename. A previous result is first renamed aside,
+    so a crash between the two renames leaves it whole under `.NAME.old-*` in the same parent.
+    """
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        os.replace(staging, out)
+        return
+    old = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+    os.replace(out, old / out.name)
+    try:
+        os.replace(staging, out)
+    except OSError:
+        os.replace(old / out.name, out)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_light_files(out: pathlib.Path, mask: np.ndarray, light_fit: LightFit) -> list:
+    """light.json, light.exr, rerender.png and, with refinement, refined/ and its re-render."""
+    from hafmat_jax import lighting
+
+    estimate, refinement, refined = light_fit
+    light_json, light_exr, rerender = (out / name for name in LIGHT_FILES)
+    light_json.write_text(json.dumps(lighting.light_to_json(estimate), indent=1) + "\n")
+    io.write_exr(light_exr, lighting.light_to_envmap(estimate))
+    io.write_png(rerender, np.asarray(estimate.render))
+    written = [light_json, light_exr, rerender]
+    if refinement is not None:
+        refined_dir = out / REFINED_DIR
+        refined_dir.mkdir()
+        for name, array in masked_maps(refined, mask).items():
+            io.write_png(refined_dir / f"{name}.png", array)
+            written.append(refined_dir / f"{name}.png")
+        io.write_png(refined_dir / f"{schema.MASK}.png", binary_mask(mask))
+        io.write_png(out / REFINED_RERENDER, np.asarray(refinement.render_after))
+        written += [refined_dir / f"{schema.MASK}.png", out / REFINED_RERENDER]
+    return written
+
+
+def _write_files(out, image, mask, maps, extra_rows, light_fit) -> list[pathlib.Path]:
+    """Every file of one prediction, written into the (new, empty) folder `out`."""
+    inside = binary_mask(mask)
+    maps = masked_maps(maps, inside)
+    written = []
+    for name in schema.MAP_NAMES:
+        io.write_png(out / f"{name}.png", maps[name])
+        written.append(out / f"{name}.png")
+    for name, array in linear_maps(maps).items():
+        io.write_exr(out / f"{name}.exr", array)
+        written.append(out / f"{name}.exr")
+    io.write_png(out / f"{schema.MASK}.png", inside)
+    written.append(out / f"{schema.MASK}.png")
+    relit = preview_relit(maps, inside)
+    relit_path = out / f"{schema.relit_name('point')}.png"
+    io.write_png(relit_path, relit)
+    written.append(relit_path)
+    tiles = [image, *(maps[name] for name in schema.MAP_NAMES), relit]
+    labels = ["input", "N", "D", "R", "S", "SSS", "relit"]
+    for label, tile in (extra_rows or {}).items():
+        tiles.append(tile)
+        labels.append(label)
+    io.write_png(out / SHEET, figures.contact_sheet([tiles], labels))
+    written.append(out / SHEET)
+    if light_fit is not None:
+        written += _write_light_files(out, inside, light_fit)
+    record = {
+        "format": PREDICTION_FORMAT,
+        "files": sorted(str(path.relative_to(out)) for path in written),
+    }
+    (out / PREDICTION_FILE).write_text(json.dumps(record, indent=1) + "\n")
+    return [*written, out / PREDICTION_FILE]
 
 
 def write_prediction(
@@ -255,56 +419,70 @@ def write_prediction(
     mask: np.ndarray,
     maps: Mapping[str, np.ndarray],
     extra_rows: Mapping[str, np.ndarray] | None = None,
+    *,
+    light_fit: LightFit | None = None,
+    overwrite: bool = False,
 ) -> list[pathlib.Path]:
-    """Write the maps as PNG (stored encodings) and EXR (float, linear albedo), mask and sheet.
+    """Write one prediction as a folder holding nothing else, swapped in when complete.
+
+    Files: the five maps as PNG (stored encodings) and EXR (float, linear albedo), all zero outside
+    the mask; `mask.png` ({0, 1}); `relit_point.png`; `sheet.png`; `prediction.json` (the list of
+    files); and with `light_fit` (from `fit_light`) `light.json`, `light.exr`, `rerender.png` and,
+    after refinement, `refined/` (maps and mask) and `rerender_refined.png`. Everything is written
+    into a temporary sibling folder first, so `out_dir` holds either the old result or the
+    whole new one, never a mixture.
+
+    Args:
+        out_dir: the output folder: new, empty, or (with `overwrite`) a previous prediction.
+        image: [H, W, 3] sRGB photo.
+        mask: [H, W, 1] foreground mask (thresholded at 0.5).
+        maps: the five maps [H, W, C] in stored encodings.
+        extra_rows: more labelled tiles for the sheet.
+        light_fit: the photo's fitted light (and refinement) to write beside the maps.
+        overwrite: replace a previous prediction in `out_dir`.
 
     Returns:
-      The paths written.
+        The paths written (at their final place).
+
+    Raises:
+        InputError: as `check_output_folder`; nothing is written then.
     """
-    out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name in MAP_NAMES:
-        io.write_png(out / f"{name}.png", maps[name])
-        written.append(out / f"{name}.png")
-    for name, array in linear_maps(maps).items():
-        io.write_exr(out / f"{name}.exr", array)
-        written.append(out / f"{name}.exr")
-    io.write_png(out / "mask.png", mask)
-    written.append(out / "mask.png")
-    relit = preview_relit(maps, mask)
-    io.write_png(out / "relit_point.png", relit)
-    written.append(out / "relit_point.png")
-    tiles = [image, maps["normal"] * mask, maps["diffuse"] * mask, maps["roughness"] * mask,
-             maps["specular"] * mask, maps["sss"] * mask, relit]  # fmt: skip
-    labels = ["input", "N", "D", "R", "S", "SSS", "relit"]
-    for label, tile in (extra_rows or {}).items():
-        tiles.append(tile)
-        labels.append(label)
-    sheet = figures.contact_sheet([tiles], labels)
-    io.write_png(out / "sheet.png", sheet)
-    written.append(out / "sheet.png")
-    return written
+    out = check_output_folder(out_dir, overwrite)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        written = _write_files(staging, image, mask, maps, extra_rows, light_fit)
+        _swap_in(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return [out / path.relative_to(staging) for path in written]
 
 
 def read_material_maps(folder) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """The five maps (stored-encoding PNG/EXR, as `predict` or a dataset writes them) and the mask.
+    """The five maps (stored-encoding PNGs, as `predict` or a dataset writes them) and the mask.
 
-    The mask is `mask.png` when present, else everything.
+    The mask is `mask.png` when present (thresholded at 0.5), else the pixels whose stored normal is
+    not zero (the dataset's convention stores zero outside the body; a folder of maps without
+    zeros is all foreground). The maps are returned zeroed outside the mask.
+
+    Returns:
+        ({name: [H, W, C] float32}, mask [H, W, 1] in {0, 1}).
+
+    Raises:
+        InputError: a missing or unreadable map, wrong channels or sizes that differ.
     """
     folder = pathlib.Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: not a folder of material maps")
     maps = {}
-    for name in MAP_NAMES:
+    for name, channels in schema.MAP_CHANNELS.items():
         path = folder / f"{name}.png"
         if not path.is_file():
             raise InputError(f"{folder}: missing {name}.png")
         array = io.read_image(path)
-        if array.shape[-1] != MAP_CHANNELS[name]:
-            raise InputError(
-                f"{path}: {name} needs {MAP_CHANNELS[name]} channels, got {array.shape[-1]}"
-            )
+        if array.shape[-1] != channels:
+            raise InputError(f"{path}: {name} needs {channels} channels, got {array.shape[-1]}")
         maps[name] = array
     size = maps["normal"].shape[:2]
     for name, array in maps.items():
@@ -312,11 +490,18 @@ def read_material_maps(folder) -> tuple[dict[str, np.ndarray], np.ndarray]:
             raise InputError(
                 f"{folder / (name + '.png')}: size {array.shape[:2]} differs from normal.png"
             )
-    mask_path = folder / "mask.png"
-    mask = io.read_mask(mask_path) if mask_path.is_file() else np.ones((*size, 1), np.float32)
-    if mask.shape[:2] != size:
-        raise InputError(f"{mask_path}: mask size {mask.shape[:2]} differs from the maps {size}")
-    return maps, mask
+    mask_path = folder / f"{schema.MASK}.png"
+    if mask_path.is_file():
+        mask = io.read_mask(mask_path, threshold=MASK_THRESHOLD)
+        if mask.shape[:2] != size:
+            raise InputError(
+                f"{mask_path}: mask size {mask.shape[:2]} differs from the maps {size}"
+            )
+    else:
+        mask = maps["normal"].any(axis=-1, keepdims=True).astype(np.float32)
+        if not mask.any():
+            raise InputError(f"{folder / 'normal.png'}: is zero everywhere (no foreground)")
+    return masked_maps(maps, mask), mask
 
 
 def _downsample_for_fit(array: np.ndarray, size: tuple[int, int], order: int = 1) -> np.ndarray:
@@ -349,28 +534,44 @@ def fit_light(
       refine_steps: solver steps of test-time refinement (0: none).
 
     Returns:
-      (estimate, refinement or None, refined maps [H, W, C] in stored encodings or None).
+      LightFit(estimate, refinement or None, refined maps [H, W, C] in stored encodings or None).
     """
     from hafmat_jax import lighting
 
     scale = fit_size / max(image.shape[:2])
     size = (max(8, round(image.shape[0] * scale)), max(8, round(image.shape[1] * scale)))
-    small_maps = {name: _downsample_for_fit(maps[name], size) for name in MAP_NAMES}
+    small_maps = {name: _downsample_for_fit(maps[name], size) for name in schema.MAP_NAMES}
     small_image = _downsample_for_fit(image, size)
     small_mask = (_downsample_for_fit(mask, size, order=0) > 0.5).astype(np.float32)
     estimate = lighting.estimate(materials_of(small_maps), small_image, small_mask, model=model)
     if not refine_steps:
-        return estimate, None, None
+        return LightFit(estimate, None, None)
     refinement = lighting.refine(small_maps, small_image, small_mask, estimate, steps=refine_steps)
     full = lighting.apply_corrections(materials_of(maps), refinement.corrections)
+    # The corrections leave the normal alone: keep the stored one rather than re-encode it.
     refined = {
-        "normal": np.asarray(maps["normal"]),
-        "diffuse": np.asarray(bsdf.linear_to_srgb(full.diffuse)),
-        "roughness": np.asarray(full.roughness),
-        "specular": np.asarray(full.specular),
-        "sss": np.asarray(full.sss),
+        name: np.asarray(value) for name, value in schema.encoded_from_materials(full).items()
     }
-    return estimate, refinement, refined
+    refined["normal"] = np.asarray(maps["normal"])
+    return LightFit(estimate, refinement, refined)
+
+
+def light_report(light_fit: LightFit) -> dict:
+    """What the command line says about a light fit.
+
+    Returns:
+      {"psnr": self-consistency PSNR (dB), "psnr_refined": after refinement (or None),
+       "psnr_before_refinement" (with refinement), "success": bool, "message": str}.
+    """
+    estimate, refinement, _ = light_fit
+    report = {
+        "psnr": float(estimate.psnr), "psnr_refined": None,
+        "success": bool(estimate.success), "message": estimate.message,
+    }  # fmt: skip
+    if refinement is not None:
+        report["psnr_refined"] = float(refinement.psnr_after)
+        report["psnr_before_refinement"] = float(refinement.psnr_before)
+    return report
 
 
 def estimate_light_and_refine(
@@ -382,35 +583,22 @@ def estimate_light_and_refine(
     refine_steps: int = 0,
     fit_size: int = 128,
     model: str = "sh9",
+    extra_rows: Mapping[str, np.ndarray] | None = None,
 ) -> dict:
-    """`fit_light`, writing `light.json`, `light.exr` (an equirect map usable by `hafmat relight
-    --envmap`), `rerender.png`, and with refinement `refined/` and `rerender_refined.png`.
+    """`fit_light`, then rewrite the prediction in `out_dir` with the light files beside the maps.
+
+    `out_dir` must hold the prediction of these maps (`write_prediction`); it is replaced as a
+    whole, like any write. Prefer `write_prediction(..., light_fit=fit_light(...))`, which writes
+    the folder once.
 
     Returns:
-      {"psnr": self-consistency PSNR (dB), "psnr_refined": after refinement (or None),
-       "psnr_before_refinement", "success": bool, "message": str}.
+      `light_report` of the fit.
     """
-    import json
-
-    from hafmat_jax import lighting
-
     out = pathlib.Path(out_dir)
-    estimate, refinement, refined = fit_light(
+    if not _is_previous_prediction(out):
+        raise InputError(f"--out {out}: holds no prediction ({PREDICTION_FILE}) to add a light to")
+    light_fit = fit_light(
         maps, image, mask, fit_size=fit_size, model=model, refine_steps=refine_steps
     )
-    (out / "light.json").write_text(json.dumps(lighting.light_to_json(estimate), indent=1) + "\n")
-    io.write_exr(out / "light.exr", lighting.light_to_envmap(estimate))
-    io.write_png(out / "rerender.png", np.asarray(estimate.render))
-    report = {
-        "psnr": float(estimate.psnr), "psnr_refined": None,
-        "success": bool(estimate.success), "message": estimate.message,
-    }  # fmt: skip
-    if refinement is not None:
-        report["psnr_refined"] = float(refinement.psnr_after)
-        report["psnr_before_refinement"] = float(refinement.psnr_before)
-        (out / "refined").mkdir(exist_ok=True)
-        for name in MAP_NAMES:
-            io.write_png(out / "refined" / f"{name}.png", refined[name])
-        io.write_png(out / "refined" / "mask.png", mask)
-        io.write_png(out / "rerender_refined.png", np.asarray(refinement.render_after))
-    return report
+    write_prediction(out, image, mask, maps, extra_rows, light_fit=light_fit, overwrite=True)
+    return light_report(light_fit)

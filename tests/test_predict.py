@@ -1,9 +1,11 @@
 """Inference plumbing: fitting photos of any size to the model and back, guidance lookup, errors."""
 
+import json
+
 import numpy as np
 import pytest
 
-from hafmat_jax import config, predict
+from hafmat_jax import config, io, predict, schema
 from hafmat_jax.errors import InputError
 
 
@@ -51,3 +53,134 @@ def test_missing_guidance_names_components_and_ablations(tmp_path):
 def test_image_only_guidance_needs_no_folder():
     cfg = config.ablation(config.preset("tiny"), "wo_pguid")
     assert predict.load_guidance(None, cfg, (32, 32)) == {}
+
+
+# --------------------------------------------------------------------------------------------------
+# Writing a prediction: one consistent folder, maps zero outside the mask
+
+
+SIZE = (12, 16)
+
+
+def _prediction(seed=0):
+    """A photo, a soft-edged mask and five random maps in stored encodings, at SIZE."""
+    rng = np.random.default_rng(seed)
+    image = rng.random((*SIZE, 3)).astype(np.float32)
+    mask = np.zeros((*SIZE, 1), np.float32)
+    mask[2:10, 3:13] = 1.0
+    mask[2, 3:13] = 0.4  # a soft edge below the threshold counts as background
+    normal = rng.normal(size=(*SIZE, 3)) + np.array([0.0, 0.0, 2.0])
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    maps = {"normal": ((normal + 1) / 2).astype(np.float32)}
+    for name, channels in schema.MAP_CHANNELS.items():
+        if name != "normal":
+            maps[name] = rng.uniform(0.2, 0.9, (*SIZE, channels)).astype(np.float32)
+    return image, mask, maps
+
+
+def _files(folder):
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+
+
+def _siblings(folder):
+    return sorted(p.name for p in folder.parent.iterdir())
+
+
+@pytest.fixture(scope="module")
+def light_fit():
+    image, mask, maps = _prediction()
+    return predict.fit_light(maps, image, mask, fit_size=16, refine_steps=1)
+
+
+def test_maps_are_zero_outside_the_mask_and_the_mask_is_written(tmp_path):
+    image, mask, maps = _prediction()
+    out = tmp_path / "pred"
+    written = predict.write_prediction(out, image, mask, maps)
+    assert all(path.is_file() and path.parent == out for path in written)
+    inside = mask > 0.5
+    stored_mask = io.read_image(out / "mask.png")
+    np.testing.assert_array_equal(stored_mask, inside.astype(np.float32))
+    for name in schema.MAP_NAMES:
+        png = io.read_image(out / f"{name}.png")
+        assert np.all(png[~inside[..., 0]] == 0), name
+        np.testing.assert_allclose(png[inside[..., 0]], maps[name][inside[..., 0]], atol=0.5 / 255)
+        exr = io.read_exr(out / f"{name}.exr")
+        assert np.all(exr[~inside[..., 0]] == 0), name
+    record = json.loads((out / "prediction.json").read_text())
+    assert record["format"] == predict.PREDICTION_FORMAT
+    assert sorted([*record["files"], "prediction.json"]) == _files(out)
+
+    back, back_mask = predict.read_material_maps(out)
+    np.testing.assert_array_equal(back_mask, inside.astype(np.float32))
+    for name in schema.MAP_NAMES:
+        np.testing.assert_allclose(back[name], io.read_image(out / f"{name}.png"))
+    # Without mask.png the mask is where the stored normal is non-zero (the dataset convention).
+    (out / "mask.png").unlink()
+    _, derived = predict.read_material_maps(out)
+    np.testing.assert_array_equal(derived, inside.astype(np.float32))
+
+
+@pytest.mark.slow
+def test_rerun_leaves_no_stale_files(tmp_path, light_fit):
+    image, mask, maps = _prediction()
+    out = tmp_path / "pred"
+    predict.write_prediction(out, image, mask, maps, light_fit=light_fit)
+    with_light = _files(out)
+    assert {"light.json", "light.exr", "rerender.png", "rerender_refined.png"} <= set(with_light)
+    assert "refined/diffuse.png" in with_light and "refined/mask.png" in with_light
+    refined = io.read_image(out / "refined" / "roughness.png")
+    assert np.all(refined[mask[..., 0] <= 0.5] == 0)
+
+    _, _, other_maps = _prediction(seed=1)
+    predict.write_prediction(out, image, mask, other_maps, overwrite=True)
+    plain = _files(out)
+    assert not {"light.json", "light.exr", "rerender.png", "refined"} & set(plain)
+    assert set(plain) < set(with_light)
+    np.testing.assert_allclose(
+        io.read_image(out / "sss.png"), other_maps["sss"] * (mask > 0.5), atol=0.5 / 255
+    )
+    assert _siblings(out) == ["pred"]  # no temporary or old folder is left behind
+
+
+def test_non_empty_folders_are_refused_and_left_intact(tmp_path):
+    image, mask, maps = _prediction()
+    foreign = tmp_path / "notes"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("precious")
+    for overwrite in (False, True):
+        with pytest.raises(InputError) as caught:
+            predict.write_prediction(foreign, image, mask, maps, overwrite=overwrite)
+        message = str(caught.value)
+        assert str(foreign) in message and "--overwrite" in message and "\n" not in message
+    assert _files(foreign) == ["thesis.tex"] and (foreign / "thesis.tex").read_text() == "precious"
+
+    previous = tmp_path / "pred"
+    predict.write_prediction(previous, image, mask, maps)
+    before = {name: (previous / name).read_bytes() for name in _files(previous)}
+    _, _, other_maps = _prediction(seed=1)
+    with pytest.raises(InputError, match=r"pass --overwrite"):
+        predict.write_prediction(previous, image, mask, other_maps)
+    assert {name: (previous / name).read_bytes() for name in _files(previous)} == before
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    predict.write_prediction(empty, image, mask, maps)  # an empty folder is fine
+    assert (empty / "prediction.json").is_file()
+    assert _siblings(previous) == ["empty", "notes", "pred"]
+
+
+def test_a_failed_write_keeps_the_previous_prediction(tmp_path, monkeypatch):
+    image, mask, maps = _prediction()
+    out = tmp_path / "pred"
+    predict.write_prediction(out, image, mask, maps)
+    before = {name: (out / name).read_bytes() for name in _files(out)}
+
+    def disk_full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(predict.io, "write_exr", disk_full)
+    _, _, other_maps = _prediction(seed=1)
+    with pytest.raises(OSError, match="No space"):
+        predict.write_prediction(out, image, mask, other_maps, overwrite=True)
+    assert {name: (out / name).read_bytes() for name in _files(out)} == before
+    assert _siblings(out) == ["pred"]
