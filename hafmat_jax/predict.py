@@ -240,8 +240,8 @@ def predict_photo(
     """
     layout = plan_layout(image.shape[0], image.shape[1], resolution or cfg.resolution)
     inputs = {
-        "image": to_canvas(image, layout)[None],
-        "mask": to_canvas(mask, layout, order=0)[None],
+        schema.IMAGE: to_canvas(image, layout)[None],
+        schema.MASK: to_canvas(mask, layout, order=0)[None],
     }
     for name, array in (guidance_maps or {}).items():
         inputs[name] = to_canvas(array, layout, order=0 if name == "densepose" else 1)[None]
@@ -273,15 +273,12 @@ def linear_maps(maps: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     negative pixels, DESIGN §3), re-normalised to unit length. A pixel whose stored normal is zero
     (outside the mask) stays zero.
     """
-    materials = materials_of(maps)
-    normal = np.asarray(maps["normal"])
-    return {
-        "normal": np.where(normal.any(axis=-1, keepdims=True),
-                           np.asarray(schema.encode_normal(materials.normal)), 0.0),
-        "diffuse": np.asarray(materials.diffuse),
-        "roughness": np.asarray(maps["roughness"]), "specular": np.asarray(maps["specular"]),
-        "sss": np.asarray(maps["sss"]),
-    }  # fmt: skip
+    linear = {name: np.asarray(maps[name], np.float32) for name in schema.MAP_NAMES}
+    normal = linear["normal"]
+    unit = np.asarray(schema.encode_normal(schema.decode_normal(normal)))
+    linear["normal"] = np.where(normal.any(axis=-1, keepdims=True), unit, 0.0).astype(np.float32)
+    linear["diffuse"] = np.asarray(bsdf.srgb_to_linear(linear["diffuse"]), np.float32)
+    return linear
 
 
 def binary_mask(mask: np.ndarray) -> np.ndarray:

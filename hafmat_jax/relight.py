@@ -17,18 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import bsdf
-from hafmat_jax import io
+from hafmat_jax import io, schema
 from hafmat_jax.errors import InputError
-
-#: The relit conditions of Table 1, in column order: dataset name -> column name.
-RELIT_CONDITIONS = {
-    "point": "Point",
-    "real_1": "Real_1",
-    "real_2": "Real_2",
-    "real_3": "Real_3",
-    "real_4": "Real_4",
-    "syn": "Syn",
-}
 
 DEFAULT_ENV_SAMPLES = 1024
 
@@ -72,6 +62,8 @@ def point_light_from_meta(entry: Mapping) -> bsdf.PointLights:
 def lights_from_meta(root: str | pathlib.Path, meta: Mapping) -> dict[str, object]:
     """Every relit condition of a dataset as lights: {"point": PointLights, "real_1": ...}.
 
+    The keys are `schema.RELIT_NAMES`, in Table 1 order.
+
     Args:
       root: the dataset folder (envmap files are relative to it).
       meta: the parsed meta.json.
@@ -83,11 +75,9 @@ def lights_from_meta(root: str | pathlib.Path, meta: Mapping) -> dict[str, objec
     else:
         lights["point"] = bsdf.eval_point_light()
     envmaps = meta.get("envmaps", {})
-    for name in RELIT_CONDITIONS:
-        if name == "point":
-            continue
+    for name in schema.ENVMAP_NAMES:
         if name not in envmaps:
-            raise InputError(f"{root / 'meta.json'}: envmaps has no entry '{name}'")
+            raise InputError(f"{root / schema.META_FILE}: envmaps has no entry '{name}'")
         entry = envmaps[name]
         env = io.read_exr(root / entry["file"])
         lights[name] = environment_lights(

@@ -6,6 +6,8 @@ import math
 import numpy as np
 import pytest
 
+import bsdf
+from hafmat_jax import schema
 from hafmat_jax.errors import InputError
 from train import evaluate
 
@@ -71,3 +73,21 @@ def test_table_is_aligned_and_files_are_written(tmp_path):
     data = json.loads(open(json_path).read())
     assert data["rows"]["ours"]["Total"] == row["Total"]
     assert open(csv_path).read().splitlines()[0].startswith("method,N,D,R,S,SSS,Point")
+
+
+def test_columns_are_table_1_and_score_the_schema_files():
+    assert evaluate.COLUMNS[:11] == (
+        "N", "D", "R", "S", "SSS", "Point", "Real_1", "Real_2", "Real_3", "Real_4", "Syn",
+    )  # fmt: skip
+    assert tuple(evaluate.MATERIAL_COLUMNS.values()) == schema.MAP_NAMES
+    assert set(evaluate.RELIT_COLUMNS.values()) == {
+        schema.relit_name(n) for n in schema.RELIT_NAMES
+    }
+    # The ground truth scored against itself (relit images rendered from it) hits the cap.
+    rng = np.random.default_rng(2)
+    maps = {name: rng.uniform(0.2, 0.8, (1, 8, 8, c)) for name, c in schema.MAP_CHANNELS.items()}
+    mask = np.ones((1, 8, 8, 1))
+    lights = dict.fromkeys(schema.RELIT_NAMES, bsdf.eval_point_light())
+    batch = {**maps, schema.MASK: mask, **evaluate.relit_predictions(maps, mask, lights)}
+    (row,) = evaluate.score_batch(maps, batch, lights)
+    assert row == dict.fromkeys([*evaluate.MATERIAL_COLUMNS, *evaluate.RELIT_COLUMNS], evaluate.PSNR_CAP)

@@ -15,14 +15,14 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 import numpy as np
 from skimage.metrics import peak_signal_noise_ratio
 
-import bsdf
+from hafmat_jax import schema
 from hafmat_jax.errors import InputError
-from hafmat_jax.relight import RELIT_CONDITIONS, render_srgb
+from hafmat_jax.relight import render_srgb
 
 #: Material columns of Table 1 -> the map they score.
-MATERIAL_COLUMNS = {"N": "normal", "D": "diffuse", "R": "roughness", "S": "specular", "SSS": "sss"}
-#: Relit columns of Table 1 -> the stored relit image they score.
-RELIT_COLUMNS = {column: f"relit_{name}" for name, column in RELIT_CONDITIONS.items()}
+MATERIAL_COLUMNS = dict(zip(("N", "D", "R", "S", "SSS"), schema.MAP_NAMES, strict=True))
+#: Relit columns of Table 1 ("Point", "Real_1", ..., "Syn") -> the stored relit image they score.
+RELIT_COLUMNS = {name.capitalize(): schema.relit_name(name) for name in schema.RELIT_NAMES}
 SUMMARY_COLUMNS = ("Mean Material", "Mean Relit", "Total")
 COLUMNS = (*MATERIAL_COLUMNS, *RELIT_COLUMNS, *SUMMARY_COLUMNS)
 
@@ -62,11 +62,10 @@ def relit_predictions(maps: Mapping[str, np.ndarray], mask, lights: Mapping[str,
     Returns:
       {"relit_point": [B, H, W, 3] sRGB, ...}.
     """
-    materials = bsdf.materials_from_encoded(
-        maps["normal"], maps["diffuse"], maps["roughness"], maps["specular"], maps["sss"]
-    )
+    materials = schema.materials_from_maps(maps)
     return {
-        f"relit_{name}": np.asarray(render_srgb(materials, mask, lights[name])) for name in lights
+        schema.relit_name(name): np.asarray(render_srgb(materials, mask, lights[name]))
+        for name in lights
     }
 
 
@@ -85,10 +84,10 @@ def score_batch(
     Returns:
       One dict per image mapping every material and relit column to its PSNR.
     """
-    relit = relit_predictions(predicted, batch["mask"], lights)
+    relit = relit_predictions(predicted, batch[schema.MASK], lights)
     rows = []
-    for b in range(np.asarray(batch["mask"]).shape[0]):
-        mask = batch["mask"][b]
+    for b in range(np.asarray(batch[schema.MASK]).shape[0]):
+        mask = batch[schema.MASK][b]
         row = {
             column: masked_psnr(batch[name][b], np.asarray(predicted[name][b]), mask)
             for column, name in MATERIAL_COLUMNS.items()
