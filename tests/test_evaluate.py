@@ -90,4 +90,5 @@ def test_columns_are_table_1_and_score_the_schema_files():
     lights = dict.fromkeys(schema.RELIT_NAMES, bsdf.eval_point_light())
     batch = {**maps, schema.MASK: mask, **evaluate.relit_predictions(maps, mask, lights)}
     (row,) = evaluate.score_batch(maps, batch, lights)
-    assert row == dict.fromkeys([*evaluate.MATERIAL_COLUMNS, *evaluate.RELIT_COLUMNS], evaluate.PSNR_CAP)
+    scored = [*evaluate.MATERIAL_COLUMNS, *evaluate.RELIT_COLUMNS]
+    assert row == dict.fromkeys(scored, evaluate.PSNR_CAP)
