@@ -276,7 +276,7 @@ class Dataset:
     Args:
         root: the dataset folder (holding meta.json).
         split: the split folder to read ("train" or "test"); must be listed in meta.json splits.
-        components: the guidance components to carry (names of `hafmat_jax.guidance.COMPONENTS`,
+        components: the guidance components to carry (names of `schema.GUIDANCE_COMPONENTS`,
             e.g. ``guidance.components_for(cfg)``). "image" is always loaded; each other component
             is loaded from ``VIEW/guidance/NAME.png|.exr`` and only then required.
         with_relit: also load the six relit images (relit_point, relit_real_1..4, relit_syn).
