@@ -17,6 +17,7 @@ import functools
 import json
 import os
 import pathlib
+import secrets
 import shutil
 import tempfile
 import warnings
@@ -376,6 +377,14 @@ def _write_light_files(out: pathlib.Path, mask: np.ndarray, light_fit: LightFit)
     return written
 
 
+def _light_preview(light_fit: LightFit) -> np.ndarray:
+    """The fitted light as a small sRGB equirect image, scaled so its brightest pixel is white."""
+    from hafmat_jax import lighting
+
+    env = np.asarray(lighting.light_to_envmap(light_fit.estimate))
+    return np.asarray(bsdf.linear_to_srgb(env / max(float(env.max()), 1e-12)))
+
+
 def _write_files(out, image, mask, maps, extra_rows, light_fit) -> list[pathlib.Path]:
     """Every file of one prediction, written into the (new, empty) folder `out`."""
     inside = binary_mask(mask)
@@ -393,8 +402,11 @@ def _write_files(out, image, mask, maps, extra_rows, light_fit) -> list[pathlib.
     relit_path = out / f"{schema.relit_name('point')}.png"
     io.write_png(relit_path, relit)
     written.append(relit_path)
-    tiles = [image, *(maps[name] for name in schema.MAP_NAMES), relit]
-    labels = ["input", "N", "D", "R", "S", "SSS", "relit"]
+    tiles = [image, inside, *(maps[name] for name in schema.MAP_NAMES), relit]
+    labels = ["input", "mask", "N", "D", "R", "S", "SSS", "relit"]
+    if light_fit is not None:
+        tiles[1:1] = [np.asarray(light_fit.estimate.render), _light_preview(light_fit)]
+        labels[1:1] = ["rerender", "light"]
     for label, tile in (extra_rows or {}).items():
         tiles.append(tile)
         labels.append(label)
@@ -423,11 +435,12 @@ def write_prediction(
     """Write one prediction as a folder holding nothing else, swapped in when complete.
 
     Files: the five maps as PNG (stored encodings) and EXR (float, linear albedo), all zero outside
-    the mask; `mask.png` ({0, 1}); `relit_point.png`; `sheet.png`; `prediction.json` (the list of
-    files); and with `light_fit` (from `fit_light`) `light.json`, `light.exr`, `rerender.png` and,
-    after refinement, `refined/` (maps and mask) and `rerender_refined.png`. Everything is written
-    into a temporary sibling folder first, so `out_dir` holds either the old result or the
-    whole new one, never a mixture.
+    the mask; `mask.png` ({0, 1}); `relit_point.png`; `sheet.png` (photo, [re-render, light,]
+    mask, maps, point-lit preview); `prediction.json` (the list of files); and with `light_fit`
+    (from `fit_light`) `light.json`, `light.exr`, `rerender.png` and, after refinement,
+    `refined/` (maps and mask) and `rerender_refined.png`. Everything is written into a temporary
+    sibling folder first, so `out_dir` holds either the old result or the whole new one, never a
+    mixture.
 
     Args:
         out_dir: the output folder: new, empty, or (with `overwrite`) a previous prediction.
@@ -446,7 +459,9 @@ def write_prediction(
     """
     out = check_output_folder(out_dir, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    # mkdir (not mkdtemp, which makes it private) so the folder gets the usual permissions.
+    staging = out.parent / f".{out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+    staging.mkdir()
     try:
         written = _write_files(staging, image, mask, maps, extra_rows, light_fit)
         _swap_in(staging, out)

@@ -97,6 +97,8 @@ def test_maps_are_zero_outside_the_mask_and_the_mask_is_written(tmp_path):
     out = tmp_path / "pred"
     written = predict.write_prediction(out, image, mask, maps)
     assert all(path.is_file() and path.parent == out for path in written)
+    (tmp_path / "reference").mkdir()  # the swapped-in folder has the permissions mkdir gives
+    assert out.stat().st_mode == (tmp_path / "reference").stat().st_mode
     inside = mask > 0.5
     stored_mask = io.read_image(out / "mask.png")
     np.testing.assert_array_equal(stored_mask, inside.astype(np.float32))
