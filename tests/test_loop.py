@@ -1,4 +1,4 @@
-"""The training loop: checkpoints, bit-exact resume, crash-safe saves, NaN stop, Ctrl-C, the CLI.
+"""The training loop: checkpoints, bit-exact resume, crash-safe saves, NaN stop, Ctrl-C, the API.
 
 The runs use the tiny preset on a small synthetic dataset at 128², 4 rig lights and the step tests'
 StepConfig, so the step compiled for test_step.py is reused when both files run together.
@@ -6,6 +6,8 @@ StepConfig, so the step compiled for test_step.py is reused when both files run 
 
 import json
 import os
+import pathlib
+import re
 import signal
 
 import jax
@@ -13,10 +15,12 @@ import numpy as np
 import pytest
 from _distributed_worker import BATCH, SEED, step_config
 
+import train
 from hafmat_jax import config, model, weights
 from hafmat_jax.errors import InputError
-from train import cli, loop, synth
+from train import checkpoint, cli, devices, loop, synth
 from train import step as step_lib
+from train.config import TrainConfig
 
 LR = step_config(config.preset("tiny")).learning_rate
 
@@ -59,21 +63,33 @@ def _assert_same_checkpoint(a, b):
             np.testing.assert_array_equal(left[key], right[key], err_msg=f"{name}:{key}")
 
 
+def _config(dataset, out, init_file, **changes):
+    """The TrainConfig that `_args` spells as flags."""
+    values = dict(
+        data=dataset, out=out, preset="tiny", devices=1, batch_per_device=BATCH, relit_lights=4,
+        lr=LR, init=init_file, progress=False, log_every=1, eval_every=0,
+    )  # fmt: skip
+    return TrainConfig(**{**values, **changes})
+
+
 def test_resume_is_bit_identical_to_an_uninterrupted_run(dataset, init_file, tmp_path):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    assert cli.main(_args(dataset, straight, init_file, "--steps", "5", "--eval-every", "5",
-                          "--eval-samples", "2")) == 0  # fmt: skip
+    # The uninterrupted run goes through the Python API, the resumed one through the CLI.
+    result = train.run(_config(dataset, straight, init_file, steps=5, eval_every=5, eval_samples=2))
+    assert (result.run_dir, result.step, result.exit_code) == (straight, 5, 0)
+    assert result.checkpoint == straight / "checkpoints" / "step_00000005"
+    assert np.isfinite(result.metrics["loss"]) and set(result.evaluation) >= {"psnr_material"}
     assert cli.main(_args(dataset, resumed, init_file, "--steps", "3")) == 0
     # Step 3 is the middle of epoch 1: the data order position must be restored too.
-    meta = loop.read_meta(loop.latest_checkpoint(resumed))
+    meta = checkpoint.read_meta(checkpoint.latest_checkpoint(resumed))
     assert (meta["step"], meta["data"]["epoch"], meta["data"]["position"]) == (3, 1, 1)
     assert cli.main(_args(dataset, resumed, init_file, "--steps", "5", "--resume")) == 0
 
-    final = loop.latest_checkpoint(straight)
+    final = checkpoint.latest_checkpoint(straight)
     assert final.name == "step_00000005"
     assert (straight / "checkpoints" / "latest").read_text().strip() == "step_00000005"
-    _assert_same_checkpoint(final, loop.latest_checkpoint(resumed))
-    meta = loop.read_meta(final)
+    _assert_same_checkpoint(final, checkpoint.latest_checkpoint(resumed))
+    meta = checkpoint.read_meta(final)
     assert meta["seed"] == 0 and meta["config"] == config.to_dict(config.preset("tiny"))
     assert meta["data"] == {"epoch": 2, "position": 1, "steps_per_epoch": 2, "global_batch": 4,
                             "samples_seen": 20}  # fmt: skip
@@ -87,6 +103,7 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(dataset, init_file, tmp
 
     records = [json.loads(line) for line in (straight / loop.METRICS_FILE).read_text().splitlines()]
     train_records = [r for r in records if "loss" in r]
+    assert {k: train_records[-1][k] for k in result.metrics} == result.metrics
     assert [r["step"] for r in train_records] == [1, 2, 3, 4, 5]
     assert all(np.isfinite(r["loss"]) and r["images_per_s"] > 0 for r in train_records)
     evals = [r["eval"] for r in records if "eval" in r]
@@ -115,8 +132,8 @@ def _small_state():
 
 def test_a_crash_mid_save_leaves_the_previous_checkpoint_loadable(tmp_path, monkeypatch):
     params, opt_state = _small_state()
-    meta = {"format": loop.CHECKPOINT_FORMAT, "step": 1}
-    good = loop.save_checkpoint(tmp_path, params, opt_state, meta)
+    meta = {"format": checkpoint.CHECKPOINT_FORMAT, "step": 1}
+    good = checkpoint.save_checkpoint(tmp_path, params, opt_state, meta)
     real_save = weights.save_params
     calls = []
 
@@ -129,18 +146,18 @@ def test_a_crash_mid_save_leaves_the_previous_checkpoint_loadable(tmp_path, monk
     monkeypatch.setattr(weights, "save_params", crash_on_second_file)
     broken = {k: v * 0 for k, v in params.items() if k == "b"}
     with pytest.raises(KeyboardInterrupt):
-        loop.save_checkpoint(tmp_path, {**params, **broken}, opt_state, {**meta, "step": 2})
+        checkpoint.save_checkpoint(tmp_path, {**params, **broken}, opt_state, {**meta, "step": 2})
     monkeypatch.setattr(weights, "save_params", real_save)
 
-    assert loop.latest_checkpoint(tmp_path) == good
+    assert checkpoint.latest_checkpoint(tmp_path) == good
     assert not (tmp_path / "checkpoints" / "step_00000002").exists()
     restored = weights.load_params(good / "params.safetensors", like=params)
     np.testing.assert_array_equal(restored["b"], params["b"])
-    assert loop.read_meta(good)["step"] == 1
+    assert checkpoint.read_meta(good)["step"] == 1
     # The next complete save supersedes it and clears the debris.
-    newer = loop.save_checkpoint(tmp_path, params, opt_state, {**meta, "step": 3})
-    loop._prune(tmp_path, keep=1)
-    assert loop.latest_checkpoint(tmp_path) == newer
+    newer = checkpoint.save_checkpoint(tmp_path, params, opt_state, {**meta, "step": 3})
+    checkpoint.prune_checkpoints(tmp_path, keep=1)
+    assert checkpoint.latest_checkpoint(tmp_path) == newer
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == [
         "latest",
         "step_00000003",
@@ -172,8 +189,8 @@ def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(
     assert cli.main(_args(dataset, out, init_file, "--steps", "5", "--checkpoint-every", "2")) == 1
     err = capsys.readouterr().err
     assert "loss is nan at step 3" in err
-    assert loop.latest_checkpoint(out).name == "step_00000002"
-    params = _arrays(loop.latest_checkpoint(out) / "params.safetensors")
+    assert checkpoint.latest_checkpoint(out).name == "step_00000002"
+    params = _arrays(checkpoint.latest_checkpoint(out) / "params.safetensors")
     assert all(np.isfinite(v).all() for v in params.values())
 
 
@@ -186,24 +203,123 @@ def test_ctrl_c_saves_and_exits(dataset, init_file, tmp_path, monkeypatch, capsy
     out = tmp_path / "interrupted"
     assert cli.main(_args(dataset, out, init_file, "--steps", "5")) == 130
     assert "interrupted" in capsys.readouterr().err
-    meta = loop.read_meta(loop.latest_checkpoint(out))
+    meta = checkpoint.read_meta(checkpoint.latest_checkpoint(out))
     assert meta["step"] == 2
 
 
 def test_start_jax_refuses_more_devices_than_exist():
     with pytest.raises(InputError, match="--devices 99"):
-        loop.select_devices(99)
-    assert len(loop.select_devices(2)) == 2
+        devices.select_devices(99)
+    assert len(devices.select_devices(2)) == 2
 
 
 def test_devices_flag_asks_xla_for_host_devices_before_jax_starts():
     import subprocess
     import sys
 
-    code = "from train import loop; loop.start_jax(3); import jax; print(len(jax.devices()))"
+    code = "from train import devices; devices.start_jax(3); import jax; print(len(jax.devices()))"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "3"
+
+
+# Each row: field changes -> the flag the one-line error must name. Every count refuses 0.
+BAD_CONFIGS = [
+    ({"steps": 0}, "--steps: must be a positive integer, got 0"),
+    ({"epochs": -1}, "--epochs: must be a positive integer, got -1"),
+    ({"devices": 0}, "--devices"),
+    ({"batch_per_device": 0}, "--batch-per-device"),
+    ({"relit_lights": 0}, "--relit-lights"),
+    ({"vgg_lights": 0}, "--vgg-lights"),
+    ({"log_every": 0}, "--log-every"),
+    ({"checkpoint_every": 0}, "--checkpoint-every"),
+    ({"keep": 0}, "--keep"),
+    ({"eval_samples": 0}, "--eval-samples"),
+    ({"eval_every": -1}, "--eval-every: must be a non-negative integer"),
+    ({"seed": -1}, "--seed"),
+    ({"steps": 2.5}, "--steps"),
+    ({"steps": True}, "--steps"),
+    ({"lr": 0.0}, "--lr: must be a positive number"),
+    ({"lr": float("nan")}, "--lr"),
+    ({"weight_decay": -0.1}, "--weight-decay"),
+    ({"vgg_weight": float("inf")}, "--vgg-weight"),
+    ({"steps": 3, "epochs": 2}, "--steps and --epochs"),
+    ({"preset": "huge"}, "--preset: unknown preset 'huge'"),
+    ({"ablation": "wo_everything"}, "--ablation"),
+    ({"vgg_lights": 8, "relit_lights": 4}, "--vgg-lights: 8 exceeds --relit-lights 4"),
+    ({"coordinator": "host:1234"}, "--coordinator, --num-processes and --process-id"),
+    ({"coordinator": "h:1", "num_processes": 2, "process_id": 2}, "--process-id"),
+    ({"num_processes": 0, "coordinator": "h:1", "process_id": 0}, "--num-processes"),
+    ({"resume": "yes"}, "--resume"),
+    ({"data": ""}, "--data"),
+]
+
+
+@pytest.mark.parametrize(("changes", "message"), BAD_CONFIGS)
+def test_train_config_refuses_bad_values_naming_the_flag(changes, message, tmp_path):
+    with pytest.raises(InputError, match="^" + message.replace("(", r"\(")) as error:
+        TrainConfig(**{"data": tmp_path, "out": tmp_path / "run", **changes})
+    assert "\n" not in str(error.value)
+
+
+def test_train_config_defaults_and_paths():
+    config = TrainConfig(data="d", out="o", dino="w.safetensors")
+    assert config.data.name == "d" and config.dino.name == "w.safetensors" and config.vgg is None
+    assert (config.preset, config.steps, config.lr, config.keep, config.eval_every) == (
+        "small",
+        None,
+        1e-4,
+        3,
+        1000,
+    )
+    assert config.replace(steps=7).steps == 7 and config.steps is None
+    with pytest.raises(InputError, match="--keep"):
+        config.replace(keep=0)
+
+
+def test_a_missing_weights_file_is_named_before_anything_is_written(synth_dataset, tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(InputError, match=r"--vgg .*nope\.safetensors: no such file"):
+        train.run(TrainConfig(data=synth_dataset, out=out, vgg=tmp_path / "nope.safetensors"))
+    assert not out.exists()
+
+
+def test_the_trained_resolution_is_recorded_and_the_difference_noted(
+    synth_dataset, tmp_path, capsys
+):
+    # The small preset is meant for 256²; the dataset is 128². No step runs: set up, then save.
+    config = TrainConfig(data=synth_dataset, out=tmp_path / "run", devices=1, eval_every=0)
+    session = loop.init_or_resume(config)
+    err = capsys.readouterr().err
+    notes = [line for line in err.splitlines() if "resolution" in line]
+    assert notes == [
+        "note: training at the data's resolution 128x128 (the small preset is meant for 256x256)"
+    ]
+    saved = loop.save(session, 0)
+    assert checkpoint.read_meta(saved)["config"]["resolution"] == 128
+
+
+def _readme_training_example() -> str:
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+    (block,) = [b for b in blocks if "train.run(" in b]
+    return block
+
+
+def test_the_readme_training_example_runs_as_written(synth_dataset, tmp_path, monkeypatch, capsys):
+    # As written, but on the test session's dataset (the README makes the same with hafmat synth).
+    code = _readme_training_example()
+    assert '"data/syn"' in code and '"runs/api"' in code
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "syn").symlink_to(synth_dataset)
+    namespace: dict = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    result = namespace["result"]
+    assert (result.step, result.exit_code) == (2, 0)
+    assert result.checkpoint == pathlib.Path("runs/api/checkpoints/step_00000002")
+    assert (tmp_path / result.checkpoint / "params.safetensors").is_file()
+    assert str(result.step) in capsys.readouterr().out

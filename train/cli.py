@@ -1,7 +1,11 @@
-"""The `hafmat` command line (DESIGN §9): thin handlers over the layers below.
+"""The `hafmat` command line (DESIGN §9): every argparse definition, thin handlers over the layers.
 
 Each sub-command is a `(name, add_arguments, run)` triple in `COMMANDS`. Only the chosen command's
-flags are built, and handlers import their dependencies lazily, so `hafmat --help` starts fast.
+flags are built, and handlers import what they call when they run, so `hafmat --help` starts fast.
+`hafmat train` turns its flags into a `train.TrainConfig` (`train_config`) and calls `train.run`,
+the same entry point `ablate`, `demo` and Python users call. Nothing imports this module except
+the console entry point and `python -m train`.
+
 Error convention: bad input or usage prints one line starting `error:` and exits 2; an internal
 fault prints a traceback and exits 1.
 """
@@ -9,12 +13,13 @@ fault prints a traceback and exits 1.
 from __future__ import annotations
 
 import argparse
-import importlib
+import dataclasses
 import sys
 from collections.abc import Callable, Sequence
 
 from hafmat_jax import __version__
 from hafmat_jax.errors import InputError
+from train.config import PAPER_EPOCHS, TrainConfig
 
 
 class _Parser(argparse.ArgumentParser):
@@ -24,33 +29,177 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{message} (see '{self.prog} --help')")
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Each flag's help ends with its default, except flags that are off or unset by default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default in (None, False) or action.required:
+            return action.help
+        return super()._get_help_string(action)
+
+
 Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 
-
-def print_warning(message: str) -> None:
-    """A warning for the user: one `warning:` line on stderr."""
-    print(f"warning: {message}", file=sys.stderr)
+#: `hafmat train`'s defaults are TrainConfig's (one definition).
+_TRAIN_DEFAULTS = {field.name: field.default for field in dataclasses.fields(TrainConfig)}
 
 
-def _converter(module: str, input_help: str, output_help: str) -> tuple[Callable, Callable]:
-    """A `convert-*` sub-command: IN and OUT paths, handled by `module.convert_file(IN, OUT)`."""
+# --- demo, synth, train ---------------------------------------------------------------------------
 
-    def add_arguments(p: argparse.ArgumentParser) -> None:
-        p.add_argument("input", help=input_help)
-        p.add_argument("output", help=output_help)
 
-    def run(args: argparse.Namespace) -> int:
-        importlib.import_module(module).convert_file(args.input, args.output)
-        print(f"wrote {args.output}")
-        return 0
+def _demo_args(p: argparse.ArgumentParser) -> None:
+    from train.demo import DEFAULTS
 
-    return add_arguments, run
+    p.add_argument("--out", default="demo_out", help="output folder")
+    p.add_argument("--steps", type=int, default=DEFAULTS["steps"], help="training steps")
+    p.add_argument("--subjects", type=int, default=DEFAULTS["subjects"], help="subjects")
+    p.add_argument("--views", type=int, default=DEFAULTS["views"], help="views per subject")
+    p.add_argument(
+        "--resolution", type=int, default=DEFAULTS["resolution"], help="image size (x128)"
+    )
+    p.add_argument("--seed", type=int, default=DEFAULTS["seed"], help="random seed")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from train import demo
+
+    demo.demo(
+        args.out, steps=args.steps, subjects=args.subjects, views=args.views,
+        resolution=args.resolution, seed=args.seed, progress=not args.no_progress,
+    )  # fmt: skip
+    return 0
+
+
+def _synth_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("out", metavar="OUT", help="dataset folder to write (new or empty)")
+    p.add_argument("--subjects", type=int, default=8, help="number of subjects")
+    p.add_argument("--views", type=int, default=2, help="views per subject")
+    p.add_argument("--resolution", type=int, default=256, help="image size (a multiple of 128)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument(
+        "--test-fraction", type=float, default=0.25, metavar="F",
+        help="fraction of the subjects held out as the test split",
+    )  # fmt: skip
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace what OUT holds (else it must be empty)"
+    )
+    p.add_argument("--preview", metavar="PNG", help="also write a contact sheet of samples")
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from train import synth
+
+    out = synth.generate(
+        args.out, subjects=args.subjects, views=args.views, resolution=args.resolution,
+        seed=args.seed, test_fraction=args.test_fraction, overwrite=args.overwrite,
+    )  # fmt: skip
+    print(f"wrote {args.subjects * args.views} samples to {out}")
+    if args.preview:
+        print(f"wrote {synth.preview_sheet(out, args.preview)}")
+    return 0
+
+
+def _train_args(p: argparse.ArgumentParser) -> None:
+    """The `hafmat train` flags (DESIGN §9 and the training extras): one per TrainConfig field."""
+    d = _TRAIN_DEFAULTS
+    p.add_argument("--data", required=True, help="dataset folder (DESIGN §6 layout)")
+    p.add_argument("--out", required=True, help="run folder for checkpoints and logs")
+    p.add_argument("--preset", default=d["preset"], help="model preset: paper, small or tiny")
+    p.add_argument(
+        "--ablation", default=d["ablation"],
+        help="a Table 2 ablation: wo_guid, wo_pguid, wo_maffm, wo_dino, wo_hm or wo_afhr",
+    )  # fmt: skip
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--steps", type=int, default=d["steps"], help="total optimiser steps")
+    length.add_argument(
+        "--epochs", type=int, default=d["epochs"],
+        help=f"total epochs (neither --steps nor --epochs: {PAPER_EPOCHS} epochs)",
+    )  # fmt: skip
+    p.add_argument(
+        "--devices", type=int, default=d["devices"],
+        help="devices per process (default: all local devices)",
+    )  # fmt: skip
+    p.add_argument(
+        "--batch-per-device", type=int, default=d["batch_per_device"], help="samples per device"
+    )
+    p.add_argument("--seed", type=int, default=d["seed"], help="init, data order and loss seed")
+    p.add_argument("--resume", action="store_true", help="continue from RUN's latest checkpoint")
+    p.add_argument("--lr", type=float, default=d["lr"], help="AdamW learning rate")
+    p.add_argument(
+        "--weight-decay", type=float, default=d["weight_decay"], help="AdamW weight decay"
+    )
+    p.add_argument("--remat", action="store_true", help="rematerialise per block (less memory)")
+    p.add_argument("--dino", default=d["dino"], help="converted DinoV2 weights (.safetensors)")
+    p.add_argument(
+        "--init", default=d["init"],
+        help="start from these model params (a checkpoint's params file)",
+    )  # fmt: skip
+    p.add_argument(
+        "--vgg", default=d["vgg"],
+        help="converted VGG16 weights (hafmat convert-vgg); without them: no VGG term",
+    )  # fmt: skip
+    p.add_argument(
+        "--relit-lights", type=int, default=d["relit_lights"],
+        help="M of eq. 11: rig lights of L_relit",
+    )  # fmt: skip
+    p.add_argument(
+        "--vgg-lights", type=int, default=d["vgg_lights"], help="rig lights the VGG term renders"
+    )
+    p.add_argument(
+        "--vgg-weight", type=float, default=d["vgg_weight"], help="weight of the VGG term"
+    )
+    p.add_argument(
+        "--log-every", type=int, default=d["log_every"], help="steps between metrics lines"
+    )
+    p.add_argument(
+        "--checkpoint-every", type=int, default=d["checkpoint_every"], help="steps between saves"
+    )
+    p.add_argument("--keep", type=int, default=d["keep"], help="checkpoints kept (newest)")
+    p.add_argument(
+        "--eval-every", type=int, default=d["eval_every"],
+        help="steps between held-out PSNR (0: never)",
+    )  # fmt: skip
+    p.add_argument(
+        "--eval-samples", type=int, default=d["eval_samples"],
+        help="held-out samples per evaluation",
+    )  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--coordinator", default=d["coordinator"],
+        help="multi-host: HOST:PORT of process 0 (jax.distributed)",
+    )  # fmt: skip
+    p.add_argument(
+        "--num-processes", type=int, default=d["num_processes"], help="multi-host: processes"
+    )
+    p.add_argument(
+        "--process-id", type=int, default=d["process_id"], help="multi-host: this process"
+    )
+
+
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    """The TrainConfig of parsed `hafmat train` flags (validated: an InputError names the flag)."""
+    values = {
+        field.name: getattr(args, field.name)
+        for field in dataclasses.fields(TrainConfig)
+        if field.name != "progress"
+    }
+    return TrainConfig(**values, progress=not args.no_progress)
+
+
+def _train(args: argparse.Namespace) -> int:
+    import train
+
+    return train.run(train_config(args)).exit_code
+
+
+# --- eval, ablate ---------------------------------------------------------------------------------
 
 
 def _eval_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder (DESIGN §6 layout)")
     p.add_argument("--checkpoint", required=True, help="run folder (or one checkpoint folder)")
-    p.add_argument("--split", default="test", help="dataset split (default test)")
+    p.add_argument("--split", default="test", help="dataset split")
     p.add_argument("--json", default=None, help="also write the table as JSON (and CSV beside it)")
     p.add_argument("--batch", type=int, default=1, help="images per forward pass")
     p.add_argument(
@@ -86,17 +235,17 @@ def _ablate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder (DESIGN §6 layout)")
     p.add_argument("--out", required=True, help="folder for one run per config")
     p.add_argument("--steps", type=int, default=1000, help="training steps per config")
-    p.add_argument("--preset", default="small", help="model preset (default small)")
-    p.add_argument("--seed", type=int, default=0, help="the same seed for every config")
-    p.add_argument("--json", default=None, help="also write Table 2 as JSON (and CSV)")
+    p.add_argument("--preset", default=_TRAIN_DEFAULTS["preset"], help="model preset")
+    p.add_argument("--seed", type=int, default=_TRAIN_DEFAULTS["seed"], help="seed of every run")
+    p.add_argument(
+        "--json", default=None, help="Table 2 as JSON, and CSV (default: OUT/table2.json)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def _ablate(args: argparse.Namespace) -> int:
     from train import evaluate, experiments
 
-    if args.steps < 1:
-        raise InputError(f"--steps must be >= 1, got {args.steps}")
     rows = experiments.ablate(
         args.data, args.out, steps=args.steps, preset=args.preset, seed=args.seed,
         progress=not args.no_progress,
@@ -107,13 +256,19 @@ def _ablate(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- predict, relight -----------------------------------------------------------------------------
+
+
 def _predict_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("image", help="a photo (PNG or JPEG, any size)")
     p.add_argument("--checkpoint", required=True, help="run folder (or one checkpoint folder)")
     p.add_argument("--out", required=True, help="folder for the maps, EXRs and the sheet")
     p.add_argument("--mask", default=None, help="foreground mask (else alpha, else whole frame)")
     p.add_argument("--guidance", default=None, help="folder of guidance maps (NAME.png)")
-    p.add_argument("--resolution", type=int, default=None, help="model-side size (x128)")
+    p.add_argument(
+        "--resolution", type=int, default=None,
+        help="model-side size, a multiple of 128 (default: the checkpoint's training size)",
+    )  # fmt: skip
     p.add_argument(
         "--estimate-light", action="store_true",
         help="fit the photo's lighting to the prediction; write light.json/.exr and a re-render",
@@ -123,28 +278,31 @@ def _predict_args(p: argparse.ArgumentParser) -> None:
         help="with --estimate-light: N solver steps of test-time map refinement",
     )  # fmt: skip
     p.add_argument("--light-model", default="sh9", choices=("sh9", "dirs"), help="light model")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace what OUT holds (else it must be empty)"
+    )
 
 
 def _predict(args: argparse.Namespace) -> int:
     from hafmat_jax import predict
     from train import experiments
 
-    params, cfg, _ = experiments.load_model(args.checkpoint)
-    image, mask = predict.photo_and_mask(args.image, args.mask, warn=print_warning)
-    guidance_maps = predict.load_guidance(args.guidance, cfg, image.shape[:2])
-    maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, args.resolution)
     if args.refine < 0:
         raise InputError(f"--refine must be >= 0, got {args.refine}")
     if args.refine and not args.estimate_light:
         raise InputError("--refine needs --estimate-light (it refines under the estimated light)")
-    written = predict.write_prediction(args.out, image, mask, maps)
+    params, cfg, _ = experiments.load_model(args.checkpoint)
+    image, mask = predict.photo_and_mask(args.image, args.mask, warn=experiments.print_warning)
+    guidance_maps = predict.load_guidance(args.guidance, cfg, image.shape[:2])
+    maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, args.resolution)
+    written = predict.write_prediction(args.out, image, mask, maps, overwrite=args.overwrite)
     print(f"wrote {len(written)} files to {args.out} (sheet: {args.out}/sheet.png)")
     if args.estimate_light:
         report = predict.estimate_light_and_refine(
             args.out, image, mask, maps, refine_steps=args.refine, model=args.light_model
         )
         if not report["success"]:
-            print_warning(f"light fit did not converge: {report['message']}")
+            experiments.print_warning(f"light fit did not converge: {report['message']}")
         print(f"self-consistency PSNR (re-render vs photo): {report['psnr']:.2f} dB")
         if report["psnr_refined"] is not None:
             print(
@@ -185,41 +343,58 @@ def _relight(args: argparse.Namespace) -> int:
     return 0
 
 
-def _delegate(module: str) -> tuple[Callable, Callable]:
-    """A sub-command whose flags and handler live in `module` (`add_arguments(p)`, `run(args)`)."""
+# --- converters -----------------------------------------------------------------------------------
+
+
+def _convert_args(input_help: str, output_help: str) -> Callable[[argparse.ArgumentParser], None]:
+    """The flags of a `convert-*` sub-command: IN and OUT paths."""
 
     def add_arguments(p: argparse.ArgumentParser) -> None:
-        importlib.import_module(module).add_arguments(p)
+        p.add_argument("input", help=input_help)
+        p.add_argument("output", help=output_help)
 
-    def run(args: argparse.Namespace) -> int:
-        return importlib.import_module(module).run(args)
+    return add_arguments
 
-    return add_arguments, run
+
+def _convert_dinov2(args: argparse.Namespace) -> int:
+    from hafmat_jax import dinov2
+
+    dinov2.convert_file(args.input, args.output)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _convert_vgg(args: argparse.Namespace) -> int:
+    from train import vgg
+
+    vgg.convert_file(args.input, args.output)
+    print(f"wrote {args.output}")
+    return 0
 
 
 COMMANDS: list[Command] = [
-    ("demo", *_delegate("train.demo")),
-    ("synth", *_delegate("train.synth")),
-    ("train", *_delegate("train.loop")),
+    ("demo", _demo_args, _demo),
+    ("synth", _synth_args, _synth),
+    ("train", _train_args, _train),
     ("eval", _eval_args, _eval),
     ("ablate", _ablate_args, _ablate),
     ("predict", _predict_args, _predict),
     ("relight", _relight_args, _relight),
     (
         "convert-dinov2",
-        *_converter(
-            "hafmat_jax.dinov2",
+        _convert_args(
             "DinoV2 ViT-B/14 weights (.safetensors, torch hub or HF names)",
             "converted params (.safetensors, hafmat_jax names)",
         ),
+        _convert_dinov2,
     ),
     (
         "convert-vgg",
-        *_converter(
-            "train.vgg",
+        _convert_args(
             "torchvision vgg16 state dict (.safetensors)",
             "converted VGG16 feature params (.safetensors)",
         ),
+        _convert_vgg,
     ),
 ]
 
@@ -242,7 +417,9 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"hafmat_jax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, add_arguments, run in COMMANDS:
-        p = sub.add_parser(name, help=HELP.get(name), description=HELP.get(name))
+        p = sub.add_parser(
+            name, help=HELP.get(name), description=HELP.get(name), formatter_class=_HelpFormatter
+        )
         if name == selected:
             add_arguments(p)
         p.set_defaults(run=run)

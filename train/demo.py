@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 import sys
 
@@ -20,8 +19,9 @@ import numpy as np
 from hafmat_jax import figures, io, predict
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import environment_lights, render_srgb
-from train import evaluate, experiments, loop, synth
-from train.cli import print_warning
+from train import checkpoint, evaluate, experiments, synth
+from train.config import TrainConfig
+from train.experiments import print_warning
 
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
 #: The two HDRIs the astronaut is relit under.
@@ -32,52 +32,34 @@ DEFAULTS = {"subjects": 10, "views": 2, "resolution": 128, "steps": 200, "seed":
 DEMO_RELIT_LIGHTS = 8
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Flags of `hafmat demo` (all optional: the defaults are the README's main job)."""
-    parser.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
-    parser.add_argument("--steps", type=int, default=DEFAULTS["steps"], help="training steps")
-    parser.add_argument("--subjects", type=int, default=DEFAULTS["subjects"], help="subjects")
-    parser.add_argument("--views", type=int, default=DEFAULTS["views"], help="views per subject")
-    parser.add_argument(
-        "--resolution", type=int, default=DEFAULTS["resolution"], help="image size (x128)"
-    )
-    parser.add_argument("--seed", type=int, default=DEFAULTS["seed"], help="random seed")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-
-
-def run(args: argparse.Namespace) -> int:
-    """Handler of `hafmat demo`."""
-    demo(
-        args.out, steps=args.steps, subjects=args.subjects, views=args.views,
-        resolution=args.resolution, seed=args.seed, progress=not args.no_progress,
-    )  # fmt: skip
-    return 0
-
-
 def demo(
     out="demo_out",
     *,
     steps: int = DEFAULTS["steps"],
     subjects: int = DEFAULTS["subjects"],
-    views: int = 2,
-    resolution: int = 128,
-    seed: int = 0,
+    views: int = DEFAULTS["views"],
+    resolution: int = DEFAULTS["resolution"],
+    seed: int = DEFAULTS["seed"],
     progress: bool = True,
 ) -> dict[str, pathlib.Path]:
     """Run the whole demo; returns the paths of what it wrote, by name."""
-    if steps < 1:
-        raise InputError(f"--steps must be >= 1, got {steps}")
     if resolution % 128:
         raise InputError(f"--resolution {resolution} is not a multiple of 128")
     out = pathlib.Path(out)
+    data_dir, run_dir = out / "data", out / "run"
+    # Built first, so a bad setting is refused before anything is written.
+    config = TrainConfig(
+        data=data_dir, out=run_dir, preset="small", ablation="wo_pguid", steps=steps, seed=seed,
+        checkpoint_every=steps, eval_every=0, relit_lights=DEMO_RELIT_LIGHTS, lr=1e-3,
+        log_every=10, progress=progress, resume=checkpoint.latest_checkpoint(run_dir) is not None,
+    )  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, pathlib.Path] = {}
-    data_dir, run_dir = out / "data", out / "run"
 
     with experiments.timed(f"synthesising {subjects} subjects x {views} views -> {data_dir}"):
         synth.generate(
             data_dir, subjects=subjects, views=views, resolution=resolution, seed=seed,
-            progress=progress,
+            progress=progress, overwrite=True,
         )  # fmt: skip
         written["data_preview"] = synth.preview_sheet(data_dir, out / "data_preview.png", count=4)
         print(f"[demo] wrote {written['data_preview']}", file=sys.stderr)
@@ -85,13 +67,7 @@ def demo(
     with experiments.timed(
         f"training the small preset (w/o P-Guid) for {steps} steps -> {run_dir}"
     ):
-        flags = ["--preset", "small", "--ablation", "wo_pguid", "--steps", str(steps)]
-        flags += ["--seed", str(seed), "--checkpoint-every", str(steps), "--eval-every", "0"]
-        flags += ["--relit-lights", str(DEMO_RELIT_LIGHTS), "--lr", "1e-3"]
-        flags += ["--log-every", "10", *([] if progress else ["--no-progress"])]
-        if loop.latest_checkpoint(run_dir) is not None:
-            flags.append("--resume")
-        experiments.train_run(data_dir, run_dir, *flags)
+        experiments.train_or_raise(config)
     params, cfg, _ = experiments.load_model(run_dir)
 
     with experiments.timed("evaluating on the test split (Table 1)"):
@@ -108,7 +84,7 @@ def demo(
         io.write_png(photo_path, skimage_data.astronaut() / 255.0)
         image, mask = predict.photo_and_mask(photo_path, warn=print_warning)
         maps = predict.predict_photo(params, cfg, image, mask, resolution=resolution)
-        predict.write_prediction(out / "astronaut", image, mask, maps)
+        predict.write_prediction(out / "astronaut", image, mask, maps, overwrite=True)
         written["astronaut"] = out / "astronaut"
 
     with experiments.timed("relighting the astronaut under two vendored HDRIs"):

@@ -1,12 +1,12 @@
 """What the user runs end to end: evaluate a checkpoint, train the Table 2 ablations, the demo.
 
 These glue the layers below (data, loop, evaluate, hafmat_jax.predict); the command line in
-`train/cli.py` only parses flags and calls them.
+`train/cli.py` only parses flags and calls them. Training always goes through `train.run` with a
+`TrainConfig`.
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
 import pathlib
 import sys
@@ -18,10 +18,12 @@ import numpy as np
 from tqdm import tqdm
 
 from hafmat_jax import config as config_lib
-from hafmat_jax import guidance, model, weights
+from hafmat_jax import guidance, model
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import lights_from_meta
-from train import data, evaluate, loop
+from train import checkpoint, data, evaluate, loop
+from train.config import TrainConfig
+from train.loop import RunResult
 
 #: Table 2 row names, in the paper's order.
 ABLATION_LABELS = {
@@ -41,13 +43,12 @@ def load_model(path) -> tuple[dict, config_lib.ModelConfig, dict]:
     Raises:
       InputError: no checkpoint there, or its files do not match its config.
     """
-    checkpoint = loop.latest_checkpoint(path)
-    if checkpoint is None:
+    found = checkpoint.latest_checkpoint(path)
+    if found is None:
         raise InputError(f"--checkpoint {path}: no checkpoint found (expected RUN/checkpoints/)")
-    meta = loop.read_meta(checkpoint)
-    cfg = config_lib.from_dict(meta["config"])
+    cfg = config_lib.from_dict(checkpoint.read_meta(found)["config"])
     template = jax.eval_shape(lambda key: model.init_params(key, cfg), jax.random.key(0))
-    params = weights.load_params(checkpoint / "params.safetensors", like=template)
+    params, _, meta = checkpoint.load_checkpoint(found, template)
     return params, cfg, meta
 
 
@@ -119,21 +120,16 @@ def _valid_only(batch: dict) -> dict:
     return {k: (v[valid] if isinstance(v, np.ndarray) else v) for k, v in batch.items()}
 
 
-def train_args(data_dir, out, *extra: str) -> argparse.Namespace:
-    """The parsed `hafmat train` flags for a programmatic run."""
-    parser = argparse.ArgumentParser(prog="hafmat train")
-    loop.add_arguments(parser)
-    return parser.parse_args(["--data", str(data_dir), "--out", str(out), *extra])
+def train_or_raise(config: TrainConfig) -> RunResult:
+    """`train.run(config)`, raising unless the run finished (for the commands built on training).
 
-
-def train_run(data_dir, out, *extra: str) -> pathlib.Path:
-    """Train as `hafmat train --data DATA --out OUT EXTRA...` would; returns the run folder."""
-    args = train_args(data_dir, out, *extra)
-    loop._check_args(args)
-    code = loop.Trainer(args).train()
-    if code != 0:
-        raise InputError(f"training in {out} stopped with exit code {code}")
-    return pathlib.Path(out)
+    Raises:
+        InputError: the run stopped early (a non-finite loss, Ctrl-C); its message says so.
+    """
+    result = loop.run(config)
+    if result.exit_code != 0:
+        raise InputError(f"training in {config.out} stopped with exit code {result.exit_code}")
+    return result
 
 
 def ablate(
@@ -144,26 +140,50 @@ def ablate(
     preset: str = "small",
     seed: int = 0,
     names: Sequence[str] = config_lib.ABLATIONS,
-    extra: Sequence[str] = (),
     progress: bool = True,
+    **train_options,
 ) -> dict[str, dict[str, float]]:
-    """Train the full config and each ablation with the same seed, data and steps; Table 2 rows."""
+    """Train the full config and each ablation with the same seed, data and steps; Table 2 rows.
+
+    Args:
+        data_dir: the dataset.
+        out_dir: one run folder per config is made inside (OUT/full, OUT/wo_guid, ...); a run
+            that already has a checkpoint is resumed.
+        steps: training steps per config.
+        preset: the model preset.
+        seed: the seed of every run.
+        names: the configs (hafmat_jax.config.ABLATIONS names; "full" is the unablated model).
+        progress: progress bars.
+        **train_options: any other TrainConfig field, the same for every run.
+
+    Returns:
+        {Table 2 row label: Table 1 columns on the test split}.
+
+    Raises:
+        InputError: a bad setting (every run's TrainConfig is checked before the first trains).
+    """
     out_dir = pathlib.Path(out_dir)
-    rows = {}
+    configs = {}
     for name in names:
-        run = out_dir / name
-        print(f"[ablate] training {ABLATION_LABELS.get(name, name)} -> {run}", file=sys.stderr)
-        flags = ["--preset", preset, "--steps", str(steps), "--seed", str(seed), *extra]
-        if name != "full":
-            flags += ["--ablation", name]
-        if loop.latest_checkpoint(run) is not None:
-            flags.append("--resume")
-        train_run(data_dir, run, *flags, *([] if progress else ["--no-progress"]))
-        params, cfg, _ = load_model(run)
-        rows[ABLATION_LABELS.get(name, name)] = evaluate_model(
-            params, cfg, data_dir, progress=progress
-        )
+        run_dir = out_dir / name
+        configs[name] = TrainConfig(
+            data=data_dir, out=run_dir, preset=preset, steps=steps, seed=seed,
+            ablation=None if name == "full" else name, progress=progress,
+            resume=checkpoint.latest_checkpoint(run_dir) is not None, **train_options,
+        )  # fmt: skip
+    rows = {}
+    for name, config in configs.items():
+        label = ABLATION_LABELS.get(name, name)
+        print(f"[ablate] training {label} -> {config.out}", file=sys.stderr)
+        train_or_raise(config)
+        params, cfg, _ = load_model(config.out)
+        rows[label] = evaluate_model(params, cfg, data_dir, progress=progress)
     return rows
+
+
+def print_warning(message: str) -> None:
+    """A warning for the user: one `warning:` line on stderr."""
+    print(f"warning: {message}", file=sys.stderr)
 
 
 def timed(label: str):
