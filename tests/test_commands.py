@@ -9,7 +9,8 @@ from skimage.transform import resize
 
 from hafmat_jax import config, io, model
 from hafmat_jax.relight import lights_from_meta
-from train import cli, data, evaluate, loop
+from train import checkpoint as checkpoint_lib
+from train import cli, data, evaluate
 from train.experiments import load_model
 
 PHOTO_SIZE = (96, 80)
@@ -22,10 +23,10 @@ def checkpoint(tmp_path_factory):
     cfg = config.ablation(config.preset("tiny"), "wo_pguid")
     params = model.init_params(jax.random.key(0), cfg)
     meta = {
-        "format": loop.CHECKPOINT_FORMAT, "step": 0, "preset": "tiny", "ablation": "wo_pguid",
-        "config": config.to_dict(cfg),
+        "format": checkpoint_lib.CHECKPOINT_FORMAT, "step": 0, "preset": "tiny",
+        "ablation": "wo_pguid", "config": config.to_dict(cfg),
     }  # fmt: skip
-    loop.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
+    checkpoint_lib.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
     return run
 
 
@@ -82,7 +83,8 @@ def test_constant_prediction_matches_a_hand_computation(synth_dataset):
             inside = batch["mask"][0, ..., 0] > 0.5
             mse = np.mean((batch[name][0][inside] - 0.5) ** 2)
             by_hand.append(10 * np.log10(1.0 / mse))
-        assert summary[column] == pytest.approx(np.mean(by_hand), abs=1e-6)
+        # float32 sums differ in the last bits between CPU models: a relative tolerance.
+        assert summary[column] == pytest.approx(np.mean(by_hand), rel=1e-5)
 
 
 def test_eval_command_prints_table_1_and_writes_json(synth_dataset, checkpoint, tmp_path, capsys):

@@ -59,7 +59,7 @@ def demo(
     with experiments.timed(f"synthesising {subjects} subjects x {views} views -> {data_dir}"):
         synth.generate(
             data_dir, subjects=subjects, views=views, resolution=resolution, seed=seed,
-            progress=progress, overwrite=True,
+            overwrite=True, progress=progress,
         )  # fmt: skip
         written["data_preview"] = synth.preview_sheet(data_dir, out / "data_preview.png", count=4)
         print(f"[demo] wrote {written['data_preview']}", file=sys.stderr)
