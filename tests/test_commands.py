@@ -9,6 +9,7 @@ from skimage.transform import resize
 
 from hafmat_jax import config, io, model
 from hafmat_jax.relight import lights_from_meta
+from hafmat_jax.schema import MAP_CHANNELS
 from train import checkpoint as checkpoint_lib
 from train import cli, data, evaluate
 from train.experiments import load_model
@@ -87,6 +88,7 @@ def test_constant_prediction_matches_a_hand_computation(synth_dataset):
         assert summary[column] == pytest.approx(np.mean(by_hand), rel=1e-5)
 
 
+@pytest.mark.slow
 def test_eval_command_prints_table_1_and_writes_json(synth_dataset, checkpoint, tmp_path, capsys):
     out = tmp_path / "t1.json"
     code = cli.main(
@@ -102,6 +104,7 @@ def test_eval_command_prints_table_1_and_writes_json(synth_dataset, checkpoint, 
     assert out.with_suffix(".csv").is_file()
 
 
+@pytest.mark.slow
 def test_predict_and_relight_the_astronaut(checkpoint, photo, tmp_path, capsys):
     out = tmp_path / "pred"
     argv = ["predict", str(photo), "--checkpoint", str(checkpoint), "--out", str(out)]
@@ -113,13 +116,7 @@ def test_predict_and_relight_the_astronaut(checkpoint, photo, tmp_path, capsys):
     assert light.shape[1] == 2 * light.shape[0] and np.isfinite(light).all()
     assert json.loads((out / "light.json").read_text())
     assert (out / "refined" / "diffuse.png").is_file() and (out / "rerender.png").is_file()
-    for name, channels in {
-        "normal": 3,
-        "diffuse": 3,
-        "roughness": 1,
-        "specular": 1,
-        "sss": 1,
-    }.items():
+    for name, channels in MAP_CHANNELS.items():
         png = io.read_image(out / f"{name}.png")
         assert png.shape == (*PHOTO_SIZE, channels)
         assert io.read_exr(out / f"{name}.exr").shape == (*PHOTO_SIZE, channels)

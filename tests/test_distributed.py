@@ -28,6 +28,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_process_run_matches_single_process(tmp_path, x64):
     try:
         socket.create_server(("127.0.0.1", 0)).close()

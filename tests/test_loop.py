@@ -72,6 +72,7 @@ def _config(dataset, out, init_file, **changes):
     return TrainConfig(**{**values, **changes})
 
 
+@pytest.mark.slow
 def test_resume_is_bit_identical_to_an_uninterrupted_run(dataset, init_file, tmp_path):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
     # The uninterrupted run goes through the Python API, the resumed one through the CLI.

@@ -21,6 +21,7 @@ from hafmat_jax import config as config_lib
 from hafmat_jax import guidance, model
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import lights_from_meta
+from hafmat_jax.schema import MAP_NAMES
 from train import checkpoint, data, evaluate, loop
 from train.config import TrainConfig
 from train.loop import RunResult
@@ -104,12 +105,12 @@ def _refined(maps: dict, batch: dict, steps: int) -> dict:
 
     rows = []
     for b in range(len(batch["mask"])):
-        one = {name: np.asarray(maps[name][b]) for name in predict_lib.MAP_NAMES}
+        one = {name: np.asarray(maps[name][b]) for name in MAP_NAMES}
         _, _, refined = predict_lib.fit_light(
             one, batch["image"][b], batch["mask"][b], refine_steps=steps
         )
         rows.append(refined)
-    return {name: np.stack([row[name] for row in rows]) for name in predict_lib.MAP_NAMES}
+    return {name: np.stack([row[name] for row in rows]) for name in MAP_NAMES}
 
 
 def _valid_only(batch: dict) -> dict:

@@ -139,6 +139,7 @@ def init_or_resume(config: TrainConfig) -> Session:
     import jax
 
     from hafmat_jax import guidance
+    from hafmat_jax.schema import IMAGE
     from train import data, devices, losses, step, vgg
 
     for name in ("dino", "vgg", "init"):
@@ -148,7 +149,7 @@ def init_or_resume(config: TrainConfig) -> Session:
     is_main = jax.process_index() == 0
     notes = []
     cfg = model_config_for(config)
-    components = tuple(c for c in guidance.components_for(cfg) if c != "image")
+    components = tuple(c for c in guidance.components_for(cfg) if c != IMAGE)
     train_set = data.Dataset(config.data, "train", components=components)
     resolution = train_set.resolution
     if resolution % 128:
@@ -350,10 +351,11 @@ def evaluate_held_out(session: Session) -> dict[str, float]:
     """Masked PSNR (DESIGN §8) of the five maps on the first `eval_samples` held-out samples."""
     import numpy as np
 
-    from train import evaluate, losses, step
+    from hafmat_jax.schema import MAP_NAMES, MASK
+    from train import evaluate, step
 
     predict = step.make_predict(session.model_config, session.mesh)
-    scores: dict[str, list[float]] = {name: [] for name in losses.MAP_NAMES}
+    scores: dict[str, list[float]] = {name: [] for name in MAP_NAMES}
     wanted = min(session.config.eval_samples, len(session.test_set))
     batches = session.test_set.batches(
         session.local_batch, seed=0, drop_last=False, prefetch=0, shard=session.shard
@@ -364,16 +366,16 @@ def evaluate_held_out(session: Session) -> dict[str, float]:
             if seen >= wanted:
                 break
             sharded = step.shard_batch(batch, session.mesh, session.model_config)
-            inputs = {k: v for k, v in sharded.items() if k not in losses.MAP_NAMES}
+            inputs = {k: v for k, v in sharded.items() if k not in MAP_NAMES}
             maps = predict(session.state.params, session.state.frozen, inputs)
             maps = {k: _gather(v) for k, v in maps.items()}
-            truth = {k: _gather(sharded[k]) for k in (*losses.MAP_NAMES, "mask")}
+            truth = {k: _gather(sharded[k]) for k in (*MAP_NAMES, MASK)}
             valid = _gather_valid(batch["valid"])
-            for b in range(truth["mask"].shape[0]):
-                if seen >= wanted or not valid[b] or not truth["mask"][b].any():
+            for b in range(truth[MASK].shape[0]):
+                if seen >= wanted or not valid[b] or not truth[MASK][b].any():
                     continue
-                for name in losses.MAP_NAMES:
-                    psnr = evaluate.masked_psnr(truth[name][b], maps[name][b], truth["mask"][b])
+                for name in MAP_NAMES:
+                    psnr = evaluate.masked_psnr(truth[name][b], maps[name][b], truth[MASK][b])
                     scores[name].append(psnr)
                 seen += 1
     finally:
