@@ -4,6 +4,7 @@ The runs use the tiny preset on a small synthetic dataset at 128², 4 rig lights
 StepConfig, so the step compiled for test_step.py is reused when both files run together.
 """
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -289,18 +290,37 @@ def test_a_missing_weights_file_is_named_before_anything_is_written(synth_datase
 
 
 def test_the_trained_resolution_is_recorded_and_the_difference_noted(
-    synth_dataset, tmp_path, capsys
+    synth_dataset, init_file, tmp_path, monkeypatch, capsys
 ):
-    # The small preset is meant for 256²; the dataset is 128². No step runs: set up, then save.
-    config = TrainConfig(data=synth_dataset, out=tmp_path / "run", devices=1, eval_every=0)
-    session = loop.init_or_resume(config)
+    # As `small` (meant for 256²) on a 128² dataset, but with the cheap tiny network: the tiny
+    # preset is made to claim 256². No step runs: set up, then save.
+    real_preset = config.preset
+    monkeypatch.setattr(
+        config, "preset", lambda *a, **k: dataclasses.replace(real_preset(*a, **k), resolution=256)
+    )
+    config_ = TrainConfig(
+        data=synth_dataset,
+        out=tmp_path / "run",
+        preset="tiny",
+        init=init_file,
+        devices=1,
+        eval_every=0,
+    )
+    session = loop.init_or_resume(config_)
     err = capsys.readouterr().err
     notes = [line for line in err.splitlines() if "resolution" in line]
     assert notes == [
-        "note: training at the data's resolution 128x128 (the small preset is meant for 256x256)"
+        "note: training at the data's resolution 128x128 (the tiny preset is meant for 256x256)"
     ]
     saved = loop.save(session, 0)
     assert checkpoint.read_meta(saved)["config"]["resolution"] == 128
+    # A checkpoint from before the fix (the preset's 256 recorded) still resumes; others do not.
+    meta = checkpoint.read_meta(saved)
+    meta["config"]["resolution"] = 256
+    loop._check_resumable(session, meta, saved)
+    meta["config"]["widths"] = [8] * 8
+    with pytest.raises(InputError, match="different config"):
+        loop._check_resumable(session, meta, saved)
 
 
 def _readme_training_example() -> str:

@@ -277,6 +277,12 @@ def _check_resumable(session: Session, meta: dict, checkpoint: pathlib.Path) -> 
         "seed": meta.get("seed"),
         "loss": meta.get("loss"),
     }
+    if isinstance(theirs["config"], dict):
+        # Checkpoints written before the trained resolution was recorded hold the preset's.
+        preset_resolution = model_config_for(session.config).resolution
+        trained = {**theirs["config"], "resolution": mine["config"]["resolution"]}
+        if theirs["config"].get("resolution") == preset_resolution and trained == mine["config"]:
+            theirs["config"] = trained
     for key in mine:
         if mine[key] != theirs[key]:
             raise InputError(
