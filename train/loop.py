@@ -138,6 +138,7 @@ def init_or_resume(config: TrainConfig) -> Session:
     """
     import jax
 
+    from hafmat_jax import config as config_lib
     from hafmat_jax import guidance
     from hafmat_jax.schema import IMAGE
     from train import data, devices, losses, step, vgg
@@ -152,8 +153,11 @@ def init_or_resume(config: TrainConfig) -> Session:
     components = tuple(c for c in guidance.components_for(cfg) if c != IMAGE)
     train_set = data.Dataset(config.data, "train", components=components)
     resolution = train_set.resolution
-    if resolution % 128:
-        raise InputError(f"{config.data}: resolution {resolution} is not a multiple of 128")
+    if resolution % config_lib.RESOLUTION_MULTIPLE:
+        raise InputError(
+            f"{config.data}: resolution {resolution} is not a multiple of "
+            f"{config_lib.RESOLUTION_MULTIPLE}"
+        )
     if resolution != cfg.resolution:
         notes.append(
             f"training at the data's resolution {resolution}x{resolution} (the {config.preset} "
