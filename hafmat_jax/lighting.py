@@ -489,16 +489,6 @@ def light_to_json(estimate):
     return entry
 
 
-def __getattr__(name):
-    # The refinement moved to hafmat_jax.refine, which imports this module: a plain re-export
-    # would be an import cycle. Kept for callers of the old path (hafmat_jax/predict.py).
-    if name in ("refine", "apply_corrections"):
-        from hafmat_jax import refine as refinement
-
-        return getattr(refinement, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 __all__ = [
     "DEFAULT_NUM_DIRS",
     "DEFAULT_NUM_SAMPLES",

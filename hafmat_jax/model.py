@@ -163,7 +163,7 @@ def init_params(key, cfg: ModelConfig, dtype=jnp.float32) -> dict:
     """Initialises every parameter of the network (torch default init schemes).
 
     DinoV2 params (under "dino") are randomly initialised here; load converted weights over them
-    (`dinov2.load_converted`) to use the pre-trained backbone.
+    (`convert.load_converted`) to use the pre-trained backbone.
 
     Args:
         key: PRNG key.

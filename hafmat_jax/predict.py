@@ -30,7 +30,7 @@ from skimage.transform import resize
 
 import bsdf
 from hafmat_jax import config as config_lib
-from hafmat_jax import figures, guidance, io, model, schema
+from hafmat_jax import figures, guidance, io, model, refine, schema
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import render_srgb
 
@@ -558,8 +558,8 @@ def fit_light(
     estimate = lighting.estimate(materials_of(small_maps), small_image, small_mask, model=model)
     if not refine_steps:
         return LightFit(estimate, None, None)
-    refinement = lighting.refine(small_maps, small_image, small_mask, estimate, steps=refine_steps)
-    full = lighting.apply_corrections(materials_of(maps), refinement.corrections)
+    refinement = refine.refine(small_maps, small_image, small_mask, estimate, steps=refine_steps)
+    full = refine.apply_corrections(materials_of(maps), refinement.corrections)
     # The corrections leave the normal alone: keep the stored one rather than re-encode it.
     refined = {
         name: np.asarray(value) for name, value in schema.encoded_from_materials(full).items()
@@ -584,33 +584,3 @@ def light_report(light_fit: LightFit) -> dict:
         report["psnr_refined"] = float(refinement.psnr_after)
         report["psnr_before_refinement"] = float(refinement.psnr_before)
     return report
-
-
-def estimate_light_and_refine(
-    out_dir,
-    image: np.ndarray,
-    mask: np.ndarray,
-    maps: Mapping[str, np.ndarray],
-    *,
-    refine_steps: int = 0,
-    fit_size: int = 128,
-    model: str = "sh9",
-    extra_rows: Mapping[str, np.ndarray] | None = None,
-) -> dict:
-    """`fit_light`, then rewrite the prediction in `out_dir` with the light files beside the maps.
-
-    `out_dir` must hold the prediction of these maps (`write_prediction`); it is replaced as a
-    whole, like any write. Prefer `write_prediction(..., light_fit=fit_light(...))`, which writes
-    the folder once.
-
-    Returns:
-      `light_report` of the fit.
-    """
-    out = pathlib.Path(out_dir)
-    if not _is_previous_prediction(out):
-        raise InputError(f"--out {out}: holds no prediction ({PREDICTION_FILE}) to add a light to")
-    light_fit = fit_light(
-        maps, image, mask, fit_size=fit_size, model=model, refine_steps=refine_steps
-    )
-    write_prediction(out, image, mask, maps, extra_rows, light_fit=light_fit, overwrite=True)
-    return light_report(light_fit)

@@ -227,15 +227,13 @@ def test_bad_inputs_raise_input_error():
         lighting.estimate(materials, photo, mask, model="dirs", num_dirs=0)
 
 
-def test_zero_corrections_change_nothing_and_the_old_path_still_works():
+def test_zero_corrections_change_nothing():
     materials, _ = sphere(8)
     same = apply_corrections(materials, zero_corrections())
     np.testing.assert_array_equal(same.diffuse, materials.diffuse)
     np.testing.assert_array_equal(same.normal, materials.normal)
     for name in ("roughness", "specular", "sss"):  # through logit and sigmoid
         np.testing.assert_allclose(getattr(same, name), getattr(materials, name), rtol=1e-5)
-    # hafmat_jax/predict.py still calls the refinement through lighting
-    assert lighting.refine is refine and lighting.apply_corrections is apply_corrections
 
 
 # --------------------------------------------------------------------------------------------

@@ -351,14 +351,32 @@ def test_test_fraction_is_honoured_and_the_split_reported(tmp_path, capsys):
 
 
 def test_command_line_flags():
-    parser = argparse.ArgumentParser()
-    synth.add_arguments(parser)
-    args = parser.parse_args(["OUT", "--subjects", "5", "--views", "3", "--resolution", "64"])
-    assert (args.out, args.subjects, args.views, args.resolution) == ("OUT", 5, 3, 64)
+    parser = cli.build_parser("synth")
+    args = parser.parse_args(["synth", "OUT", "--subjects", "5", "--views", "3"])
+    assert (args.out, args.subjects, args.views, args.resolution) == ("OUT", 5, 3, 256)
     assert args.seed == 0 and args.preview is None
     assert args.test_fraction == synth.TEST_FRACTION and args.overwrite is False
-    args = parser.parse_args(["OUT", "--test-fraction", "0.5", "--overwrite"])
+    assert (args.preview_count, args.preview_split) == (4, "train")
+    args = parser.parse_args(["synth", "OUT", "--test-fraction", "0.5", "--overwrite"])
     assert args.test_fraction == 0.5 and args.overwrite is True
+
+
+def test_command_line_overwrite_test_fraction_and_preview(dataset, tmp_path, capsys):
+    target = tmp_path / "data"
+    shutil.copytree(dataset, target)
+    sheet = tmp_path / "sheet.png"
+    argv = ["synth", str(target), "--subjects", "3", "--views", "1", "--resolution", "128",
+            "--seed", "5", "--test-fraction", "0.67", "--overwrite",
+            "--preview", str(sheet), "--preview-count", "2", "--preview-split", "test"]  # fmt: skip
+    assert cli.main(argv) == 0
+    meta = _meta(target)
+    assert (len(meta["splits"]["train"]), len(meta["splits"]["test"])) == (1, 2)
+    assert meta["generator"]["seed"] == 5  # the old dataset was replaced
+    assert io.read_image(sheet).shape[0] > 2 * RESOLUTION  # two sample rows and a header
+    capsys.readouterr()
+    bad_count = ["synth", str(tmp_path / "x"), "--preview", "p.png", "--preview-count", "0"]
+    assert cli.main(bad_count) == 2
+    assert "--preview-count" in capsys.readouterr().err
 
 
 def test_command_line_refuses_a_dataset_without_overwrite(dataset, tmp_path, capsys):

@@ -82,21 +82,34 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
         help="fraction of the subjects held out as the test split",
     )  # fmt: skip
     p.add_argument(
-        "--overwrite", action="store_true", help="replace what OUT holds (else it must be empty)"
-    )
+        "--overwrite", action="store_true",
+        help="replace a dataset in OUT (else OUT must be new or empty)",
+    )  # fmt: skip
     p.add_argument("--preview", metavar="PNG", help="also write a contact sheet of samples")
+    p.add_argument(
+        "--preview-count", type=int, default=4, metavar="N", help="samples on the --preview sheet"
+    )
+    p.add_argument(
+        "--preview-split", default="train", choices=("train", "test"),
+        help="split the --preview samples come from",
+    )  # fmt: skip
 
 
 def _synth(args: argparse.Namespace) -> int:
     from train import synth
 
+    if args.preview_count < 1:
+        raise InputError(f"--preview-count must be >= 1, got {args.preview_count}")
     out = synth.generate(
         args.out, subjects=args.subjects, views=args.views, resolution=args.resolution,
         seed=args.seed, test_fraction=args.test_fraction, overwrite=args.overwrite,
     )  # fmt: skip
     print(f"wrote {args.subjects * args.views} samples to {out}")
     if args.preview:
-        print(f"wrote {synth.preview_sheet(out, args.preview)}")
+        sheet = synth.preview_sheet(
+            out, args.preview, count=args.preview_count, split=args.preview_split
+        )
+        print(f"wrote {sheet}")
     return 0
 
 
@@ -279,8 +292,9 @@ def _predict_args(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--light-model", default="sh9", choices=("sh9", "dirs"), help="light model")
     p.add_argument(
-        "--overwrite", action="store_true", help="replace what OUT holds (else it must be empty)"
-    )
+        "--overwrite", action="store_true",
+        help="replace a previous prediction in OUT (else OUT must be new or empty)",
+    )  # fmt: skip
 
 
 def _predict(args: argparse.Namespace) -> int:
@@ -291,16 +305,22 @@ def _predict(args: argparse.Namespace) -> int:
         raise InputError(f"--refine must be >= 0, got {args.refine}")
     if args.refine and not args.estimate_light:
         raise InputError("--refine needs --estimate-light (it refines under the estimated light)")
+    predict.check_output_folder(args.out, args.overwrite)  # refuse before the slow work
     params, cfg, _ = experiments.load_model(args.checkpoint)
     image, mask = predict.photo_and_mask(args.image, args.mask, warn=experiments.print_warning)
     guidance_maps = predict.load_guidance(args.guidance, cfg, image.shape[:2])
     maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, args.resolution)
-    written = predict.write_prediction(args.out, image, mask, maps, overwrite=args.overwrite)
-    print(f"wrote {len(written)} files to {args.out} (sheet: {args.out}/sheet.png)")
+    light_fit = None
     if args.estimate_light:
-        report = predict.estimate_light_and_refine(
-            args.out, image, mask, maps, refine_steps=args.refine, model=args.light_model
+        light_fit = predict.fit_light(
+            maps, image, mask, refine_steps=args.refine, model=args.light_model
         )
+    written = predict.write_prediction(
+        args.out, image, mask, maps, light_fit=light_fit, overwrite=args.overwrite
+    )
+    print(f"wrote {len(written)} files to {args.out} (sheet: {args.out}/sheet.png)")
+    if light_fit is not None:
+        report = predict.light_report(light_fit)
         if not report["success"]:
             experiments.print_warning(f"light fit did not converge: {report['message']}")
         print(f"self-consistency PSNR (re-render vs photo): {report['psnr']:.2f} dB")
@@ -357,9 +377,9 @@ def _convert_args(input_help: str, output_help: str) -> Callable[[argparse.Argum
 
 
 def _convert_dinov2(args: argparse.Namespace) -> int:
-    from hafmat_jax import dinov2
+    from hafmat_jax import convert
 
-    dinov2.convert_file(args.input, args.output)
+    convert.convert_file(args.input, args.output)
     print(f"wrote {args.output}")
     return 0
 

@@ -544,11 +544,11 @@ def _gather_valid(valid) -> Any:
 
 def _load_dino(path, cfg, template) -> Any:
     """Converted DinoV2 weights for params["dino"], checked against the model's DinoV2 shape."""
-    from hafmat_jax import dinov2, weights
+    from hafmat_jax import convert, weights
 
     if not cfg.use_dino or "dino" not in template:
         raise InputError(f"--dino {path}: this model configuration has no DinoV2 backbone")
-    params, dino_cfg = dinov2.load_converted(path)
+    params, dino_cfg = convert.load_converted(path)
     if dino_cfg != cfg.dino:
         raise InputError(f"--dino {path}: holds {dino_cfg}, the model needs {cfg.dino}")
     # Re-read with the model's template: names and shapes must match params["dino"] exactly.

@@ -25,7 +25,6 @@ Modules, in the order a sample is made:
     synth.preview_sheet("data/synth", "sheet.png", count=4, split="train")
 """
 
-from train.synth.command import add_arguments, run
 from train.synth.envmaps import ENV_SAMPLES, photo_hdris, write_envmaps
 from train.synth.generator import (
     TEST_FRACTION,
@@ -46,7 +45,6 @@ __all__ = [
     "TEST_FRACTION",
     "Subject",
     "SubjectBody",
-    "add_arguments",
     "build_subject",
     "check_arguments",
     "describe_split",
@@ -57,7 +55,6 @@ __all__ = [
     "presets_for",
     "preview_sheet",
     "render_view",
-    "run",
     "sample_subject",
     "split_subjects",
     "write_envmaps",
