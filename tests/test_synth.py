@@ -4,7 +4,6 @@ One tiny dataset (128², 3 subjects x 2 views) is generated per session and shar
 (tests/conftest.py); the determinism, overwrite and split tests add small generations of their own.
 """
 
-import argparse
 import hashlib
 import json
 import math
