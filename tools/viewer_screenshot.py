@@ -1,0 +1,117 @@
+"""The viewer's screenshot (docs/images/viewer.png) and its frame times (docs/viewer.md).
+
+    python tools/viewer_screenshot.py [--out docs/images/viewer.png] [--resolution 256]
+                                      [--timing-resolution 512] [--frames 5]
+
+Makes a one-subject synthetic dataset (train.synth, seed 3) at each resolution, writes the viewer
+for its view with `hafmat_jax.viewer.write_viewer`, and opens the page in headless Chromium
+(WebGL2 through SwiftShader, `hafmat_jax.headless`): a screenshot of the whole window at
+`--resolution`, then, at `--timing-resolution`, the milliseconds per whole frame (every light) and
+per progressive pass (what a drag redraws) for the point light and each environment, as a
+Markdown table. Nothing here is edited by hand afterwards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import statistics
+import sys
+import tempfile
+import time
+
+import imageio.v3
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hafmat_jax import headless, viewer  # noqa: E402
+from train import synth  # noqa: E402
+
+PANEL = 290  # the control panel's width plus a margin
+PANEL_HEIGHT = 440
+SCREENSHOT_QUERY = "env=real_1&yaw=60"
+
+
+def make_view(folder: pathlib.Path, resolution: int) -> pathlib.Path:
+    """A one-view synthetic dataset at `resolution`; returns its view folder."""
+    synth.generate(folder, subjects=1, views=1, resolution=resolution, seed=3, progress=False)
+    return next(iter(sorted(folder.glob("*/*/view_*"))))
+
+
+def window_size(resolution: int) -> tuple[int, int]:
+    """Canvas, photo beside it and the panel (viewer.html's layout: 8 px gaps)."""
+    return 2 * resolution + 16 + PANEL, max(resolution, PANEL_HEIGHT)
+
+
+def screenshot(page: pathlib.Path, resolution: int, out: pathlib.Path) -> None:
+    width, height = window_size(resolution)
+    with headless.Chromium(width, height) as browser:
+        browser.open(headless.file_url(page, SCREENSHOT_QUERY))
+        browser.wait_for("viewer.settled()")
+        image = browser.screenshot()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    imageio.v3.imwrite(out, image, extension=".png", compress_level=9)
+
+
+PASS_TIMES = """(() => {
+  const times = [];
+  for (let i = 0; i < %d; ++i) { viewer.progress.key = ""; times.push(viewer.step()); }
+  return times;
+})()"""
+
+
+def frame_times(page: pathlib.Path, resolution: int, frames: int) -> list[tuple[str, float, float, int]]:
+    """(light, ms per whole frame, ms per first pass, lights) for the point light and each env."""
+    width, height = window_size(resolution)
+    rows = []
+    with headless.Chromium(width, height, timeout=600) as browser:
+        browser.open(headless.file_url(page))
+        lights = ["point", *browser.evaluate("viewer.environments")]
+        for light in lights:
+            query = "" if light == "point" else f"env={light}"  # the Table 1 light by default
+            browser.open(headless.file_url(page, query))
+            browser.evaluate("viewer.benchmark(1)")  # warm: shader variants, texture uploads
+            frame = browser.evaluate(f"viewer.benchmark({frames})")
+            passes = browser.evaluate(PASS_TIMES % frames)
+            count = browser.evaluate("viewer.progress.count")
+            rows.append((light, frame, statistics.median(passes), count))
+        browser.open(headless.file_url(page, "view=normal"))
+        passes = browser.evaluate(PASS_TIMES % frames)
+        rows.append(("view=normal (no shading)", statistics.median(passes), statistics.median(passes), 0))
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=pathlib.Path, default=ROOT / "docs" / "images" / "viewer.png")
+    parser.add_argument("--resolution", type=int, default=256, help="maps of the screenshot")
+    parser.add_argument("--timing-resolution", type=int, default=512, help="maps that are timed")
+    parser.add_argument("--frames", type=int, default=5, help="frames per timing")
+    parser.add_argument("--no-timing", action="store_true")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="hafmat-viewer-") as tmp:
+        tmp = pathlib.Path(tmp)
+        view = make_view(tmp / "shot", args.resolution)
+        page = viewer.write_viewer(view, tmp / "shot.html")
+        screenshot(page, args.resolution, args.out)
+        print(f"wrote {args.out} ({SCREENSHOT_QUERY}, {args.resolution}x{args.resolution} maps)")
+        if args.no_timing:
+            return 0
+        view = make_view(tmp / "timing", args.timing_resolution)
+        page = viewer.write_viewer(view, tmp / "timing.html")
+        started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        rows = frame_times(page, args.timing_resolution, args.frames)
+        load = os.getloadavg()[0]
+        size = f"{args.timing_resolution}x{args.timing_resolution}"
+        print(f"\n{size} maps, {started}, {os.cpu_count()} CPUs, load average {load:.1f}")
+        print("| light | lights | ms per whole frame | ms per pass (what a drag redraws) |")
+        print("|---|---|---|---|")
+        for light, frame, one_pass, count in rows:
+            print(f"| {light} | {count} | {frame:.0f} | {one_pass:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
