@@ -90,7 +90,9 @@ class Chromium:
         # The browser reads commands on fd 3 and writes replies on fd 4; bash puts the pipes there
         # (dash takes only one-digit fds), so no Python code runs between fork and exec (JAX's
         # threads make a Python-level preexec_fn unsafe).
-        redirect = f'exec "$@" 3<&{commands_read} 4>&{replies_write} {commands_read}<&- {replies_write}>&-'
+        redirect = (
+            f'exec "$@" 3<&{commands_read} 4>&{replies_write} {commands_read}<&- {replies_write}>&-'
+        )
         self._process = subprocess.Popen(
             [shutil.which("bash") or "/bin/bash", "-c", redirect, "bash", *args],
             stdin=subprocess.DEVNULL,
@@ -214,6 +216,32 @@ class Chromium:
         data = self.call("Page.captureScreenshot", format="png", clip=clip)["data"]
         image = imageio.v3.imread(_io.BytesIO(base64.b64decode(data)), extension=".png")
         return np.asarray(image)[..., :3]
+
+    def cpu_seconds(self) -> float:
+        """CPU time (user + system) used so far by the browser and all its processes (Linux /proc).
+
+        SwiftShader draws on the CPU, so the CPU time a frame costs says what it takes on an idle
+        machine even when other jobs share the cores (wall time then grows, CPU time does not).
+        """
+        children: dict[int, list[int]] = {}
+        times: dict[int, float] = {}
+        ticks = os.sysconf("SC_CLK_TCK")
+        for entry in pathlib.Path("/proc").iterdir():
+            if not entry.name.isdigit():
+                continue
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            pid = int(entry.name)
+            children.setdefault(int(fields[1]), []).append(pid)  # field 4: the parent's pid
+            times[pid] = (int(fields[11]) + int(fields[12])) / ticks  # fields 14, 15: utime, stime
+        total, stack = 0.0, [self._process.pid]
+        while stack:
+            pid = stack.pop()
+            total += times.get(pid, 0.0)
+            stack.extend(children.get(pid, []))
+        return total
 
     # -- lifetime -------------------------------------------------------------------------------
 

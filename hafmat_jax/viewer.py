@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import base64
 import importlib.resources
-import io as _io
 import json
 import pathlib
 import zlib
@@ -71,7 +70,7 @@ def dataset_root(folder) -> pathlib.Path | None:
 
 
 def _preview(env: np.ndarray, exposure: float) -> np.ndarray:
-    """A small sRGB picture of an equirect map: area-averaged to PREVIEW_HEIGHT rows if it can be."""
+    """A small sRGB picture of an equirect map, area-averaged to about PREVIEW_HEIGHT rows."""
     height = env.shape[0]
     factor = max(1, height // PREVIEW_HEIGHT)
     rows, columns = height // factor, env.shape[1] // factor
@@ -123,7 +122,9 @@ def load_environments(root, meta: Mapping | None = None, *, samples: int | None 
             raise InputError(f"{root / META_FILE}: envmaps.{name} is malformed ({error})") from None
         env = io.read_exr(file)[..., :3]
         if env.shape[1] != 2 * env.shape[0]:
-            raise InputError(f"{file}: an equirect map is H x 2H, got {env.shape[0]}x{env.shape[1]}")
+            raise InputError(
+                f"{file}: an equirect map is H x 2H, got {env.shape[0]}x{env.shape[1]}"
+            )
         lights = relight.environment_lights(
             env, samples=count, seed=seed, yaw_deg=0.0, exposure=exposure
         )

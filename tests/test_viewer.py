@@ -162,7 +162,7 @@ def test_bad_folders_are_one_line_errors(tmp_path, view_dir):
     partial = tmp_path / "partial"
     partial.mkdir()
     (partial / "normal.png").write_bytes((view_dir / "normal.png").read_bytes())
-    with pytest.raises(InputError, match="missing diffuse.png"):
+    with pytest.raises(InputError, match=r"missing diffuse\.png"):
         viewer.write_viewer(partial, tmp_path / "v.html")
     with pytest.raises(InputError, match="no such file"):
         viewer.write_viewer(view_dir, tmp_path / "v.html", photo=tmp_path / "missing.png")
@@ -222,7 +222,10 @@ def test_dragging_the_light_and_turning_the_environment(page, stored, synth_data
     maps, mask = stored
     browser.open(headless.file_url(page, "point=-0.5,0.5,1"))
     before = settled(browser)
-    assert agreement(before, reference_srgb(maps, mask, point_lights((-0.5, 0.5, 1))), mask) >= AGREEMENT
+    assert (
+        agreement(before, reference_srgb(maps, mask, point_lights((-0.5, 0.5, 1))), mask)
+        >= AGREEMENT
+    )
 
     # Drag the light across the image with real mouse events; the pointer's canvas position is
     # the light's camera-space x, y (z stays at the depth slider's value).

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
+import shutil
 import statistics
 import sys
 import tempfile
@@ -27,6 +28,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hafmat_jax import headless, viewer  # noqa: E402
+from hafmat_jax.predict import read_material_maps  # noqa: E402
+from hafmat_jax.schema import MAP_NAMES  # noqa: E402
 from train import synth  # noqa: E402
 
 PANEL = 290  # the control panel's width plus a margin
@@ -62,24 +65,31 @@ PASS_TIMES = """(() => {
 })()"""
 
 
-def frame_times(page: pathlib.Path, resolution: int, frames: int) -> list[tuple[str, float, float, int]]:
-    """(light, ms per whole frame, ms per first pass, lights) for the point light and each env."""
+def frame_times(page: pathlib.Path, resolution: int, frames: int) -> list[tuple]:
+    """Rows (light, lights K, ms per whole frame, CPU ms per whole frame, ms per pass, CPU ms per
+    pass) for the point light, each environment and a map view (no shading)."""
     width, height = window_size(resolution)
     rows = []
     with headless.Chromium(width, height, timeout=600) as browser:
+
+        def timed(expression):
+            cpu = browser.cpu_seconds()
+            wall = browser.evaluate(expression)
+            return wall, (browser.cpu_seconds() - cpu) * 1000 / frames
+
         browser.open(headless.file_url(page))
-        lights = ["point", *browser.evaluate("viewer.environments")]
-        for light in lights:
-            query = "" if light == "point" else f"env={light}"  # the Table 1 light by default
+        for light in ["point", *browser.evaluate("viewer.environments"), "view=normal"]:
+            if light == "point":
+                query = ""  # the Table 1 light
+            else:
+                query = light if light.startswith("view=") else f"env={light}"
             browser.open(headless.file_url(page, query))
-            browser.evaluate("viewer.benchmark(1)")  # warm: shader variants, texture uploads
-            frame = browser.evaluate(f"viewer.benchmark({frames})")
-            passes = browser.evaluate(PASS_TIMES % frames)
-            count = browser.evaluate("viewer.progress.count")
-            rows.append((light, frame, statistics.median(passes), count))
-        browser.open(headless.file_url(page, "view=normal"))
-        passes = browser.evaluate(PASS_TIMES % frames)
-        rows.append(("view=normal (no shading)", statistics.median(passes), statistics.median(passes), 0))
+            browser.evaluate("viewer.benchmark(1)")  # warm: shader variants, uploads
+            frame, frame_cpu = timed(f"viewer.benchmark({frames})")
+            passes, pass_cpu = timed(PASS_TIMES % frames)
+            count = browser.evaluate("viewer.state.view === 'relit' ? viewer.progress.count : 0")
+            name = "view=normal (no shading)" if light.startswith("view=") else light
+            rows.append((name, count, frame, frame_cpu, statistics.median(passes), pass_cpu))
     return rows
 
 
@@ -100,16 +110,39 @@ def main(argv=None) -> int:
         if args.no_timing:
             return 0
         view = make_view(tmp / "timing", args.timing_resolution)
-        page = viewer.write_viewer(view, tmp / "timing.html")
-        started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-        rows = frame_times(page, args.timing_resolution, args.frames)
-        load = os.getloadavg()[0]
+        # The shader skips pixels outside the mask, so time the view as it is and with a mask
+        # that covers the whole frame (a photo predicted without a mask: every pixel shaded).
+        full = tmp / "full_mask"
+        full.mkdir()
+        for name in MAP_NAMES:
+            shutil.copy(view / f"{name}.png", full / f"{name}.png")
+        environments = viewer.load_environments(view.parents[2])
+        pages = {}
+        for label, folder in (("view", view), ("full", full)):
+            pages[label] = viewer.write_viewer(
+                folder, tmp / f"{label}.html", photo=view / "image.png", environments=environments
+            )
+        _, mask = read_material_maps(view)
+        body = float((mask > 0.5).mean())
         size = f"{args.timing_resolution}x{args.timing_resolution}"
-        print(f"\n{size} maps, {started}, {os.cpu_count()} CPUs, load average {load:.1f}")
-        print("| light | lights | ms per whole frame | ms per pass (what a drag redraws) |")
-        print("|---|---|---|---|")
-        for light, frame, one_pass, count in rows:
-            print(f"| {light} | {count} | {frame:.0f} | {one_pass:.0f} |")
+        for label, page in pages.items():
+            started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+            rows = frame_times(page, args.timing_resolution, args.frames)
+            load = os.getloadavg()[0]
+            shaded = (
+                f"{body:.0%} of the pixels in the mask" if label == "view" else "full-frame mask"
+            )
+            print(
+                f"\n{size} maps ({shaded}, page {page.stat().st_size / 1e6:.2f} MB), {started}, "
+                f"{os.cpu_count()} CPUs, load average {load:.1f}"
+            )
+            print("| light | lights | whole frame: ms | CPU ms | one pass (a drag): ms | CPU ms |")
+            print("|---|---|---|---|---|---|")
+            for light, count, frame, frame_cpu, one_pass, pass_cpu in rows:
+                print(
+                    f"| {light} | {count} | {frame:.0f} | {frame_cpu:.0f} | {one_pass:.0f} "
+                    f"| {pass_cpu:.0f} |"
+                )
     return 0
 
 
