@@ -181,10 +181,27 @@ class Chromium:
                 raise TimeoutError(f"page never made {expression!r} true")
             time.sleep(poll)
 
-    def open(self, url: str, ready: str = "document.body && document.body.dataset.ready === '1'"):
-        """Navigate to `url` and wait until `ready` holds (the viewer's first frame)."""
+    def open(
+        self,
+        url: str,
+        ready: str = "document.body && document.body.dataset.ready === '1'",
+        error: str = "document.body && document.body.dataset.error",
+    ):
+        """Navigate to `url` and wait until `ready` holds (the viewer's first whole frame).
+
+        Raises:
+            RuntimeError: the page reported `error` (the viewer's one-line message) instead.
+        """
+        # The page being left must not answer for the next one while it is still there.
+        self.evaluate(
+            "document.body && (delete document.body.dataset.ready,"
+            " delete document.body.dataset.error)"
+        )
         self.call("Page.navigate", url=url)
-        self.wait_for(ready)
+        self.wait_for(f"({ready}) || ({error})")
+        message = self.evaluate(error)
+        if message:
+            raise RuntimeError(f"{url}: {message}")
 
     def mouse(self, kind: str, x: float, y: float, *, pressed: bool = False):
         """One real mouse event: kind is "mousePressed", "mouseMoved" or "mouseReleased"."""

@@ -302,8 +302,8 @@ def test_views_wipe_and_query_errors(page, stored, view_dir, browser):
         ("point=1,2", "expected X,Y,Z"),
         ("view=albedo", "expected one of"),
     ):
-        browser.call("Page.navigate", url=headless.file_url(page, query))
-        assert message in browser.wait_for("document.body && document.body.dataset.error")
+        with pytest.raises(RuntimeError, match=message):
+            browser.open(headless.file_url(page, query))
 
 
 @needs_chromium
