@@ -319,6 +319,7 @@ def _predict(args: argparse.Namespace) -> int:
         args.out, image, mask, maps, light_fit=light_fit, overwrite=args.overwrite
     )
     print(f"wrote {len(written)} files to {args.out} (sheet: {args.out}/sheet.png)")
+    print(f"relight it interactively: hafmat view {args.out}")
     if light_fit is not None:
         report = predict.light_report(light_fit)
         if not report["success"]:
@@ -376,6 +377,39 @@ def _convert_args(input_help: str, output_help: str) -> Callable[[argparse.Argum
     return add_arguments
 
 
+def _view_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("materials", metavar="MATERIALS_DIR", help="maps as predict or a dataset writes")
+    p.add_argument("--out", default=None, help="the HTML page (default MATERIALS_DIR/viewer.html)")
+    p.add_argument("--photo", default=None, help="photo beside the maps (default: image.png there)")
+    p.add_argument("--samples", type=int, default=None, help="lights per environment (default 128)")
+
+
+def _view(args: argparse.Namespace) -> int:
+    import pathlib
+    import tempfile
+
+    from hafmat_jax import viewer
+    from train import synth
+
+    if args.samples is not None and args.samples < 1:
+        raise InputError(f"--samples must be >= 1, got {args.samples}")
+    if not pathlib.Path(args.materials).is_dir():
+        raise InputError(f"{args.materials}: no such folder of material maps")
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.materials) / "viewer.html"
+    root = viewer.dataset_root(args.materials)
+    with tempfile.TemporaryDirectory() as tmp:
+        if root is None:  # not a dataset view: the relighting environments as synth writes them
+            root, meta = pathlib.Path(tmp), {"envmaps": synth.write_envmaps(pathlib.Path(tmp))}
+        else:
+            meta = None
+        environments = viewer.load_environments(root, meta, samples=args.samples)
+        written = viewer.write_viewer(
+            args.materials, out, photo=args.photo, environments=environments
+        )
+    print(f"wrote {written}; open it in a browser: {written.resolve().as_uri()}")
+    return 0
+
+
 def _convert_dinov2(args: argparse.Namespace) -> int:
     from hafmat_jax import convert
 
@@ -400,6 +434,7 @@ COMMANDS: list[Command] = [
     ("ablate", _ablate_args, _ablate),
     ("predict", _predict_args, _predict),
     ("relight", _relight_args, _relight),
+    ("view", _view_args, _view),
     (
         "convert-dinov2",
         _convert_args(
@@ -426,6 +461,7 @@ HELP = {
     "ablate": "train the full config and the six ablations, print Table 2",
     "predict": "estimate the five material maps of a photo",
     "relight": "render material maps under an environment map or the point light",
+    "view": "write an interactive relighting viewer (one offline HTML file)",
     "convert-dinov2": "convert DinoV2 ViT-B/14 safetensors weights (torch hub or HF names)",
     "convert-vgg": "convert torchvision VGG16 safetensors weights for the perceptual loss",
 }

@@ -99,6 +99,14 @@ def demo(
             written[f"relit_{name}"] = out / f"astronaut_relit_{name}.png"
             io.write_png(written[f"relit_{name}"], relit[name])
 
+    with experiments.timed("writing an interactive viewer of the astronaut's materials"):
+        from hafmat_jax import viewer
+
+        environments = viewer.load_environments(data_dir)
+        written["viewer"] = viewer.write_viewer(
+            out / "astronaut", out / "astronaut" / "viewer.html", environments=environments
+        )
+
     written["figure"] = out / "demo.png"
     io.write_png(written["figure"], demo_figure(image, maps, relit, out / "data_preview.png"))
     for name, path in written.items():
