@@ -1,9 +1,9 @@
 """The simulated guidance maps of one view (paper §3 "Guidance Maps"; DESIGN §5, §7).
 
 P-Nor is the normal map of an imperfect body fit (the same camera on a body with a slightly wrong
-shape and pose, without clothing detail), DensePose the IUV of the GT body, and the two priors are
-degraded copies of the ground truth: HumanMaterial all five maps, right but blurry; AFHR four maps
-(no SSS), sharp but biased. All are numpy, in stored encodings, 0 outside their silhouette.
+shape and pose, without clothing detail) and DensePose the IUV of the GT body. The HM and AFHR
+priors, which are predicted from the photo, live in `priors`. All are numpy, in stored encodings, 0
+outside their silhouette.
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-import scipy.ndimage
 
 from hafmat_jax.schema import encode_normal
 from train.synth import body, raster, subjects
@@ -99,92 +98,3 @@ def densepose_map(fragments: raster.Fragments) -> np.ndarray:
     part = np.where(covered, index[np.maximum(fragments.triangle, 0)], 0)
     chart = raster.interpolate(fragments, uv)
     return np.concatenate([(part / 24.0)[..., None], np.clip(chart, 0, 1)], axis=-1)
-
-
-# -------------------------------------------------------------------------------------------------
-# Priors
-
-
-def _smooth(image: np.ndarray, sigma: float) -> np.ndarray:
-    """A near-Gaussian blur of std `sigma` px over the first two axes: two box filters.
-
-    Box filters cost the same per pixel whatever their width (running sums), unlike a Gaussian
-    kernel; two passes of width w have variance 2 (w^2 - 1)/12 = sigma^2.
-    """
-    width = max(1, round(np.sqrt(6 * sigma * sigma + 1)))
-    size = (width, width) + (1,) * (image.ndim - 2)
-    return scipy.ndimage.uniform_filter(scipy.ndimage.uniform_filter(image, size), size)
-
-
-def _masked_blur(image: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
-    """Blur that averages only body pixels (no dark halo at the silhouette). [H, W, C]."""
-    weight = _smooth(mask.astype(np.float32), sigma)
-    out = _smooth((image * mask[..., None]).astype(np.float32), sigma)
-    return out / np.maximum(weight, 1e-6)[..., None]
-
-
-def _renormalised(encoded: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """A stored normal map whose vectors blur or noise shortened, made unit again; 0 off `mask`.
-
-    `2 x - 1` stays numpy (float64 for AFHR) rather than `schema.decode_normal`, which works in
-    float32 JAX: the priors keep the bytes they had.
-    """
-    return np.where(mask[..., None], encode_normal(unit(2 * encoded - 1)), 0.0)
-
-
-def hm_prior(maps: dict, mask: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """The HumanMaterial prior: all five maps, globally right but blurry, with mild noise.
-
-    Args:
-        maps: ground-truth maps (stored encodings).
-        mask: [H, W] bool body mask.
-        rng: numpy random generator.
-
-    Returns:
-        dict "hm_normal", "hm_diffuse", "hm_roughness", "hm_specular", "hm_sss".
-    """
-    size = mask.shape[0]
-    sigma = size * rng.uniform(0.008, 0.016)
-    names = list(maps)
-    stacked = np.concatenate([maps[name] for name in names], axis=-1).astype(np.float32)
-    blurred = _masked_blur(stacked, mask, sigma)  # one blur for all five maps
-    noisy = blurred + 0.015 * rng.standard_normal(blurred.shape, dtype=np.float32)
-    out, start = {}, 0
-    for name in names:
-        value = noisy[..., start : start + maps[name].shape[-1]]
-        start += maps[name].shape[-1]
-        if name == "normal":
-            out["hm_normal"] = _renormalised(value, mask)
-        else:
-            out[f"hm_{name}"] = np.where(mask[..., None], np.clip(value, 0, 1), 0.0)
-    return out
-
-
-def afhr_prior(maps: dict, mask: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """The AFHR prior: four maps (no SSS), sharp but biased (gain, offset, colour cast, tilt).
-
-    Args:
-        maps: ground-truth maps (stored encodings).
-        mask: [H, W] bool body mask.
-        rng: numpy random generator.
-
-    Returns:
-        dict "afhr_normal", "afhr_diffuse", "afhr_roughness", "afhr_specular".
-    """
-    m = mask[..., None]
-    normal = 2 * maps["normal"] - 1
-    tilt = body.axis_angle(rng.normal(size=3), np.radians(rng.uniform(2, 6)))
-    detail = normal - _masked_blur(normal, mask, 2.0)  # exaggerate the fine detail a little
-    normal = (normal + rng.uniform(0.2, 0.6) * detail) @ tilt.T
-    cast = rng.uniform(0.8, 1.2, 3)
-    diffuse = maps["diffuse"] * cast * rng.uniform(0.85, 1.15) + rng.uniform(-0.05, 0.05)
-
-    def scalar(value, spread):
-        return value * rng.uniform(1 - spread, 1 + spread) + rng.uniform(-0.08, 0.08)
-
-    return {
-        "afhr_normal": _renormalised(encode_normal(normal), mask),
-        "afhr_diffuse": np.where(m, np.clip(diffuse, 0, 1), 0.0),
-        "afhr_roughness": np.where(m, np.clip(scalar(maps["roughness"], 0.3), 0, 1), 0.0),
-        "afhr_specular": np.where(m, np.clip(scalar(maps["specular"], 0.5), 0, 1), 0.0),
-    }

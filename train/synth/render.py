@@ -32,9 +32,23 @@ def quantise(image: np.ndarray) -> np.ndarray:
     )
 
 
+def _each_light(m: bsdf.Materials, lights: bsdf.DirectionalLights) -> jnp.ndarray:
+    """[K, N, 3] radiance of each of K directional lights on N pixels ([N, 1, C] maps)."""
+
+    def one(direction, radiance):
+        return bsdf.render(m, bsdf.DirectionalLights(direction[None], radiance[None]))[:, 0]
+
+    return jax.vmap(one)(lights.direction, lights.radiance)
+
+
 @jax.jit
-def shade_block(encoded, positions, environment_lights, point_lights):
+def shade_block(
+    encoded, positions, environment_lights, point_lights, environment_visibility, point_visibility
+):
     """sRGB of body pixels under the photo's HDRI, the five relit environments and the point light.
+
+    Each light's contribution is weighted by the pixel's visibility toward it (`shadows`): all
+    ones render without shadows.
 
     Args:
         encoded: [N, 9] stored GT encodings (MAP_NAMES order: normal 3, diffuse 3, roughness,
@@ -43,6 +57,8 @@ def shade_block(encoded, positions, environment_lights, point_lights):
         environment_lights: DirectionalLights with [6, K, 3] leaves: the photo's, then real_1..4
             and syn (one vmapped render compiles once for all six).
         point_lights: PointLights of relit_point.
+        environment_visibility: [6, N, K] visibility of each pixel toward each environment light.
+        point_visibility: [N] visibility toward the point light.
 
     Returns:
         [7, N, 3] sRGB in [0, 1]: the photo, then RELIT_NAMES in order (the point light, then
@@ -51,15 +67,23 @@ def shade_block(encoded, positions, environment_lights, point_lights):
     m = bsdf.materials_from_encoded(
         *(encoded[:, None, start:end] for start, end in itertools.pairwise(_OFFSETS))
     )
-    under_environments = jax.vmap(lambda lights: bsdf.render(m, lights, brdf=bsdf.hafmat_bsdf))(
-        environment_lights
-    )
+    under_environments = jax.vmap(
+        lambda lights, visibility: jnp.einsum("knc,nk->nc", _each_light(m, lights), visibility)
+    )(environment_lights, environment_visibility)
     under_point = bsdf.render(m, point_lights, positions=positions[:, None], brdf=bsdf.hafmat_bsdf)
+    under_point = under_point[:, 0] * point_visibility[:, None]
     radiance = jnp.concatenate([under_environments[:1], under_point[None], under_environments[1:]])
-    return bsdf.linear_to_srgb(radiance[:, :, 0])
+    return bsdf.linear_to_srgb(radiance)
 
 
-def render_view(maps: dict, mask: np.ndarray, photo_lights, relit_lights, background: np.ndarray):
+def render_view(
+    maps: dict,
+    mask: np.ndarray,
+    photo_lights,
+    relit_lights,
+    background: np.ndarray,
+    visibility: tuple[np.ndarray, np.ndarray] | None = None,
+):
     """The photo and the six relit images of one view from its (quantised) GT maps.
 
     Args:
@@ -68,6 +92,9 @@ def render_view(maps: dict, mask: np.ndarray, photo_lights, relit_lights, backgr
         photo_lights: DirectionalLights of the photo's HDRI.
         relit_lights: dict RELIT_NAMES -> lights (relight.lights_from_meta).
         background: [H, W, 3] linear backdrop of the photo.
+        visibility: (environment [6, N, K], point [N]) visibilities of the N body pixels (row-major
+            `mask` order) toward the photo's lights, real_1..4 and syn, and the point light
+            (`shadows`); None renders without shadows.
 
     Returns:
         dict "image" and "relit_NAME" -> [H, W, 3] sRGB.
@@ -81,12 +108,30 @@ def render_view(maps: dict, mask: np.ndarray, photo_lights, relit_lights, backgr
     positions = np.concatenate([positions, np.zeros((padded - count, 3), np.float32)])
     environments = [photo_lights] + [relit_lights[name] for name in ENVMAP_NAMES]
     environment_lights = jax.tree.map(lambda *leaves: jnp.stack(leaves), *environments)
+    lights_per_environment = environment_lights.direction.shape[1]
+    if visibility is None:
+        environment_visibility = np.ones((len(environments), count, lights_per_environment))
+        point_visibility = np.ones(count)
+    else:
+        environment_visibility, point_visibility = visibility
+    environment_visibility = np.concatenate(
+        [
+            environment_visibility,
+            np.ones((len(environments), padded - count, lights_per_environment)),
+        ],
+        axis=1,
+    ).astype(np.float32)
+    point_visibility = np.concatenate([point_visibility, np.ones(padded - count)]).astype(
+        np.float32
+    )
     blocks = [
         shade_block(
             encoded[k : k + BLOCK],
             positions[k : k + BLOCK],
             environment_lights,
             relit_lights["point"],
+            environment_visibility[:, k : k + BLOCK],
+            point_visibility[k : k + BLOCK],
         )
         for k in range(0, padded, BLOCK)
     ]

@@ -2,8 +2,10 @@
 
 A view turns the subject's body, frames it, rasterises it, builds the GT maps (quantised as their
 PNGs will store them), the guidance and the photo under a random vendored HDRI, and renders the six
-relit images. Its random streams are keyed by (seed, stream, subject, view): stream 1 draws the
-framing, priors and lighting, stream 3 the P-Nor body fit.
+relit images. The photo and the relit images carry the posed body's cast shadows (`shadows`); the
+HM and AFHR priors are predicted from the photo (`priors`). Its random streams are keyed by (seed,
+stream, subject, view): stream 1 draws the framing and lighting, stream 3 the P-Nor body fit,
+stream 4 the priors' errors.
 """
 
 from __future__ import annotations
@@ -15,8 +17,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hafmat_jax.schema import GUIDANCE_DIR, MASK
-from train.synth import body, envmaps, guidance, look, maps, raster, render, subjects
+import bsdf
+from hafmat_jax.schema import ENVMAP_NAMES, GUIDANCE_DIR, IMAGE, MASK
+from train.synth import (
+    body,
+    envmaps,
+    guidance,
+    look,
+    maps,
+    priors,
+    raster,
+    render,
+    shadows,
+    subjects,
+)
 
 
 @dataclass(frozen=True)
@@ -26,6 +40,8 @@ class SubjectBody:
     posed: np.ndarray  # [V, 3] posed vertices (MakeHuman coordinates)
     fields: dict  # look.vertex_fields
     look: look.Look
+    directions: np.ndarray  # [D, 3] shadows.subject_visibility directions (body frame)
+    visibility: np.ndarray  # [V, D] each vertex's visibility toward them
 
 
 def build_subject(subject: subjects.Subject) -> SubjectBody:
@@ -39,7 +55,41 @@ def build_subject(subject: subjects.Subject) -> SubjectBody:
     appearance = look.sample_look(
         np.random.default_rng(subject.look_seed), subject.melanin, heights
     )
-    return SubjectBody(posed, look.vertex_fields(assets, shaped, heads), appearance)
+    normals = body.vertex_normals(posed, assets.triangles)
+    directions, visibility = shadows.subject_visibility(posed, normals, assets.triangles)
+    fields = look.vertex_fields(assets, shaped, heads)
+    return SubjectBody(posed, fields, appearance, directions, visibility)
+
+
+def view_visibility(built, camera, fragments, mask, environments, point_light):
+    """Visibility of a view's body pixels toward every light (see `shadows`).
+
+    Args:
+        built: the subject's SubjectBody.
+        camera: the view's camera (turns body-frame directions into camera space).
+        fragments: the view's rasterised GT body.
+        mask: [H, W] bool.
+        environments: the six DirectionalLights (the photo's, then real_1..4, syn), camera space.
+        point_light: PointLights of relit_point.
+
+    Returns:
+        (environment [6, N, K], point [N]) for `render.render_view`.
+    """
+    assets = body.load_assets()
+    pixels = raster.interpolate_vertices(fragments, assets.triangles, built.visibility)  # [N, D]
+    to_body = camera.yaw  # camera-space direction w is w @ yaw in the body frame
+    environment = np.stack(
+        [
+            shadows.light_visibility(pixels, built.directions, np.asarray(e.direction) @ to_body)
+            for e in environments
+        ]
+    )
+    size = mask.shape[0]
+    positions = np.asarray(bsdf.pixel_positions(size, size), np.float64)[mask]
+    toward = np.asarray(point_light.position, np.float64)[0] - positions
+    toward /= np.linalg.norm(toward, axis=-1, keepdims=True)
+    point = shadows.point_visibility(pixels, built.directions, toward @ to_body)
+    return environment, point
 
 
 def make_view(
@@ -72,7 +122,7 @@ def make_view(
     normals = camera.directions(body.vertex_normals(built.posed, assets.triangles))
     fragments = raster.rasterize(camera.points(built.posed), assets.triangles, size, size)
     mask = fragments.triangle >= 0
-    gt, _ = maps.material_maps(assets, built.fields, built.look, fragments, normals)
+    gt, classes = maps.material_maps(assets, built.fields, built.look, fragments, normals)
     gt = {name: render.quantise(value) for name, value in gt.items()}
 
     fit_rng = np.random.default_rng([seed, 3, subject.index, view_index])
@@ -80,8 +130,6 @@ def make_view(
         "pnor": guidance.pnor_map(subject, camera, size, fit_rng),
         "densepose": guidance.densepose_map(fragments),
     }
-    guides.update(guidance.hm_prior(gt, mask, rng))
-    guides.update(guidance.afhr_prior(gt, mask, rng))
 
     hdris = envmaps.photo_hdris()
     source, lights_map, background_map, luminance = hdris[int(rng.integers(len(hdris)))]
@@ -94,7 +142,15 @@ def make_view(
         math.radians(env_yaw),
     )
     background = envmaps.background(background_map, exposure, math.radians(env_yaw), size)
-    rendered = render.render_view(gt, mask, photo_lights, relit_lights, background)
+    environments = [photo_lights] + [relit_lights[name] for name in ENVMAP_NAMES]
+    visibility = view_visibility(
+        built, camera, fragments, mask, environments, relit_lights["point"]
+    )
+    rendered = render.render_view(gt, mask, photo_lights, relit_lights, background, visibility)
+    # The priors see the photo as written (8-bit), like a network would.
+    photo = render.quantise(rendered[IMAGE])
+    prior_rng = np.random.default_rng([seed, 4, subject.index, view_index])
+    guides.update(priors.priors(gt, classes, photo, mask, photo_lights, prior_rng))
 
     files = {MASK: mask[..., None].astype(np.float32), **gt, **rendered}
     files.update({f"{GUIDANCE_DIR}/{name}": value for name, value in guides.items()})
