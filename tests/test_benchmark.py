@@ -132,12 +132,34 @@ def test_a_blocker_between_a_vertex_and_the_light_shadows_it():
 @pytest.mark.slow
 def test_prior_rows_stay_inside_the_calibration_band(tmp_path):
     """Table 1's HM and AFHR rows on a small fixed-seed 256² split: within 1.5 dB of the paper."""
-    from train import evaluate
+    from train import evaluate, experiments
 
     root = synth.generate(tmp_path / "d", subjects=8, views=2, resolution=256, seed=0,
                           test_fraction=0.5, progress=False)  # fmt: skip
-    rows = evaluate.prior_rows(root, split="test")
+    rows = experiments.evaluate_priors(root, "test", progress=False)
     for prior, paper in evaluate.PAPER_PRIOR_ROWS.items():
         for column, value in paper.items():
             if column in evaluate.MATERIAL_COLUMNS:
                 assert abs(rows[prior][column] - value) <= 1.5, (prior, column)
+
+
+def test_the_reader_says_when_a_dataset_predates_the_calibrated_generator(synth_dataset, tmp_path,
+                                                                          caplog):  # fmt: skip
+    from train import data
+
+    meta = json.loads((synth_dataset / "meta.json").read_text())
+    assert meta["generator"]["version"] == str(data.CALIBRATED_GENERATOR)
+    assert data.generator_note(meta) is None
+    old = {**meta, "generator": {**meta["generator"], "version": "1"}}
+    assert "version 1" in data.generator_note(old)
+    assert data.generator_note({"format": meta["format"]}) is None  # not written by hafmat synth
+    root = tmp_path / "old"
+    (root / "envmaps").mkdir(parents=True)
+    for name in (synth_dataset / "envmaps").iterdir():
+        (root / "envmaps" / name.name).write_bytes(name.read_bytes())
+    (root / "meta.json").write_text(json.dumps(old))
+    with caplog.at_level("WARNING", logger="train.data"):
+        data.read_meta(root)
+        data.read_meta(root)
+    notes = [r for r in caplog.records if "generator version 1" in r.getMessage()]
+    assert len(notes) == 1  # said once, and the dataset still loads

@@ -211,7 +211,13 @@ def _train(args: argparse.Namespace) -> int:
 
 def _eval_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder (DESIGN §6 layout)")
-    p.add_argument("--checkpoint", required=True, help="run folder (or one checkpoint folder)")
+    p.add_argument(
+        "--checkpoint", default=None, help="run folder (or one checkpoint folder) to score"
+    )
+    p.add_argument(
+        "--priors", action="store_true",
+        help="also print the HM and AFHR prior rows (the dataset's priors scored as predictions)",
+    )  # fmt: skip
     p.add_argument("--split", default="test", help="dataset split")
     p.add_argument("--json", default=None, help="also write the table as JSON (and CSV beside it)")
     p.add_argument("--batch", type=int, default=1, help="images per forward pass")
@@ -227,11 +233,26 @@ def _eval(args: argparse.Namespace) -> int:
 
     if args.batch < 1 or args.refine < 0:
         raise InputError("--batch must be >= 1 and --refine >= 0")
+    if args.checkpoint is None and not args.priors:
+        raise InputError("eval needs --checkpoint RUN, --priors, or both")
+    if args.refine and args.checkpoint is None:
+        raise InputError("--refine refines a model's predictions: it needs --checkpoint")
+    rows = {}
+    if args.priors:
+        rows.update(
+            experiments.evaluate_priors(
+                args.data, args.split, batch_size=max(args.batch, 8), progress=not args.no_progress
+            )
+        )
+    if args.checkpoint is None:
+        print(evaluate.format_table(rows, f"Table 1 ({args.data}, {args.split})"))
+        if args.json:
+            print("wrote " + ", ".join(evaluate.write_results(args.json, rows)))
+        return 0
     params, cfg, meta = experiments.load_model(args.checkpoint)
     name = f"HAFMat {meta.get('preset') or cfg.name}" + (
         f" ({meta['ablation']})" if meta.get("ablation") else ""
     )
-    rows = {}
     for steps in (0, args.refine) if args.refine else (0,):
         label = name if not steps else f"{name} + refine {steps}"
         rows[label] = experiments.evaluate_model(

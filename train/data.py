@@ -107,6 +107,36 @@ def _check_vector3(meta_path: Path, where: str, value: Any) -> None:
         raise InputError(f"{meta_path}: {where} must be a list of 3 numbers, got {value!r}")
 
 
+#: The synthetic generator version whose priors are predicted from the photo and whose photos and
+#: relit images have cast shadows (docs/data.md, "How hard is the benchmark").
+CALIBRATED_GENERATOR = 2
+
+
+def generator_note(meta: dict) -> str | None:
+    """A one-line note when `hafmat synth` wrote the dataset with an older generator, else None.
+
+    Datasets of other origins (no "generator" entry) get no note.
+    """
+    generator = meta.get("generator")
+    if not isinstance(generator, dict) or generator.get("name") != "hafmat synth":
+        return None
+    try:
+        version = int(generator.get("version", 1))
+    except (TypeError, ValueError):
+        version = 1
+    if version >= CALIBRATED_GENERATOR:
+        return None
+    return (
+        f"this dataset was written by hafmat synth generator version {version}: its HM/AFHR priors "
+        "are degraded copies of the ground truth and nothing casts shadows, so it is easier than "
+        f"the calibrated benchmark (version {CALIBRATED_GENERATOR}); regenerate it with hafmat "
+        "synth --overwrite"
+    )
+
+
+_NOTED: set[str] = set()
+
+
 def read_meta(root: str | os.PathLike) -> dict[str, Any]:
     """Read and validate ``ROOT/meta.json`` (DESIGN §6); extra keys are allowed.
 
@@ -139,6 +169,10 @@ def read_meta(root: str | os.PathLike) -> dict[str, Any]:
         raise InputError(f"{meta_path}: not valid JSON ({e})") from None
     if not isinstance(meta, dict):
         raise InputError(f"{meta_path}: must hold a JSON object, got {type(meta).__name__}")
+    note = generator_note(meta)
+    if note and str(root.resolve()) not in _NOTED:  # once per dataset and process
+        _NOTED.add(str(root.resolve()))
+        log.warning("%s: %s", root, note)
     if meta.get("format") != schema.DATASET_FORMAT:
         raise InputError(
             f"{meta_path}: format is {meta.get('format')!r}, expected {schema.DATASET_FORMAT!r}"

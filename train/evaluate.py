@@ -26,6 +26,18 @@ RELIT_COLUMNS = {name.capitalize(): schema.relit_name(name) for name in schema.R
 SUMMARY_COLUMNS = ("Mean Material", "Mean Relit", "Total")
 COLUMNS = (*MATERIAL_COLUMNS, *RELIT_COLUMNS, *SUMMARY_COLUMNS)
 
+#: The prior rows of the paper's Table 1 (HumanMaterial and AFHR on OpenHumanBRDF). AFHR predicts
+#: no SSS and the paper gives it no Point column; its means are over the columns it has.
+PAPER_PRIOR_ROWS = {
+    "HM": dict(zip(COLUMNS, (21.7, 27.2, 24.7, 40.6, 42.0, 24.0, 22.4, 22.8, 22.8, 22.4, 24.5,
+                             31.2, 23.2, 27.2))),
+    "AFHR": {
+        **dict(zip(("N", "D", "R", "S"), (20.8, 26.0, 22.5, 38.2))),
+        **dict(zip(tuple(RELIT_COLUMNS)[1:], (21.6, 22.0, 21.7, 22.5, 23.6))),
+        **dict(zip(SUMMARY_COLUMNS, (26.9, 22.3, 24.6))),
+    },
+}  # fmt: skip
+
 
 def relit_predictions(maps: Mapping[str, np.ndarray], mask, lights: Mapping[str, object]):
     """Render predicted maps (stored encodings) under every relit condition of Table 1.
@@ -49,6 +61,7 @@ def score_batch(
     predicted: Mapping[str, np.ndarray],
     batch: Mapping[str, np.ndarray],
     lights: Mapping[str, object],
+    scored: Sequence[str] = schema.MAP_NAMES,
 ) -> list[dict[str, float]]:
     """Per-image Table 1 columns of one batch.
 
@@ -56,9 +69,11 @@ def score_batch(
       predicted: the five predicted maps [B, H, W, C] in stored encodings.
       batch: the ground truth: the five maps, `mask` and the stored `relit_*` images.
       lights: the relit conditions, as hafmat_jax.relight.lights_from_meta gives them.
+      scored: the maps whose material column is scored (all five, or the ones a method predicts;
+        the others still take part in its renders).
 
     Returns:
-      One dict per image mapping every material and relit column to its PSNR.
+      One dict per image mapping every scored material column and every relit column to its PSNR.
     """
     relit = relit_predictions(predicted, batch[schema.MASK], lights)
     rows = []
@@ -67,6 +82,7 @@ def score_batch(
         row = {
             column: masked_psnr(batch[name][b], np.asarray(predicted[name][b]), mask)
             for column, name in MATERIAL_COLUMNS.items()
+            if name in scored
         }
         for column, name in RELIT_COLUMNS.items():
             row[column] = masked_psnr(batch[name][b], relit[name][b], mask)
@@ -75,15 +91,22 @@ def score_batch(
 
 
 def summarise(per_image: Sequence[Mapping[str, float]]) -> dict[str, float]:
-    """Means over images, then Mean Material, Mean Relit and Total (mean of the two means)."""
+    """Means over images, then Mean Material, Mean Relit and Total (mean of the two means).
+
+    A column missing from the rows (a map the method does not predict) is left out of the row
+    and of its mean.
+    """
     if not per_image:
         raise InputError("no images to evaluate")
     summary = {
         column: float(np.mean([row[column] for row in per_image]))
         for column in (*MATERIAL_COLUMNS, *RELIT_COLUMNS)
+        if column in per_image[0]
     }
-    summary["Mean Material"] = float(np.mean([summary[c] for c in MATERIAL_COLUMNS]))
-    summary["Mean Relit"] = float(np.mean([summary[c] for c in RELIT_COLUMNS]))
+    summary["Mean Material"] = float(
+        np.mean([summary[c] for c in MATERIAL_COLUMNS if c in summary])
+    )
+    summary["Mean Relit"] = float(np.mean([summary[c] for c in RELIT_COLUMNS if c in summary]))
     summary["Total"] = (summary["Mean Material"] + summary["Mean Relit"]) / 2
     return summary
 
@@ -127,7 +150,7 @@ def format_table(rows: Mapping[str, Mapping[str, float]], title: str = "Table 1"
 
 def _cell(value: float | None, width: int) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "-".rjust(width)
+        return "/".rjust(width)  # as the paper marks a map a method does not predict
     return f"{value:.2f}".rjust(width)
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hafmat_jax import config as config_lib
-from hafmat_jax import guidance, model
+from hafmat_jax import guidance, model, schema
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import lights_from_meta
 from hafmat_jax.schema import MAP_NAMES
@@ -97,6 +97,49 @@ def evaluate_model(
         valid_batches = (_valid_only(batch) for batch in bar)
         summary, _ = evaluate.evaluate(predict, valid_batches, lights)
     return summary
+
+
+PRIOR_METHODS = {"HM": "hm", "AFHR": "afhr"}
+"""Table 1 row name -> guidance prefix of the two prior networks."""
+
+
+def evaluate_priors(
+    data_dir, split: str = "test", *, batch_size: int = 8, progress: bool = True
+) -> dict[str, dict[str, float]]:
+    """The HM and AFHR rows of Table 1: the dataset's prior maps scored as predictions.
+
+    Material columns score each prior map against the ground truth; relit columns render the prior
+    maps through the same relighting path a prediction takes (`evaluate.score_batch`). AFHR
+    predicts no SSS: its SSS column is left out ("/" in the table) and it renders with sss = 0.
+
+    Returns:
+        {"HM": row, "AFHR": row}.
+    """
+    components = tuple(c for c in schema.GUIDANCE_COMPONENTS if c.startswith(("hm_", "afhr_")))
+    dataset = data.Dataset(data_dir, split, components=components, with_relit=True)
+    if len(dataset) == 0:
+        raise InputError(f"{data_dir}/{split}: no samples")
+    lights = lights_from_meta(data_dir, dataset.meta)
+    per_image = {method: [] for method in PRIOR_METHODS}
+    with dataset:
+        batches = dataset.batches(batch_size, seed=0, drop_last=False, prefetch=2, shard=(0, 1))
+        bar = tqdm(
+            batches, total=dataset.epoch_batches(batch_size, drop_last=False, shard=(0, 1)),
+            desc=f"priors {split}", unit="batch", disable=not progress, dynamic_ncols=True,
+        )  # fmt: skip
+        for batch in (_valid_only(batch) for batch in bar):
+            for method, prefix in PRIOR_METHODS.items():
+                maps, scored = {}, []
+                for name in schema.MAP_NAMES:
+                    key = f"{prefix}_{name}"
+                    if key in batch:
+                        maps[name] = np.asarray(batch[key])
+                        scored.append(name)
+                    else:
+                        maps[name] = np.zeros_like(np.asarray(batch[name]))
+                rows = evaluate.score_batch(maps, batch, lights, scored=scored)
+                per_image[method].extend(rows)
+    return {method: evaluate.summarise(rows) for method, rows in per_image.items()}
 
 
 def _refined(maps: dict, batch: dict, steps: int) -> dict:
