@@ -126,7 +126,8 @@ def test_gt_normals_are_unit_inside_the_mask(dataset):
 
 @pytest.mark.slow
 def test_relit_images_re_render_from_meta(dataset):
-    """Stored relit images == bsdf.render of the stored GT maps under the lights of meta.json."""
+    """A shadowless bsdf.render of the stored GT maps under meta.json's lights bounds the stored
+    relit images (cast shadows only darken) and equals them on much of the body."""
     meta = _meta(dataset)
     lights = relight.lights_from_meta(dataset, meta)
     folder = _views(dataset)[0]
@@ -137,8 +138,11 @@ def test_relit_images_re_render_from_meta(dataset):
     for name in RELIT_NAMES:
         expected = np.asarray(render(materials, lights[name]))[0]
         stored = io.read_image(folder / f"{relit_name(name)}.png")
-        assert np.max(np.abs(stored - expected)) <= 2 / 255 + 1e-6, name
-        assert stored[mask[0, ..., 0] > 0].mean() > 0.02, name  # lit, not black
+        body = mask[0, ..., 0] > 0
+        assert np.all(stored[body] <= expected[body] + 2 / 255 + 1e-6), name
+        same = np.all(np.abs(stored - expected)[body] <= 2 / 255 + 1e-6, axis=-1)
+        assert same.mean() > 0.2, name  # unoccluded pixels render exactly as without shadows
+        assert stored[body].mean() > 0.02, name  # lit, not black
 
 
 def test_photo_is_the_rendered_body_over_the_hdri(dataset):
@@ -163,7 +167,7 @@ def test_samples_differ_in_shape_pose_and_lighting(dataset):
             assert np.mean(masks[i] != masks[j]) > 0.01  # different silhouettes
 
 
-def test_guidance_is_degraded_ground_truth(dataset):
+def test_guidance_is_close_to_the_truth_but_not_equal(dataset):
     view = _views(dataset)[0]
     mask = io.read_image(view / "mask.png")[..., 0] > 0.5
     gt = io.read_image(view / "diffuse.png")[mask]

@@ -1,0 +1,199 @@
+"""How hard is the synthetic benchmark: prior rows, a learning-free combination, the renderer gap.
+
+    python tools/benchmark_difficulty.py DATA [--split test] [--json docs/results/benchmark.json]
+        [--figure docs/images/benchmark.png] [--docs docs/data.md]
+
+Measures on a dataset split (made by `hafmat synth`):
+- the HM and AFHR rows of Table 1 (`hafmat eval --priors`: the prior maps scored as predictions);
+- "AFHR fit to HM": a learning-free combination of the two priors, the best few lines can do: per
+  view and channel, the least-squares affine map of the AFHR map onto the HM map (AFHR's sharp
+  detail with HM's global level); SSS, which AFHR lacks, is HM's;
+- "GT, no shadows": the ground-truth maps rendered by `bsdf` (shadowless, as training and scoring
+  are) against the shadowed relit ground truth: the relit PSNR no prediction can exceed;
+and draws one figure (photo, GT, HM and AFHR maps, the shadowed relit image next to a shadowless
+re-render of the GT maps). With --docs, the tables between the `benchmark` markers of that
+markdown file are rewritten from the JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hafmat_jax import figures, io, schema  # noqa: E402
+from hafmat_jax.errors import InputError  # noqa: E402
+from hafmat_jax.relight import lights_from_meta  # noqa: E402
+from train import data, evaluate, experiments  # noqa: E402
+
+BEGIN, END = "<!-- benchmark:begin -->", "<!-- benchmark:end -->"
+
+
+def affine_fit(source: np.ndarray, target: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """Per channel, `a * source + b` with (a, b) the least-squares fit to `target` on `inside`."""
+    out = np.empty_like(source)
+    for c in range(source.shape[-1]):
+        x, y = source[..., c][inside], target[..., c][inside]
+        design = np.stack([x, np.ones_like(x)], axis=1)
+        (a, b), *_ = np.linalg.lstsq(design, y, rcond=None)
+        out[..., c] = a * source[..., c] + b
+    return np.clip(out, 0.0, 1.0)
+
+
+def combination(batch: dict, b: int) -> dict[str, np.ndarray]:
+    """The learning-free combination of one view's priors (stored encodings)."""
+    inside = batch[schema.MASK][b, ..., 0] > 0.5
+    maps = {}
+    for name in schema.MAP_NAMES:
+        hm = np.asarray(batch[f"hm_{name}"][b], np.float64)
+        afhr = batch.get(f"afhr_{name}")
+        if afhr is None:
+            maps[name] = hm
+            continue
+        fitted = affine_fit(np.asarray(afhr[b], np.float64), hm, inside)
+        if name == "normal":
+            vectors = 2 * fitted - 1
+            vectors /= np.maximum(np.linalg.norm(vectors, axis=-1, keepdims=True), 1e-8)
+            fitted = np.where(inside[..., None], schema.encode_normal(vectors), 0.0)
+        maps[name] = fitted
+    return maps
+
+
+def measure(root: pathlib.Path, split: str) -> dict:
+    """Every row of the report, plus the split's size."""
+    rows = experiments.evaluate_priors(root, split, progress=True)
+    components = tuple(c for c in schema.GUIDANCE_COMPONENTS if c.startswith(("hm_", "afhr_")))
+    dataset = data.Dataset(root, split, components=components, with_relit=True)
+    lights = lights_from_meta(root, dataset.meta)
+    combined, ceiling = [], []
+    with dataset:
+        for batch in dataset.batches(4, seed=0, drop_last=False, shard=(0, 1)):
+            batch = {k: v for k, v in batch.items() if k != "path"}
+            for b in range(len(batch[schema.MASK])):
+                one = {k: np.asarray(v[b : b + 1]) for k, v in batch.items() if k != "valid"}
+                if not batch["valid"][b]:
+                    continue
+                fit = combination(one, 0)
+                scored = [n for n in schema.MAP_NAMES if n != "sss"]
+                combined.extend(
+                    evaluate.score_batch({k: v[None] for k, v in fit.items()}, one, lights, scored)
+                )
+                truth = {name: one[name] for name in schema.MAP_NAMES}
+                ceiling.extend(evaluate.score_batch(truth, one, lights, scored=()))
+    rows["AFHR fit to HM"] = evaluate.summarise(combined)
+    rows["AFHR fit to HM"] = {
+        k: v for k, v in rows["AFHR fit to HM"].items() if k in evaluate.MATERIAL_COLUMNS
+    }
+    gap = evaluate.summarise(ceiling)
+    rows["GT, no shadows"] = {k: v for k, v in gap.items() if k in evaluate.RELIT_COLUMNS}
+    return {"dataset": str(root), "split": split, "views": len(combined),
+            "generator": dataset.meta.get("generator", {}).get("version"),
+            "rows": rows, "paper": evaluate.PAPER_PRIOR_ROWS}  # fmt: skip
+
+
+def markdown(report: dict) -> str:
+    """The report's tables in markdown: ours next to the paper's, and the combination's gain."""
+    columns = [c for c in evaluate.COLUMNS if c not in ("Mean Material", "Mean Relit", "Total")]
+    lines = [
+        f"Measured on `{report['split']}` of a `hafmat synth` dataset (generator version "
+        f"{report['generator']}, {report['views']} views); PSNR in dB, per image then averaged "
+        '(DESIGN §8). "/": the method has no such map (or the paper gives no number).',
+        "",
+        "| row | " + " | ".join(columns) + " |",
+        "|---|" + "---|" * len(columns),
+    ]
+
+    def cell(row, column):
+        value = row.get(column)
+        return "/" if value is None else f"{value:.1f}"
+
+    for name, row in report["rows"].items():
+        lines.append(f"| {name} (ours) | " + " | ".join(cell(row, c) for c in columns) + " |")
+        if name in report["paper"]:
+            paper = report["paper"][name]
+            lines.append(
+                f"| {name} (paper) | " + " | ".join(cell(paper, c) for c in columns) + " |"
+            )
+    material = [c for c in evaluate.MATERIAL_COLUMNS if c != "SSS"]
+    ours = report["rows"]
+    best = {c: max(ours["HM"][c], ours["AFHR"][c]) for c in material}
+    gains = ", ".join(f"{c} {ours['AFHR fit to HM'][c] - best[c]:+.2f}" for c in material)
+    lines += ["", f"Combination minus the better prior, per map (dB): {gains}."]
+    for prior in ("HM", "AFHR"):
+        off = [
+            f"{c} {ours[prior][c] - report['paper'][prior][c]:+.1f}"
+            for c in evaluate.MATERIAL_COLUMNS
+            if c in report["paper"][prior] and c in ours[prior]
+        ]
+        lines.append(f"{prior} minus the paper, material maps (dB): {', '.join(off)}.")
+    return "\n".join(lines)
+
+
+def figure(root: pathlib.Path, split: str, out: pathlib.Path) -> pathlib.Path:
+    """Photo, GT / HM / AFHR maps and shadowed vs shadowless relit images of two views."""
+    import bsdf
+    from hafmat_jax.relight import render_srgb
+
+    meta = data.read_meta(root)
+    lights = lights_from_meta(root, meta)
+    views = sorted((root / split).glob("*/*"))[:2]
+    rows, labels = [], None
+    for view in views:
+        read = io.read_image
+        mask = read(view / "mask.png")[..., :1]
+        truth = {n: read(view / f"{n}.png") for n in schema.MAP_NAMES}
+        bare = render_srgb(schema.materials_from_maps({k: v[None] for k, v in truth.items()}),
+                           mask[None], lights["point"])  # fmt: skip
+        cells = {"PHOTO": read(view / "image.png")}
+        for name, short in (("normal", "N"), ("diffuse", "D"), ("roughness", "R")):
+            for source, folder, prefix in (("GT", "", ""), ("HM", "guidance", "hm_"),
+                                           ("AFHR", "guidance", "afhr_")):  # fmt: skip
+                cells[f"{source} {short}"] = read(view / folder / f"{prefix}{name}.png")
+        cells["RELIT"] = read(view / "relit_point.png")
+        cells["NO SHADOW"] = np.asarray(bsdf.linear_to_srgb(bare))[0]
+        labels = list(cells)
+        rows.append(list(cells.values()))
+    io.write_png(out, figures.contact_sheet(rows, labels))
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("data", help="a dataset folder made by hafmat synth")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--json", default=str(ROOT / "docs/results/benchmark.json"))
+    parser.add_argument("--figure", default=str(ROOT / "docs/images/benchmark.png"))
+    parser.add_argument("--docs", default=None, help="markdown file whose tables to rewrite")
+    args = parser.parse_args(argv)
+    try:
+        root = pathlib.Path(args.data)
+        report = measure(root, args.split)
+        out = pathlib.Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=1) + "\n")
+        print(markdown(report))
+        pathlib.Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
+        print(f"wrote {out}, {figure(root, args.split, pathlib.Path(args.figure))}")
+        if args.docs:
+            path = pathlib.Path(args.docs)
+            text = path.read_text()
+            if BEGIN not in text or END not in text:
+                raise InputError(f"{path}: no {BEGIN} ... {END} markers to rewrite")
+            head, rest = text.split(BEGIN, 1)
+            _, tail = rest.split(END, 1)
+            path.write_text(f"{head}{BEGIN}\n{markdown(report)}\n{END}{tail}")
+            print(f"rewrote the tables in {path}")
+    except InputError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
