@@ -10,9 +10,9 @@ Measures on a dataset split (made by `hafmat synth`):
   detail with HM's global level); SSS, which AFHR lacks, is HM's;
 - "GT, no shadows": the ground-truth maps rendered by `bsdf` (shadowless, as training and scoring
   are) against the shadowed relit ground truth: the relit PSNR no prediction can exceed;
-and draws one figure (photo, GT, HM and AFHR maps, the shadowed relit image next to a shadowless
-re-render of the GT maps). With --docs, the tables between the `benchmark` markers of that
-markdown file are rewritten from the JSON.
+and draws one figure (photo, GT, HM and AFHR maps, the shadowed relit image under real_1 next to a
+shadowless re-render of the GT maps, and their difference times 4). With --docs, the tables
+between the `benchmark` markers of that markdown file are rewritten from the JSON.
 """
 
 from __future__ import annotations
@@ -137,7 +137,6 @@ def markdown(report: dict) -> str:
 
 def figure(root: pathlib.Path, split: str, out: pathlib.Path) -> pathlib.Path:
     """Photo, GT / HM / AFHR maps and shadowed vs shadowless relit images of two views."""
-    import bsdf
     from hafmat_jax.relight import render_srgb
 
     meta = data.read_meta(root)
@@ -149,14 +148,15 @@ def figure(root: pathlib.Path, split: str, out: pathlib.Path) -> pathlib.Path:
         mask = read(view / "mask.png")[..., :1]
         truth = {n: read(view / f"{n}.png") for n in schema.MAP_NAMES}
         bare = render_srgb(schema.materials_from_maps({k: v[None] for k, v in truth.items()}),
-                           mask[None], lights["point"])  # fmt: skip
+                           mask[None], lights["real_1"])  # fmt: skip
         cells = {"PHOTO": read(view / "image.png")}
         for name, short in (("normal", "N"), ("diffuse", "D"), ("roughness", "R")):
             for source, folder, prefix in (("GT", "", ""), ("HM", "guidance", "hm_"),
                                            ("AFHR", "guidance", "afhr_")):  # fmt: skip
                 cells[f"{source} {short}"] = read(view / folder / f"{prefix}{name}.png")
-        cells["RELIT"] = read(view / "relit_point.png")
-        cells["NO SHADOW"] = np.asarray(bsdf.linear_to_srgb(bare))[0]
+        cells["RELIT REAL1"] = read(view / "relit_real_1.png")
+        cells["NO SHADOW"] = np.asarray(bare)[0]  # render_srgb: already sRGB
+        cells["GAP X4"] = np.clip(4 * (cells["NO SHADOW"] - cells["RELIT REAL1"]), 0, 1)
         labels = list(cells)
         rows.append(list(cells.values()))
     io.write_png(out, figures.contact_sheet(rows, labels))

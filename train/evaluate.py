@@ -103,10 +103,9 @@ def summarise(per_image: Sequence[Mapping[str, float]]) -> dict[str, float]:
         for column in (*MATERIAL_COLUMNS, *RELIT_COLUMNS)
         if column in per_image[0]
     }
-    summary["Mean Material"] = float(
-        np.mean([summary[c] for c in MATERIAL_COLUMNS if c in summary])
-    )
-    summary["Mean Relit"] = float(np.mean([summary[c] for c in RELIT_COLUMNS if c in summary]))
+    for name, columns in (("Mean Material", MATERIAL_COLUMNS), ("Mean Relit", RELIT_COLUMNS)):
+        present = [summary[c] for c in columns if c in summary]
+        summary[name] = float(np.mean(present)) if present else math.nan
     summary["Total"] = (summary["Mean Material"] + summary["Mean Relit"]) / 2
     return summary
 
