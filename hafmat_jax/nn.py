@@ -7,6 +7,7 @@ weights convert one to one.
 All functions run in float32 and float64 and under ``jit`` / ``vmap`` / ``grad``.
 """
 
+import functools
 import math
 
 import jax
@@ -81,6 +82,10 @@ def conv2d_init(key, in_channels, out_channels, kernel_size=3, bias=True, dtype=
 def conv2d(params, x, stride=1, padding=None):
     """2-D convolution, ``torch.nn.Conv2d`` semantics (zero padding on both sides).
 
+    The forward is XLA's convolution; the weight gradient of kernels up to 3x3 comes from
+    `conv2d_weight_grad` (matmuls), which XLA:CPU runs several times faster than the transposed
+    convolution autodiff would emit (see `_conv_fast_grad`).
+
     Args:
         params: ``{"w": [k, k, in, out], "b": [out]}`` (bias optional).
         x: [B, H, W, in].
@@ -99,17 +104,119 @@ def conv2d(params, x, stride=1, padding=None):
         )
     if padding is None:
         padding = kernel_size // 2
-    pad = ((padding, padding), (padding, padding))
-    y = lax.conv_general_dilated(
-        x,
-        weight.astype(x.dtype),
-        window_strides=(stride, stride),
-        padding=pad,
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-    )
+    weight = weight.astype(x.dtype)
+    if kernel_size <= MAX_MATMUL_GRAD_KERNEL and padding < kernel_size:
+        y = _conv_fast_grad(x, weight, stride, padding)
+    else:
+        y = conv2d_reference(x, weight, stride, padding)
     if "b" in params:
         y = y + params["b"].astype(y.dtype)
     return y
+
+
+MAX_MATMUL_GRAD_KERNEL = 3
+"""Kernels up to this side take the matmul weight gradient (k*k matmuls); larger ones (the DinoV2
+patch embedding) keep XLA's."""
+
+
+def conv2d_reference(x, weight, stride, padding):
+    """XLA's convolution (no bias): x [B, H, W, in], weight [k, k, in, out] -> [B, H', W', out]."""
+    return lax.conv_general_dilated(
+        x,
+        weight,
+        window_strides=(stride, stride),
+        padding=((padding, padding), (padding, padding)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
+
+
+def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding):
+    """The gradient of ``sum(conv2d_reference(x, w) * cotangent)`` w.r.t. w, as matmuls.
+
+    Autodiff transposes the convolution into one whose "kernel" is the whole image, which
+    XLA:CPU runs at a few GFLOP/s for narrow channels. Here each kernel tap (i, j) is a plain
+    contraction over batch and pixels. With stride 1 and fewer output than input channels, the
+    cotangent is shifted instead of the input (the smaller copy: k column shifts, row shifts are
+    windows of the flattened rows, k matmuls [in, B H W] x [B H W, k out]); otherwise every tap
+    is ``x_shifted^T @ cotangent``.
+
+    Args:
+        x: [B, H, W, in].
+        cotangent: [B, H', W', out], the output's cotangent.
+        kernel_size: k.
+        stride: the convolution's stride.
+        padding: zeros on each side of H and W (at most k - 1).
+
+    Returns:
+        [k, k, in, out].
+    """
+    batch, out_height, out_width, out_channels = cotangent.shape
+    in_channels = x.shape[-1]
+    k = kernel_size
+    contract_rows = (((0,), (0,)), ((), ()))
+    if stride == 1 and out_channels < in_channels:
+        # x[q] meets cotangent[q + padding - (i, j)]: shift the (narrower) cotangent. Only the k
+        # column shifts are copied; a row shift is a contiguous window of the flattened rows.
+        edge = k - 1 - padding
+        padded = jnp.pad(cotangent, ((0, 0), (edge, edge), (edge, edge), (0, 0)))
+        height, width = x.shape[1:3]
+        columns = jnp.concatenate(
+            [padded[:, :, k - 1 - j : k - 1 - j + width] for j in range(k)], axis=-1
+        ).reshape(batch, (height + k - 1) * width, k * out_channels)
+        flat_x = x.reshape(batch, height * width, in_channels)
+        rows = [
+            lax.dot_general(
+                flat_x,
+                lax.slice_in_dim(
+                    columns, (k - 1 - i) * width, (k - 1 - i + height) * width, axis=1
+                ),
+                (((0, 1), (0, 1)), ((), ())),
+            )
+            for i in range(k)
+        ]
+        grad = jnp.stack(rows).reshape(k, in_channels, k, out_channels)
+        return grad.transpose(0, 2, 1, 3)
+    padded = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    flat_cotangent = cotangent.reshape(-1, out_channels)
+    taps = []
+    for i in range(k):
+        for j in range(k):
+            window = lax.slice(
+                padded,
+                (0, i, j, 0),
+                (
+                    batch,
+                    i + stride * (out_height - 1) + 1,
+                    j + stride * (out_width - 1) + 1,
+                    in_channels,
+                ),
+                (1, stride, stride, 1),
+            )
+            taps.append(
+                lax.dot_general(window.reshape(-1, in_channels), flat_cotangent, contract_rows)
+            )
+    return jnp.stack(taps).reshape(k, k, in_channels, out_channels)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv_fast_grad(x, weight, stride, padding):
+    """`conv2d_reference` whose weight gradient is `conv2d_weight_grad` (input gradient: XLA's)."""
+    return conv2d_reference(x, weight, stride, padding)
+
+
+def _conv_fast_grad_forward(x, weight, stride, padding):
+    return conv2d_reference(x, weight, stride, padding), (x, weight)
+
+
+def _conv_fast_grad_backward(stride, padding, residuals, cotangent):
+    x, weight = residuals
+    _, input_vjp = jax.vjp(lambda inp: conv2d_reference(inp, weight, stride, padding), x)
+    (x_grad,) = input_vjp(cotangent)
+    weight_grad = conv2d_weight_grad(x, cotangent, weight.shape[0], stride, padding)
+    return x_grad, weight_grad.astype(weight.dtype)
+
+
+_conv_fast_grad.defvjp(_conv_fast_grad_forward, _conv_fast_grad_backward)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -407,6 +514,8 @@ def _resample_axis(x, axis, out_size, taps_fn):
         out_size == in_size
     ):  # every mode is then the identity (cubic weights are exactly 0, 1, 0, 0)
         return x
+    if taps_fn is _linear_taps and out_size == 2 * in_size and in_size > 1:
+        return _double_linear(x, axis % x.ndim)
     # torch computes coordinates in float64 for float64 tensors, else in float32
     dtype = np.dtype(np.float64 if x.dtype == jnp.float64 else np.float32)
     indices, weights = taps_fn(in_size, out_size, dtype)
@@ -422,6 +531,37 @@ def _resample_axis(x, axis, out_size, taps_fn):
     weight_shape = (out_size, num_taps) + (1,) * (x.ndim - axis - 1)
     weights = jnp.asarray(weights.reshape(weight_shape), dtype=gathered.dtype)
     return (gathered * weights).sum(axis=axis + 1)
+
+
+def _double_linear(x, axis):
+    """Bilinear 2x upsampling along one axis with slices instead of a gather.
+
+    The same taps and weights as `_linear_taps` at ratio 2 (output 2i: 0.25 x[i-1] + 0.75 x[i],
+    output 0 is x[0]; output 2i+1: 0.75 x[i] + 0.25 x[i+1], the last repeats x[n-1]), so values
+    agree with the gather to the last bit; the backward is slices and adds instead of a
+    scatter-add, which XLA:CPU runs far slower.
+    """
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.float32)
+    size = x.shape[axis]
+    quarter, three_quarters = (jnp.asarray(v, x.dtype) for v in (0.25, 0.75))
+
+    def part(start, stop):
+        return lax.slice_in_dim(x, start, stop, axis=axis)
+
+    first, last = part(0, 1), part(size - 1, size)
+    even = jnp.concatenate(
+        [first, part(0, size - 1) * quarter + part(1, size) * three_quarters], axis=axis
+    )
+    odd = jnp.concatenate(
+        [
+            part(0, size - 1) * three_quarters + part(1, size) * quarter,
+            last * three_quarters + last * quarter,
+        ],
+        axis=axis,
+    )
+    interleaved = jnp.stack([even, odd], axis=axis + 1)
+    return interleaved.reshape(*x.shape[:axis], 2 * size, *x.shape[axis + 1 :])
 
 
 def _check_resize(name, x, height, width):
