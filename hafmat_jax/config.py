@@ -38,6 +38,8 @@ class ModelConfig:
         dino_resolution: side of the square DinoV2 input, a multiple of the ViT's patch (14).
         components: guidance component names (in `guidance.COMPONENTS` order).
         remat: wrap each block in `jax.checkpoint` (less activation memory in training).
+        deep_residual: eq. 8 with a residual, ``x + MHA(x, g, g)``; False (the default) is eq. 8
+            as printed, where the attention output replaces x.
     """
 
     name: str
@@ -52,6 +54,7 @@ class ModelConfig:
     dino_resolution: int = 518
     components: tuple[str, ...] = tuple(guidance.COMPONENTS)
     remat: bool = False
+    deep_residual: bool = False
 
     def __post_init__(self):
         widths = tuple(self.widths)
@@ -135,6 +138,22 @@ ABLATIONS: tuple[str, ...] = (
 )
 """The Table 2 variants; "full" is the unablated model."""
 
+VARIANTS: tuple[str, ...] = (*ABLATIONS, "eq8_residual")
+"""Every name `ablation` accepts: the Table 2 variants plus study rows beyond the paper
+("eq8_residual": eq. 8 with a residual, `ModelConfig.deep_residual`)."""
+
+ABLATION_LABELS: dict[str, str] = {
+    "full": "HAFMat (full)",
+    "wo_guid": "w/o Guid",
+    "wo_pguid": "w/o P-Guid",
+    "wo_maffm": "w/o MAFFM",
+    "wo_dino": "w/o DinoV2",
+    "wo_hm": "w/o HM",
+    "wo_afhr": "w/o AFHR",
+    "eq8_residual": "eq. 8 + residual",
+}
+"""Table row label of each of `VARIANTS`."""
+
 
 def preset(name: str, with_dino: bool | None = None) -> ModelConfig:
     """A preset configuration.
@@ -171,10 +190,11 @@ def ablation(cfg: ModelConfig, name: str) -> ModelConfig:
 
     Args:
         cfg: any ModelConfig (usually a preset).
-        name: one of `ABLATIONS`: "full" (unchanged), "wo_guid" (no guidance encoder, no fusion),
+        name: one of `VARIANTS`: "full" (unchanged), "wo_guid" (no guidance encoder, no fusion),
             "wo_pguid" (guidance = the image only), "wo_maffm" (deep guidance features concatenated
             with encoder block 8, no MAFFM/MHA), "wo_dino", "wo_hm" (drop the five hm_* maps),
-            "wo_afhr" (drop the four afhr_* maps).
+            "wo_afhr" (drop the four afhr_* maps), "eq8_residual" (`deep_residual=True`; the
+            same params as full).
 
     Returns:
         The ablated ModelConfig, named "<cfg.name>+<name>" (cfg itself for "full").
@@ -182,8 +202,8 @@ def ablation(cfg: ModelConfig, name: str) -> ModelConfig:
     Raises:
         InputError: an unknown ablation name (the message lists the valid ones).
     """
-    if name not in ABLATIONS:
-        raise InputError(f"ablation: unknown ablation {name!r} (valid: {', '.join(ABLATIONS)})")
+    if name not in VARIANTS:
+        raise InputError(f"ablation: unknown ablation {name!r} (valid: {', '.join(VARIANTS)})")
     if name == "full":
         return cfg
     changes: dict = {"name": f"{cfg.name}+{name}"}
@@ -195,6 +215,8 @@ def ablation(cfg: ModelConfig, name: str) -> ModelConfig:
         changes.update(use_maffm=False)
     elif name == "wo_dino":
         changes.update(use_dino=False, dino=None)
+    elif name == "eq8_residual":
+        changes.update(deep_residual=True)
     else:
         dropped = guidance.HM_COMPONENTS if name == "wo_hm" else guidance.AFHR_COMPONENTS
         changes.update(components=tuple(c for c in cfg.components if c not in dropped))

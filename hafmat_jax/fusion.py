@@ -117,16 +117,22 @@ def attention_fusion_init(key, channels: int, dtype=jnp.float32) -> dict:
     return nn.mha_init(key, channels, dtype=dtype)
 
 
-def attention_fusion(params: dict, decoder_features, guidance_features, heads: int):
-    """eq. 8, as printed: q = Flatten(x), k = v = Flatten(f_g), x~ = Reshape(MHA(q, k, v)).
+def attention_fusion(
+    params: dict, decoder_features, guidance_features, heads: int, residual: bool = False
+):
+    """eq. 8: q = Flatten(x), k = v = Flatten(f_g), x~ = Reshape(MHA(q, k, v)).
 
-    There is no residual connection: the attention output replaces the decoder features.
+    As printed there is no residual connection: the attention output replaces the decoder
+    features. `residual=True` is the variant ``x~ = x + Reshape(MHA(q, k, v))``
+    (`ModelConfig.deep_residual`, the "eq. 8 + residual" study row), which lets the decoder's own
+    bottleneck features reach the output directly.
 
     Args:
         params: from `attention_fusion_init`.
         decoder_features: x [B, H, W, C].
         guidance_features: f_g [B, H, W, C] (the deep guidance features).
         heads: attention heads (8 in the paper); must divide C.
+        residual: add x to the attention output.
 
     Returns:
         x~ [B, H, W, C].
@@ -135,4 +141,5 @@ def attention_fusion(params: dict, decoder_features, guidance_features, heads: i
     queries = decoder_features.reshape(batch, height * width, channels)
     keys_values = guidance_features.reshape(batch, -1, guidance_features.shape[-1])
     attended = nn.mha(params, queries, keys_values, heads=heads)
-    return attended.reshape(batch, height, width, channels)
+    attended = attended.reshape(batch, height, width, channels)
+    return decoder_features + attended if residual else attended

@@ -22,10 +22,11 @@ import jax
 import jax.numpy as jnp
 
 from bsdf import vec
-from bsdf.maps import Materials, materials_from_encoded
-from hafmat_jax import dinov2, fusion, guidance, nn
+from bsdf.maps import Materials
+from hafmat_jax import dinov2, fusion, guidance, nn, schema
 from hafmat_jax.config import NUM_BLOCKS, RESOLUTION_MULTIPLE, ModelConfig, group_count
 from hafmat_jax.errors import InputError
+from hafmat_jax.schema import MAP_CHANNELS
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -33,7 +34,7 @@ FEATURE_INPUT_CHANNELS = 4
 """The feature encoder sees the foreground (3) and the mask (1)."""
 
 DECODER_CHANNELS: dict[str, int] = {"normal": 3, "diffuse": 3, "ssr": 3}
-MAP_CHANNELS: dict[str, int] = {"normal": 3, "diffuse": 3, "roughness": 1, "specular": 1, "sss": 1}
+"""Head channels of the three decoders; "ssr" stacks roughness, specular and sss."""
 MEDIUM_LEVEL = 5
 SHALLOW_LEVEL = 2
 
@@ -137,7 +138,9 @@ def decoder(params: dict, bottleneck, skips: list, guidance_features, cfg: Model
     x = bottleneck
     weights = {}
     if guidance_features is not None:
-        x = fusion.attention_fusion(params["deep_fusion"], x, guidance_features[-1], cfg.heads)
+        x = fusion.attention_fusion(
+            params["deep_fusion"], x, guidance_features[-1], cfg.heads, cfg.deep_residual
+        )
     for level in range(NUM_BLOCKS - 1, 0, -1):
         skip = skips[level - 1]
         x = nn.resize_bilinear(x, skip.shape[1], skip.shape[2])
@@ -241,7 +244,7 @@ def _check_inputs(params: dict, inputs: dict, cfg: ModelConfig):
 
 
 def _dino_features(params: dict, foreground, size, cfg: ModelConfig):
-    """DinoV2 patch features of the foreground, resized to the bottleneck grid: [B, h, w, dim]."""
+    """DinoV2 patch features of the foreground, area-averaged to the bottleneck: [B, h, w, dim]."""
     side = cfg.dino_resolution
     images = nn.resize_bilinear(foreground, side, side)
     mean = jnp.asarray(IMAGENET_MEAN, foreground.dtype)
@@ -249,7 +252,9 @@ def _dino_features(params: dict, foreground, size, cfg: ModelConfig):
     # Frozen backbone: no gradient reaches params["dino"] (and training keeps it out of AdamW).
     dino_params = jax.lax.stop_gradient(params["dino"])
     grid = dinov2.patch_grid(dino_params, (images - mean) / std, cfg.dino)
-    return nn.resize_bilinear(grid, *size)
+    # Area averaging, not bilinear: shrinking 37x37 tokens to 4x4 with 2 taps per axis would
+    # drop all but ~64 of them.
+    return nn.resize_area(grid, *size)
 
 
 def _outputs(raw: dict) -> tuple[dict, Materials]:
@@ -257,13 +262,13 @@ def _outputs(raw: dict) -> tuple[dict, Materials]:
     normal = vec.safe_normalize(raw["normal"])
     ssr = jax.nn.sigmoid(raw["ssr"])
     maps = {
-        "normal": (normal + 1.0) / 2.0,
+        "normal": schema.encode_normal(normal),
         "diffuse": jax.nn.sigmoid(raw["diffuse"]),
         "roughness": ssr[..., 0:1],
         "specular": ssr[..., 1:2],
         "sss": ssr[..., 2:3],
     }
-    return maps, materials_from_encoded(**maps)
+    return maps, schema.materials_from_maps(maps)
 
 
 def input_specs(cfg: ModelConfig, batch: int, height: int, width: int, dtype=jnp.float32) -> dict:

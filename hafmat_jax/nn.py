@@ -2,7 +2,8 @@
 
 Params are plain dicts of arrays. Every ``*_init`` follows torch's default initialisation, and
 every apply function reproduces the matching torch operator (``nn.Conv2d``, ``nn.GroupNorm``,
-``nn.Linear``, ``nn.LayerNorm``, ``nn.MultiheadAttention``, ``F.interpolate``) so that torch
+``nn.Linear``, ``nn.LayerNorm``, ``nn.MultiheadAttention``, ``F.interpolate``,
+``F.adaptive_avg_pool2d``) so that torch
 weights convert one to one.
 All functions run in float32 and float64 and under ``jit`` / ``vmap`` / ``grad``.
 """
@@ -620,3 +621,40 @@ def resize_bicubic(x, height, width):
     _check_resize("resize_bicubic", x, height, width)
     x = _resample_axis(x, -3, height, _cubic_taps)
     return _resample_axis(x, -2, width, _cubic_taps)
+
+
+def _area_matrix(in_size, out_size, dtype):
+    """[out, in] weights of torch's adaptive average pooling: output i averages the inputs
+    floor(i in / out) <= j < ceil((i + 1) in / out)."""
+    matrix = np.zeros((out_size, in_size), dtype)
+    for i in range(out_size):
+        start = (i * in_size) // out_size
+        stop = -((-(i + 1) * in_size) // out_size)
+        matrix[i, start:stop] = dtype.type(1) / dtype.type(stop - start)
+    return matrix
+
+
+def resize_area(x, height, width):
+    """Area (box-average) resize, ``F.interpolate(mode="area")`` = ``F.adaptive_avg_pool2d``.
+
+    Every output pixel is the mean of the input pixels its cell overlaps (cells of
+    ``in / out`` pixels, rounded outwards), so when shrinking every input contributes, unlike
+    bilinear's two taps per axis. Computed as one small averaging matmul per axis.
+
+    Args:
+        x: [B, H, W, C] (any leading axes).
+        height: output H'.
+        width: output W'.
+
+    Returns:
+        [B, height, width, C].
+    """
+    _check_resize("resize_area", x, height, width)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.float32)
+    dtype = np.dtype(np.float64 if x.dtype == jnp.float64 else np.float32)
+    for axis, size in ((x.ndim - 3, height), (x.ndim - 2, width)):
+        if x.shape[axis] != size:
+            matrix = jnp.asarray(_area_matrix(x.shape[axis], size, dtype), x.dtype)
+            x = jnp.moveaxis(jnp.tensordot(matrix, x, axes=((1,), (axis,))), 0, axis)
+    return x

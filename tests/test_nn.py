@@ -408,3 +408,146 @@ def test_bad_inputs_raise_input_error():
         nn.resize_bilinear(jnp.zeros((4, 4, 3)), 0, 2)
     with pytest.raises(InputError, match="linear"):
         nn.linear({"w": jnp.zeros((3, 2))}, jnp.zeros((2, 4)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Fast paths against the reference formulation they replace.
+
+CONV_GRAD_CASES = [
+    # (kernel, in, out, stride, padding, height, width): both weight-gradient branches (shifted
+    # cotangent when stride 1 and out < in, shifted input otherwise), 1x1, even kernels, odd sizes.
+    (3, 5, 3, 1, 1, 7, 6),
+    (3, 3, 5, 1, 1, 7, 6),
+    (3, 4, 4, 2, 1, 7, 8),
+    (3, 6, 2, 2, 1, 8, 8),
+    (1, 6, 2, 1, 0, 5, 5),
+    (1, 2, 6, 1, 0, 5, 5),
+    (3, 6, 2, 1, 0, 6, 7),
+    (3, 6, 2, 1, 2, 6, 7),
+    (2, 4, 3, 1, 1, 5, 5),
+    (3, 5, 3, 3, 2, 9, 7),
+]
+
+
+@pytest.mark.parametrize(("kernel", "cin", "cout", "stride", "padding", "h", "w"), CONV_GRAD_CASES)
+def test_conv2d_matmul_weight_gradient_equals_autodiff_of_xla_conv(
+    x64, kernel, cin, cout, stride, padding, h, w
+):
+    rng = np.random.default_rng(kernel * 1000 + cin * 100 + cout * 10 + stride + padding)
+    x = jnp.asarray(rng.standard_normal((2, h, w, cin)))
+    params = {
+        "w": jnp.asarray(rng.standard_normal((kernel, kernel, cin, cout))),
+        "b": jnp.asarray(rng.standard_normal(cout)),
+    }
+
+    def reference(params, x):  # plain autodiff through XLA's convolution
+        conv = nn.conv2d_reference(x, params["w"], stride, padding)
+        return conv + params["b"]
+
+    def fast(params, x):
+        return nn.conv2d(params, x, stride=stride, padding=padding)
+
+    expected, reference_vjp = jax.vjp(reference, params, x)
+    value, fast_vjp = jax.vjp(fast, params, x)
+    np.testing.assert_array_equal(value, expected)  # the forward is the same XLA convolution
+    cotangent = jnp.asarray(rng.standard_normal(expected.shape))
+    for got, want in zip(
+        jax.tree_util.tree_leaves(fast_vjp(cotangent)),
+        jax.tree_util.tree_leaves(reference_vjp(cotangent)),
+        strict=True,
+    ):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    check_grads(jax.jit(fast), (params, x), 1, ["rev"])
+
+
+def test_conv2d_fast_gradient_under_vmap_and_remat(x64):
+    rng = np.random.default_rng(21)
+    weights = jnp.asarray(rng.standard_normal((2, 3, 3, 4, 2)))
+    x = jnp.asarray(rng.standard_normal((2, 1, 6, 6, 4)))
+
+    def loss(convolve):
+        def total(weights, x):
+            y = jax.vmap(lambda w, image: convolve({"w": w}, image))(weights, x)
+            return jnp.sum(jnp.sin(y))
+
+        return jax.grad(total, argnums=(0, 1))(weights, x)
+
+    fast = loss(jax.checkpoint(nn.conv2d))
+    reference = loss(lambda p, image: nn.conv2d_reference(image, p["w"], 1, 1))
+    for got, want in zip(fast, reference, strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def _gather_bilinear(x, height, width):
+    """Bilinear resize by the general gather of `_linear_taps` (the path 2x upsampling skips)."""
+    for axis, size in ((1, height), (2, width)):
+        indices, weights = nn._linear_taps(x.shape[axis], size, np.dtype(x.dtype))
+        taps = jnp.take(x, jnp.asarray(indices.reshape(-1)), axis=axis)
+        taps = taps.reshape(*x.shape[:axis], size, 2, *x.shape[axis + 1 :])
+        weight_shape = (size, 2) + (1,) * (x.ndim - axis - 1)
+        x = (taps * jnp.asarray(weights.reshape(weight_shape), x.dtype)).sum(axis=axis + 1)
+    return x
+
+
+@pytest.mark.parametrize("size", [(2, 3), (4, 4), (3, 2), (16, 5)])
+def test_bilinear_doubling_equals_the_gather(size):
+    x = jnp.asarray(np.random.default_rng(sum(size)).standard_normal((2, *size, 3)), jnp.float32)
+    height, width = 2 * size[0], 2 * size[1]
+    np.testing.assert_array_equal(
+        nn.resize_bilinear(x, height, width), _gather_bilinear(x, height, width)
+    )
+    with jax.enable_x64(True):
+        x64_input = jnp.asarray(x, jnp.float64)
+        cotangent = jnp.asarray(np.random.default_rng(5).standard_normal((2, height, width, 3)))
+        grads = [
+            jax.vjp(lambda image, f=f: f(image, height, width), x64_input)[1](cotangent)[0]
+            for f in (nn.resize_bilinear, _gather_bilinear)
+        ]
+        np.testing.assert_allclose(grads[0], grads[1], rtol=1e-13, atol=1e-13)
+
+
+def _area_reference(x, height, width):
+    """Adaptive average pooling by explicit loops (float64)."""
+    batch, in_h, in_w, channels = x.shape
+    out = np.zeros((batch, height, width, channels))
+    for i in range(height):
+        rows = slice((i * in_h) // height, math.ceil((i + 1) * in_h / height))
+        for j in range(width):
+            cols = slice((j * in_w) // width, math.ceil((j + 1) * in_w / width))
+            out[:, i, j] = x[:, rows, cols].mean(axis=(1, 2))
+    return out
+
+
+@pytest.mark.parametrize(
+    ("in_size", "out_size"),
+    [((37, 37), (4, 4)), ((18, 18), (2, 2)), ((5, 7), (3, 2)), ((3, 4), (6, 4))],
+)
+def test_resize_area_is_the_box_average(x64, in_size, out_size):
+    x = np.random.default_rng(in_size[0]).standard_normal((2, *in_size, 3))
+    np.testing.assert_allclose(
+        nn.resize_area(jnp.asarray(x), *out_size), _area_reference(x, *out_size), rtol=1e-12
+    )
+    check_grads(lambda image: nn.resize_area(image, *out_size), (jnp.asarray(x),), 1, ["rev"])
+
+
+def test_resize_area_every_token_contributes():
+    # DinoV2 at 518² gives 37 x 37 tokens and the paper bottleneck is 4 x 4: bilinear's two taps
+    # per axis reach 8 x 8 = 64 tokens, the area average all 1369.
+    tokens = jnp.asarray(np.random.default_rng(2).standard_normal((1, 37, 37, 2)), jnp.float32)
+    for resize, expected in ((nn.resize_area, 37 * 37), (nn.resize_bilinear, 64)):
+        grad = jax.grad(lambda t, resize=resize: jnp.sum(resize(t, 4, 4)))(tokens)
+        assert int(np.count_nonzero(np.asarray(grad)[0, :, :, 0])) == expected, resize.__name__
+
+
+def test_resize_area_matches_torch():
+    torch = pytest.importorskip("torch")
+    x = np.random.default_rng(3).standard_normal((2, 37, 30, 5)).astype(np.float32)
+    expected = torch.nn.functional.interpolate(
+        torch.from_numpy(x).permute(0, 3, 1, 2), size=(4, 7), mode="area"
+    )
+    np.testing.assert_allclose(
+        nn.resize_area(jnp.asarray(x), 4, 7),
+        expected.permute(0, 2, 3, 1).numpy(),
+        rtol=1e-5,
+        atol=1e-6,
+    )
