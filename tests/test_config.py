@@ -52,7 +52,7 @@ def test_ablations_edit_only_what_they_name(preset):
 
 
 @pytest.mark.parametrize("preset", config.PRESETS)
-@pytest.mark.parametrize("ablation", config.ABLATIONS)
+@pytest.mark.parametrize("ablation", config.VARIANTS)
 def test_dict_round_trip_is_exact_through_json(preset, ablation):
     cfg = config.ablation(config.preset(preset), ablation)
     cfg = dataclasses.replace(cfg, remat=ablation == "wo_hm")
@@ -102,3 +102,17 @@ def test_config_is_hashable_and_static_under_jit():
     assert float(width_times(jnp.float32(2), cfg=cfg)) == 32.0
     width_times(jnp.float32(3), cfg=config.preset("tiny"))  # equal config: no retrace
     assert traces == ["tiny"]
+
+
+def test_eq8_residual_variant():
+    base = config.preset("tiny")
+    assert not base.deep_residual  # eq. 8 as printed is the default
+    variant = config.ablation(base, "eq8_residual")
+    assert variant.deep_residual and variant.name == "tiny+eq8_residual"
+    assert dataclasses.replace(variant, name=base.name, deep_residual=False) == base
+    assert "eq8_residual" in config.VARIANTS and "eq8_residual" not in config.ABLATIONS
+    assert set(config.ABLATION_LABELS) == set(config.VARIANTS)
+    assert config.ABLATION_LABELS["eq8_residual"] == "eq. 8 + residual"
+    assert config.from_dict(config.to_dict(variant)) == variant
+    old = {k: v for k, v in config.to_dict(base).items() if k != "deep_residual"}
+    assert config.from_dict(old) == base  # configs saved before the field existed still load

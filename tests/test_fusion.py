@@ -131,7 +131,17 @@ def test_attention_fusion_has_no_residual():
     np.testing.assert_array_equal(np.asarray(fusion.attention_fusion(params, x, g, 8)), 0.5)
 
 
-@pytest.mark.parametrize("which", ["maffm", "attention"])
+def test_attention_fusion_residual_adds_the_decoder_features():
+    params = fusion.attention_fusion_init(jax.random.key(3), 8)
+    x = jnp.asarray(_features(3, (2, 2, 3, 8)), jnp.float32)
+    g = jnp.asarray(_features(4, (2, 2, 3, 8)), jnp.float32)
+    printed = fusion.attention_fusion(params, x, g, 4)
+    residual = fusion.attention_fusion(params, x, g, 4, residual=True)
+    np.testing.assert_allclose(residual, x + printed, rtol=1e-6, atol=1e-6)
+    assert not np.allclose(residual, printed)
+
+
+@pytest.mark.parametrize("which", ["maffm", "attention", "attention_residual"])
 def test_fusion_gradients(x64, which):
     g = jnp.asarray(_features(11, (1, 4, 4, 4)))
     x = jnp.asarray(_features(12, (1, 4, 4, 4)))
@@ -144,6 +154,6 @@ def test_fusion_gradients(x64, which):
         params = fusion.attention_fusion_init(jax.random.key(2), 4, dtype=jnp.float64)
 
         def f(params, g, x):
-            return fusion.attention_fusion(params, x, g, 2)
+            return fusion.attention_fusion(params, x, g, 2, residual=which != "attention")
 
     check_grads(jax.jit(f), (params, g, x), order=1, modes=["rev"], eps=1e-5, atol=1e-5, rtol=1e-5)

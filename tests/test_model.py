@@ -40,7 +40,7 @@ def tiny():
     return cfg, params, inputs, model.apply(params, inputs, cfg)
 
 
-CASES = [(preset, ablation) for preset in config.PRESETS for ablation in config.ABLATIONS]
+CASES = [(preset, ablation) for preset in config.PRESETS for ablation in config.VARIANTS]
 
 
 @pytest.mark.parametrize(("preset", "ablation"), CASES)
@@ -127,15 +127,25 @@ def test_determinism(tiny):
         np.testing.assert_array_equal(a, b)
 
 
-def test_apply_is_one_jitted_program(tiny):
+def test_apply_traces_once_per_shape(tiny, monkeypatch):
+    # A Python side effect inside the traced function runs once per trace, not per call.
     cfg, params, inputs, output = tiny
-    compiled = model.apply.lower(params, inputs, cfg).compile()
-    for a, b in zip(
-        jax.tree_util.tree_leaves(output),
-        jax.tree_util.tree_leaves(compiled(params, inputs)),
-        strict=True,
-    ):
-        np.testing.assert_array_equal(a, b)
+    traces = []
+    encoder = model.encoder
+
+    def counting_encoder(*args):
+        traces.append(1)
+        return encoder(*args)
+
+    monkeypatch.setattr(model, "encoder", counting_encoder)
+    again = model.apply(params, {name: value + 0.0 for name, value in inputs.items()}, cfg)
+    assert traces == []  # the fixture's shapes and config: the compiled program is reused
+    np.testing.assert_array_equal(again.maps["normal"], output.maps["normal"])
+    specs = model.input_specs(cfg, 3, 128, 128)
+    jax.eval_shape(functools.partial(model.apply, cfg=cfg), params, specs)
+    assert len(traces) == 2  # a new batch size traces once (the feature and guidance encoders)
+    jax.eval_shape(functools.partial(model.apply, cfg=cfg), params, specs)
+    assert len(traces) == 2
 
 
 def test_outputs_depend_on_the_inputs(tiny):
@@ -145,6 +155,7 @@ def test_outputs_depend_on_the_inputs(tiny):
     assert not np.allclose(other.maps["normal"], output.maps["normal"])
 
 
+@pytest.mark.slow
 def test_gradients_are_finite_nonzero_and_zero_for_dino():
     # 256² so the bottleneck has 2x2 tokens: with a single token eq. 8's attention weights are
     # identically 1 and the decoder's own deep features (and everything feeding only them) get no
@@ -238,3 +249,79 @@ def test_remat_block_has_the_same_value_and_gradient():
         jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(checkpointed), strict=True
     ):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+
+
+def _leaf_grads(grads) -> dict:
+    return {
+        "/".join(str(getattr(k, "key", k)) for k in path): leaf
+        for path, leaf in jax.tree_util.tree_flatten_with_path(grads)[0]
+    }
+
+
+@pytest.mark.slow
+def test_deep_residual_lets_the_bottleneck_reach_the_output():
+    # At 128² the bottleneck is one token: eq. 8 as printed makes the decoder's own deep features
+    # (encoder block 8) irrelevant; with the residual they reach the output. Four channels per
+    # GroupNorm group so that a 1x1 block-8 output is not normalised to a constant.
+    base = dataclasses.replace(config.preset("tiny", with_dino=False), gn_groups=4)
+    residual = config.ablation(base, "eq8_residual")
+    assert residual.deep_residual and not base.deep_residual
+    params = model.init_params(jax.random.key(5), base)
+    inputs = _inputs(base, batch=1, seed=4)
+
+    def block8_grad(cfg):
+        def loss(params):
+            maps = model.apply(params, inputs, cfg).maps
+            return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values())
+
+        grads = _leaf_grads(jax.grad(loss)(params))
+        return grads["feature_encoder/block8/conv/w"]
+
+    assert not bool(jnp.any(block8_grad(base) != 0))
+    assert bool(jnp.all(jnp.isfinite(block8_grad(residual))))
+    assert bool(jnp.any(block8_grad(residual) != 0))
+    # Same params, different outputs.
+    first = model.apply(params, inputs, base).maps["normal"]
+    second = model.apply(params, inputs, residual).maps["normal"]
+    assert not np.allclose(first, second)
+
+
+def test_every_dino_token_reaches_the_bottleneck(monkeypatch):
+    # The paper preset's shapes: 518² -> 37 x 37 tokens, bottleneck 4 x 4 at 512². The ViT is
+    # replaced by the tokens themselves, so the gradient is that of the resize to the bottleneck.
+    cfg = dataclasses.replace(config.preset("tiny"), dino_resolution=518)
+    tokens = jnp.asarray(np.random.default_rng(6).standard_normal((1, 37, 37, 3)), jnp.float32)
+
+    def bottleneck(tokens_in):
+        monkeypatch.setattr(model.dinov2, "patch_grid", lambda params, images, dino_cfg: tokens_in)
+        foreground = jnp.zeros((1, 512, 512, 3), jnp.float32)
+        return jnp.sum(model._dino_features({"dino": {}}, foreground, (4, 4), cfg) ** 2)
+
+    grad = np.asarray(jax.grad(bottleneck)(tokens))
+    assert np.all(np.abs(grad).sum(axis=-1) > 0)
+
+
+@pytest.mark.slow
+def test_fast_convolution_gradients_equal_the_reference_in_the_whole_model(x64, monkeypatch):
+    # Every conv's weight gradient through `nn.conv2d_weight_grad` against XLA's autodiff, for
+    # all params of the tiny network in float64.
+    cfg = dataclasses.replace(config.preset("tiny", with_dino=False), gn_groups=4)
+    params = model.init_params(jax.random.key(7), cfg, dtype=jnp.float64)
+    inputs = _inputs(cfg, batch=1, size=256, seed=7)
+
+    def grads():
+        def loss(params):
+            maps = model.apply.__wrapped__(params, inputs, cfg).maps
+            return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values())
+
+        return _leaf_grads(jax.jit(jax.grad(loss))(params))
+
+    fast = grads()
+    monkeypatch.setattr(model.nn, "MAX_MATMUL_GRAD_KERNEL", 0)  # every conv takes XLA's gradient
+    reference = grads()
+    assert fast.keys() == reference.keys()
+    for name, value in fast.items():
+        scale = float(np.max(np.abs(reference[name]))) or 1.0
+        np.testing.assert_allclose(
+            value, reference[name], rtol=1e-9, atol=1e-12 * scale, err_msg=name
+        )

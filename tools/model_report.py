@@ -40,7 +40,21 @@ NOTES = [
     "output only through the attention weights. At 128² (the tiny preset) the bottleneck is a "
     "single token, the softmax over one key is identically 1, and those features have no effect "
     "at all (zero gradient); at 512² there are 4x4 = 16 tokens. The key bias of the MHA never "
-    "gets a gradient (softmax is shift-invariant per query).",
+    "gets a gradient (softmax is shift-invariant per query). `ModelConfig.deep_residual=True` "
+    '(the variant `config.ablation(cfg, "eq8_residual")`, study row "eq. 8 + residual") reads eq. '
+    "8 with a residual instead, `x <- x + MHA(q=x, k=v=g8)`, so that this reading is measured "
+    "rather than argued; the default stays the printed form.",
+    "- DinoV2 patch tokens are resized to the bottleneck grid by area averaging (`nn.resize_area`, "
+    'torch\'s `F.interpolate(mode="area")` = adaptive average pooling), not bilinearly: the paper '
+    "only says the features are resized, and at 512² a 2-tap bilinear filter would shrink the "
+    "37x37 tokens to 4x4 from 8x8 = 64 of the 1369 tokens, ignoring the rest (tested: every token "
+    "gets a gradient).",
+    "- `nn.conv2d` computes its weight gradient (kernels up to 3x3) with matmuls "
+    "(`nn.conv2d_weight_grad`, a `custom_vjp`; the forward and the input gradient stay XLA's "
+    "convolution), and the decoders' bilinear 2x upsampling uses slices instead of a gather: "
+    "XLA:CPU runs the transposed convolution and the scatter-add that autodiff would emit several "
+    "times slower for the narrow channels of the small preset. Values are unchanged; gradients "
+    "agree with autodiff to float rounding (tests/test_nn.py, tests/test_model.py).",
     "- GroupNorm uses min(32, C) groups. Where a group holds one channel (every block of the tiny "
     "preset, the 8- and 16-wide blocks of small) the conv bias before it is cancelled by the "
     "normalisation and receives no gradient; the biases are kept for torch parity.",
