@@ -5,6 +5,7 @@ a table and can write the same numbers as JSON. Timings are the median of repeat
 calls (the warm-up also pays for jit compilation); the callable must block until it is done.
 """
 
+import argparse
 import datetime
 import json
 import os
@@ -12,7 +13,16 @@ import pathlib
 import platform
 import statistics
 import subprocess
+import sys
 import time
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse whose errors are one line, `error: MESSAGE` on stderr, and exit status 2."""
+
+    def error(self, message):
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def cpu_model():

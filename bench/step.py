@@ -1,16 +1,25 @@
-"""Training-step benchmark (issue 5): step time, images/s and peak memory, with and without remat.
+"""Training-step benchmark (issues 5, 12): JAX step time, images/s and peak memory; a torch peer.
 
 For each case (preset, resolution, batch, remat) the jitted `train.step` train step (AdamW, eq. 9
-loss with the 37-light L_relit, VGG term off unless --vgg is given) is compiled from shapes alone
-and XLA's memory analysis gives the peak: arguments + temporaries + outputs not aliased to donated
-arguments. A case is then timed (median of --repeats steps after one warm-up step) only if that
-peak fits in --max-gb; otherwise only compile time and memory are reported. The same script runs
-on a GPU (it uses jax.devices()[0]).
+loss with the M-light L_relit, VGG term off) is compiled from shapes alone and XLA's memory analysis
+gives the peak: arguments + temporaries + outputs not aliased to donated arguments. A case is then
+timed (median of --repeats steps after one warm-up step) only if that peak fits in --max-gb;
+otherwise only compile time and memory are reported. The same script runs on a GPU (it uses
+jax.devices()[0]).
+
+`--peer torch` adds a PyTorch eager row per case (`bench/torch_hafmat.py`: the same network, loss
+and AdamW written in torch, initialised from the JAX params, `torch.set_num_threads(cores)`), and
+`--torch-compile` a `torch.compile` row. Before timing, the first step of each peer is checked
+against JAX's first step on the same batch: the relative difference of the loss and of the updated
+params must be below --tolerance (1e-4), or the run fails. `--data DIR` (a dataset from
+`hafmat synth`) adds the dataset reader's samples/s and takes the steps' batch from the data when
+the resolutions agree (otherwise the batch is random, of the right shapes).
 
 Run from the repository root:
 
     .venv/bin/python -m bench.step                                   # small 256², paper 512²
-    .venv/bin/python -m bench.step --cases small:256:1 --repeats 3 --json /tmp/step.json
+    .venv/bin/python -m bench.step --peer torch --cases small:256:1 --remat off --repeats 3
+    .venv/bin/python -m bench.step --cases small:128:1 small:256:2 --json /tmp/step.json
 """
 
 import argparse
@@ -30,15 +39,25 @@ import numpy as np  # noqa: E402
 
 from bench import _common  # noqa: E402
 from hafmat_jax import config, model  # noqa: E402
+from hafmat_jax.errors import InputError  # noqa: E402
+from hafmat_jax.schema import GUIDANCE_COMPONENTS, MAP_CHANNELS  # noqa: E402
 from train import losses, step  # noqa: E402
 
 DEFAULT_CASES = ("small:256:1", "paper:512:1")
+PARITY_TOLERANCE = 1e-4
+COLUMNS = [
+    "impl", "preset", "size", "batch", "lights", "remat", "data", "trainable_M", "compile_s",
+    "peak_gb", "temporaries_gb", "gflop", "step_ms", "cpu_ms", "images_per_s", "vs_torch",
+]  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------- batches
 
 
 def batch_shapes(cfg, batch: int, resolution: int) -> dict:
     """ShapeDtypeStructs of a training batch: model inputs and the five ground-truth maps."""
     shapes = dict(model.input_specs(cfg, batch, resolution, resolution))
-    for name, channels in model.MAP_CHANNELS.items():
+    for name, channels in MAP_CHANNELS.items():
         shapes[name] = jax.ShapeDtypeStruct((batch, resolution, resolution, channels), jnp.float32)
     return shapes
 
@@ -49,6 +68,48 @@ def random_batch(shapes: dict, seed: int = 0) -> dict:
     batch = {k: rng.uniform(size=s.shape).astype(np.float32) for k, s in shapes.items()}
     batch["mask"] = (batch["mask"] > 0.2).astype(np.float32)
     return batch
+
+
+def open_dataset(path):
+    """The train split of a dataset folder, with every guidance component (train.data.Dataset)."""
+    from train import data
+
+    return data.Dataset(path, "train", components=GUIDANCE_COMPONENTS)
+
+
+def data_batch(dataset, shapes: dict) -> dict | None:
+    """The first `batch` samples of the dataset as a batch of `shapes`, or None if they differ."""
+    batch, resolution = shapes["image"].shape[:2]
+    if dataset is None or dataset.resolution != resolution or len(dataset) < batch:
+        return None
+    loaded = next(iter(dataset.batches(batch, seed=0, prefetch=0)))
+    return {name: np.asarray(loaded[name], np.float32) for name in shapes}
+
+
+def reader_row(dataset, repeats: int) -> dict:
+    """The dataset reader's rate: samples/s of `Dataset.batches` (batch 1, default prefetch)."""
+    count = max(len(dataset), 1)
+    samples, start = 0, time.perf_counter()
+    cpu_start = time.process_time()
+    for _ in range(max(repeats, 1)):
+        for _ in dataset.batches(1, seed=0):
+            samples += 1
+    wall = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
+    return {
+        "impl": "reader",
+        "preset": None,
+        "size": dataset.resolution,
+        "batch": 1,
+        "lights": None,
+        "data": f"{count} samples x {max(repeats, 1)}",
+        "step_ms": 1e3 * wall / samples,
+        "cpu_ms": 1e3 * cpu / samples,
+        "images_per_s": samples / wall,
+    }
+
+
+# --------------------------------------------------------------------------------------- JAX
 
 
 def memory(compiled) -> dict:
@@ -77,85 +138,392 @@ def flops(compiled) -> float | None:
     return (cost or {}).get("flops")
 
 
-def bench_case(preset: str, resolution: int, batch: int, remat: bool, args) -> dict:
-    """Compile (and, if it fits, time) one training-step case on one device."""
-    cfg = dataclasses.replace(config.preset(preset), remat=remat)
-    step_cfg = step.StepConfig(model=cfg, loss=losses.LossConfig(num_lights=args.lights))
+def step_config(cfg, lights: int) -> step.StepConfig:
+    """The benchmarked StepConfig: M = `lights`, VGG off (no VGG weights, vgg_lights 0)."""
+    return step.StepConfig(model=cfg, loss=losses.LossConfig(num_lights=lights, vgg_lights=0))
+
+
+def jax_case(cfg, batch_arrays: dict, shapes: dict, args, keep_first: bool):
+    """Compile and (if it fits) time the JAX step.
+
+    Returns:
+        (row, first): first is None unless `keep_first` and the step ran; then it is
+        `first_jax_step`'s dict for the warm-up step (the start of the parity check).
+    """
+    step_cfg = step_config(cfg, args.lights)
     mesh = step.make_mesh(jax.devices()[:1])
     train_step = step.make_train_step(step_cfg, mesh)
-    key = jax.random.key(0)
-
-    def fresh_state():
-        return step.init_state(model.init_params(key, cfg), step_cfg, key)
-
-    state_shapes = jax.eval_shape(fresh_state)
-    shapes = batch_shapes(cfg, batch, resolution)
-    row = {"preset": preset, "size": resolution, "batch": batch, "remat": remat}
+    key = jax.random.key(args.seed)
+    state_shapes = jax.eval_shape(
+        lambda: step.init_state(model.init_params(key, cfg), step_cfg, key)
+    )
     trainable = sum(x.size for x in jax.tree_util.tree_leaves(state_shapes.params))
-    row["trainable_M"] = trainable / 1e6
+    row = {"impl": "jax", "trainable_M": trainable / 1e6}
     start = time.perf_counter()
     compiled = train_step.lower(state_shapes, shapes).compile()
     row["compile_s"] = time.perf_counter() - start
     row.update(memory(compiled))
     gflop = flops(compiled)
     row["gflop"] = None if gflop is None else gflop / 1e9
+    row["step_ms"] = row["cpu_ms"] = row["images_per_s"] = None
     if row["peak_gb"] is None or row["peak_gb"] > args.max_gb or args.repeats == 0:
-        row["step_ms"] = row["images_per_s"] = None
-        return row
-    state = step.replicate(fresh_state(), mesh)
-    sharded = step.shard_batch(random_batch(shapes), mesh, cfg)
-    holder = {"state": state}
+        return row, None
+    first = first_jax_step(cfg, batch_arrays, args.lights, seed=args.seed, train_step=compiled)
+    holder = {"state": first.pop("state")}
+    sharded = step.shard_batch(batch_arrays, mesh, cfg)
 
     def one_step():
         holder["state"], metrics = compiled(holder["state"], sharded)
         jax.block_until_ready(metrics)
 
-    timing = _common.time_call(one_step, repeats=args.repeats, warmup=1)
+    timing = _common.time_call(one_step, repeats=args.repeats, warmup=0)
     row["step_ms"] = timing["median_ms"]
     row["cpu_ms"] = timing["cpu_median_ms"]
-    row["images_per_s"] = batch / (timing["median_ms"] / 1e3)
-    return row
+    row["images_per_s"] = shapes["image"].shape[0] / (timing["median_ms"] / 1e3)
+    return row, first if keep_first else None
+
+
+def first_jax_step(
+    cfg, batch_arrays: dict, lights: int, params=None, seed=0, train_step=None, dtype=np.float32
+) -> dict:
+    """JAX's first training step on one device.
+
+    Args:
+        cfg: the ModelConfig.
+        batch_arrays: {name: [B, H, W, C]} numpy (see `batch_shapes`).
+        lights: M of eq. 11.
+        params: the initial model params; default `init_params(key(seed), cfg)`.
+        seed: the init and state key.
+        train_step: the step to run (e.g. a compiled `make_train_step`); default: make it.
+        dtype: np.float32, or np.float64 (params and batch cast, run with x64 enabled).
+
+    Returns:
+        {"params": the initial params (numpy, `dtype`), "loss": the first step's loss,
+        "updated": the updated trainable params (numpy), "state": the state after the step}.
+    """
+    with jax.enable_x64(dtype == np.float64):
+        step_cfg = step_config(cfg, lights)
+        mesh = step.make_mesh(jax.devices()[:1])
+        train_step = train_step or step.make_train_step(step_cfg, mesh)
+        key = jax.random.key(seed)
+        if params is None:
+            params = model.init_params(key, cfg)
+        params = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), jax.device_get(params))
+        arrays = {name: np.asarray(value, dtype) for name, value in batch_arrays.items()}
+        state = step.replicate(step.init_state(params, step_cfg, key), mesh)
+        state, metrics = train_step(state, step.shard_batch(arrays, mesh, cfg))
+        return {
+            "params": params,
+            "loss": float(metrics["loss"]),
+            "updated": jax.device_get(state.params),
+            "state": state,
+        }
+
+
+# ------------------------------------------------------------------------------------- torch
+
+
+def import_torch(threads: int):
+    """torch with `threads` intra-op threads, or an InputError saying how to get it."""
+    try:
+        import torch
+    except ImportError:
+        raise InputError("--peer torch: torch is not installed (pip install torch)") from None
+    torch.set_num_threads(threads)
+    return torch
+
+
+def first_torch_step(cfg, params, batch_arrays, lights, dtype="float32", compile=False, **options):
+    """The torch peer, built from the JAX `params`, after its first step on the batch.
+
+    Args:
+        cfg: the ModelConfig.
+        params: the JAX model params (numpy) the peer starts from.
+        batch_arrays: {name: [B, H, W, C]} numpy.
+        lights: M of eq. 11.
+        dtype: "float32" or "float64".
+        compile: wrap the loss in torch.compile.
+        **options: more `torch_hafmat.PeerConfig` fields (relit_chunk, relit_checkpoint).
+
+    Returns:
+        (peer, metrics of the first step, the batch as torch tensors).
+    """
+    import torch
+
+    from bench import torch_hafmat
+
+    torch_dtype = getattr(torch, dtype)
+    peer_cfg = torch_hafmat.PeerConfig(model=cfg, num_lights=lights, **options)
+    peer = torch_hafmat.TorchStep(params, peer_cfg, compile=compile, dtype=torch_dtype)
+    batch = torch_hafmat.batch_from_numpy(batch_arrays, step.batch_keys(cfg), torch_dtype)
+    return peer, peer(batch), batch
+
+
+def relative_difference(value, reference, floor: float = 0.0) -> float:
+    """max |value - reference| / (|reference| + floor), elementwise, as a float."""
+    value, reference = np.asarray(value, np.float64), np.asarray(reference, np.float64)
+    if value.shape != reference.shape:
+        raise AssertionError(f"shape {value.shape} != {reference.shape}")
+    return float(np.max(np.abs(value - reference) / (np.abs(reference) + floor), initial=0.0))
+
+
+def compare(first: dict, peer, metrics: dict, floor: float = 1e-4) -> dict:
+    """The peer's first step against JAX's (`first_jax_step`).
+
+    Loss: |torch - jax| / |jax|. Params: max over leaves and elements of |torch - jax| /
+    (|jax| + floor), floor = the learning rate: AdamW's first step moves every parameter by about
+    lr, so a parameter initialised to 0 is then ~lr, and one whose exact gradient is 0 (the key
+    bias of attention) moves by an arbitrary fraction of lr on either side.
+
+    Returns:
+        {"loss_jax", "loss_torch", "loss_rel", "params_rel", "params_worst" (that leaf's path)}.
+    """
+    reference = jax.tree_util.tree_flatten_with_path(first["updated"])[0]
+    values = jax.tree_util.tree_leaves(peer.trainable_jax_layout())
+    if len(values) != len(reference):
+        raise AssertionError(f"{len(values)} torch leaves, {len(reference)} JAX leaves")
+    params_rel, worst = 0.0, ""
+    for (path, leaf), value in zip(reference, values, strict=True):
+        difference = relative_difference(value, leaf, floor)
+        if difference >= params_rel:
+            params_rel, worst = difference, jax.tree_util.keystr(path)
+    return {
+        "loss_jax": first["loss"],
+        "loss_torch": metrics["loss"],
+        "loss_rel": abs(metrics["loss"] - first["loss"]) / abs(first["loss"]),
+        "params_rel": params_rel,
+        "params_worst": worst,
+    }
+
+
+def parity_float64(cfg, params, batch_arrays, lights, seed=0, **options) -> dict:
+    """The full-step parity check in float64: JAX's and the peer's first step, compared.
+
+    float32 is what is timed, but its first AdamW step cannot be compared to 1e-4: the update
+    g / (|g| + 1e-8) of a gradient element near 1e-8, or of one that is exactly 0 in exact
+    arithmetic (a conv bias right before a one-channel-per-group GroupNorm), depends on the
+    gradient's rounding. In float64 the same step is well conditioned.
+
+    Args:
+        cfg: the ModelConfig.
+        params: the initial JAX params (cast to float64).
+        batch_arrays: {name: [B, H, W, C]} numpy.
+        lights: M of eq. 11.
+        seed: the state key.
+        **options: `torch_hafmat.PeerConfig` fields.
+
+    Returns:
+        `compare`'s dict.
+    """
+    first = first_jax_step(cfg, batch_arrays, lights, params, seed, dtype=np.float64)
+    peer, metrics, _ = first_torch_step(
+        cfg, first["params"], batch_arrays, lights, "float64", **options
+    )
+    return compare(first, peer, metrics)
+
+
+def _format_check(name: str, check: dict) -> str:
+    return (
+        f"{name}: loss {check['loss_torch']:.9g} vs jax {check['loss_jax']:.9g} "
+        f"(rel {check['loss_rel']:.2e}), updated params rel {check['params_rel']:.2e} "
+        f"(worst {check['params_worst']})"
+    )
+
+
+def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[dict, dict]:
+    """Check the peer against JAX, then time it. Returns (row, parity check).
+
+    The check (printed): the float32 first step's loss (the gate) and params (informational, see
+    `parity_float64`), then for eager torch the float64 parity of loss and params (the gate).
+    """
+    from bench import torch_hafmat
+
+    options = {
+        "relit_chunk": args.torch_relit_chunk,
+        "relit_checkpoint": not args.torch_no_checkpoint,
+    }
+    row = {"impl": impl}
+    start = time.perf_counter()
+    peer, metrics, batch = first_torch_step(
+        cfg, first["params"], batch_arrays, args.lights, compile=impl == "torch.compile", **options
+    )  # also the warm-up (and compile) step
+    row["compile_s"] = time.perf_counter() - start
+    check = {"impl": impl, "float32": compare(first, peer, metrics)}
+    print(f"parity {impl} " + _format_check("float32", check["float32"]), flush=True)
+    check["gate"] = check["float32"]["loss_rel"]
+    if impl == "torch" and not args.no_parity64:
+        check["float64"] = parity_float64(
+            cfg, first["params"], batch_arrays, args.lights, args.seed, **options
+        )
+        print(f"parity {impl} " + _format_check("float64", check["float64"]), flush=True)
+        check["gate"] = max(
+            check["gate"], check["float64"]["loss_rel"], check["float64"]["params_rel"]
+        )
+    print(
+        f"parity {impl}: {'PASS' if check['gate'] <= args.tolerance else 'FAIL'} "
+        f"(max gated difference {check['gate']:.2e}, tolerance {args.tolerance:g})",
+        flush=True,
+    )
+    timing = _common.time_call(lambda: peer(batch), repeats=args.repeats, warmup=0)
+    row["step_ms"] = timing["median_ms"]
+    row["cpu_ms"] = timing["cpu_median_ms"]
+    row["images_per_s"] = batch["image"].shape[0] / (timing["median_ms"] / 1e3)
+    row["trainable_M"] = sum(t.numel() for t in torch_hafmat.tensors(peer.params)) / 1e6
+    return row, check
+
+
+# -------------------------------------------------------------------------------------- main
 
 
 def parse_case(text: str) -> tuple[str, int, int]:
+    """PRESET:SIZE:BATCH -> (preset, size, batch), or an InputError naming the entry."""
+    parts = text.split(":")
     try:
-        preset, size, batch = text.split(":")
-        return preset, int(size), int(batch)
-    except ValueError:
-        raise SystemExit(f"error: --cases entries are PRESET:SIZE:BATCH, got {text!r}") from None
+        preset, size, batch = parts[0], int(parts[1]), int(parts[2])
+        if len(parts) != 3:
+            raise ValueError
+    except (ValueError, IndexError):
+        raise InputError(f"--cases entries are PRESET:SIZE:BATCH, got {text!r}") from None
+    if preset not in config.PRESETS:
+        valid = ", ".join(config.PRESETS)
+        raise InputError(f"--cases {text!r}: unknown preset {preset!r} (valid: {valid})")
+    if size < 1 or size % config.RESOLUTION_MULTIPLE:
+        raise InputError(
+            f"--cases {text!r}: size must be a positive multiple of {config.RESOLUTION_MULTIPLE}"
+        )
+    if batch < 1:
+        raise InputError(f"--cases {text!r}: batch must be >= 1")
+    return preset, size, batch
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES))
+def build_parser() -> argparse.ArgumentParser:
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), help="PRESET:SIZE:BATCH")
     parser.add_argument("--remat", choices=("both", "on", "off"), default="both")
     parser.add_argument("--repeats", type=int, default=3, help="timed steps (0: compile only)")
-    parser.add_argument("--lights", type=int, default=37, help="M of L_relit")
+    parser.add_argument("--lights", type=int, default=37, help="M of L_relit (default 37)")
+    parser.add_argument("--seed", type=int, default=0, help="init seed")
+    parser.add_argument("--peer", choices=("torch",), default=None, help="add a torch eager row")
+    parser.add_argument("--torch-compile", action="store_true", help="add a torch.compile row")
+    parser.add_argument("--torch-threads", type=int, default=None, help="default: usable cores")
+    parser.add_argument("--torch-relit-chunk", type=int, default=8, help="lights per chunk (8)")
+    parser.add_argument(
+        "--torch-no-checkpoint",
+        action="store_true",
+        help="keep every light chunk's autograd graph instead of recomputing it (more memory)",
+    )
+    parser.add_argument(
+        "--no-parity64",
+        action="store_true",
+        help="skip the float64 parity step (the float32 loss is still checked)",
+    )
+    parser.add_argument(
+        "--tolerance", type=float, default=PARITY_TOLERANCE, help="parity tolerance (1e-4)"
+    )
+    parser.add_argument("--data", default=None, help="a dataset folder (hafmat synth) to read")
     parser.add_argument(
         "--max-gb",
         type=float,
         default=float(os.environ.get("BENCH_STEP_MAX_GB", 24)),
         help="time a case only if its peak memory is below this",
     )
-    parser.add_argument("--json", default=None)
-    args = parser.parse_args(argv)
+    parser.add_argument("--json", default=None, help="write {machine, rows, parity} here")
+    return parser
+
+
+def check_args(args) -> list:
+    """Validates the arguments (InputError naming the bad one); returns the parsed cases."""
+    cases = [parse_case(text) for text in args.cases]
+    if args.lights < 1:
+        raise InputError(f"--lights must be >= 1, got {args.lights}")
+    if args.repeats < 0:
+        raise InputError(f"--repeats must be >= 0, got {args.repeats}")
+    if args.torch_relit_chunk < 1:
+        raise InputError(f"--torch-relit-chunk must be >= 1, got {args.torch_relit_chunk}")
+    if args.torch_threads is not None and args.torch_threads < 1:
+        raise InputError(f"--torch-threads must be >= 1, got {args.torch_threads}")
+    if args.tolerance <= 0:
+        raise InputError(f"--tolerance must be positive, got {args.tolerance}")
+    if args.torch_compile and args.peer is None:
+        args.peer = "torch"
+    return cases
+
+
+def run(args) -> int:
+    cases = check_args(args)
+    cores = _common.usable_cores()
+    if args.peer:
+        import_torch(args.torch_threads or cores)
+    dataset = open_dataset(args.data) if args.data else None
+    machine = _common.machine()
+    print(f"machine: {machine['cpu']}, {cores} cores, {machine['date_utc']}", flush=True)
+    rows, checks, failures = [], [], []
+    if dataset is not None:
+        rows.append(reader_row(dataset, repeats=1))
+        print(_common.format_table(rows[-1:], COLUMNS), flush=True)
     remats = {"both": (False, True), "on": (True,), "off": (False,)}[args.remat]
-    rows = []
-    for text in args.cases:
-        preset, size, batch = parse_case(text)
-        for remat in remats:
-            row = bench_case(preset, size, batch, remat, args)
-            rows.append(row)
-            print(_common.format_table([row], list(row)), flush=True)
-    columns = [
-        "preset", "size", "batch", "remat", "trainable_M", "compile_s", "peak_gb",
-        "temporaries_gb", "gflop", "step_ms", "images_per_s",
-    ]  # fmt: skip
+    peers = ["torch"] * bool(args.peer) + ["torch.compile"] * args.torch_compile
+    for preset, size, batch in cases:
+        cfg_base = config.preset(preset)
+        shapes = batch_shapes(cfg_base, batch, size)
+        arrays = data_batch(dataset, shapes)
+        source = "random" if arrays is None else "data"
+        arrays = random_batch(shapes) if arrays is None else arrays
+        common = {"preset": preset, "size": size, "batch": batch, "lights": args.lights}
+        case_rows = []
+        for index, remat in enumerate(remats):
+            cfg = dataclasses.replace(cfg_base, remat=remat)
+            keep_first = bool(peers) and index == 0
+            row, first = jax_case(cfg, arrays, shapes, args, keep_first)
+            case_rows.append({**common, "remat": remat, "data": source, **row})
+            print(_common.format_table(case_rows[-1:], COLUMNS), flush=True)
+            for impl in peers if first is not None else ():
+                try:
+                    peer_row, check = torch_case(impl, cfg, first, arrays, args)
+                except Exception as error:  # torch.compile can fail offline: record why
+                    if impl != "torch.compile":
+                        raise
+                    reason = f"{type(error).__name__}: {str(error).splitlines()[0][:300]}"
+                    print(f"torch.compile failed: {reason}", flush=True)
+                    peer_row, check = {"impl": impl, "error": reason}, None
+                case_rows.append({**common, "remat": None, "data": source, **peer_row})
+                print(_common.format_table(case_rows[-1:], COLUMNS), flush=True)
+                if check is not None:
+                    checks.append({**common, **check})
+                    if check["gate"] > args.tolerance:
+                        failures.append(checks[-1])
+        torch_ms = next((r["step_ms"] for r in case_rows if r["impl"] == "torch"), None)
+        for row in case_rows:
+            row.setdefault("step_ms", None)
+            row.setdefault("images_per_s", None)
+            if torch_ms and row["step_ms"]:
+                row["vs_torch"] = row["step_ms"] / torch_ms
+        rows += case_rows
     print()
-    print(_common.format_table(rows, columns))
+    print("vs_torch = this row's step_ms / the torch eager row's (< 1: faster than torch)")
+    print(_common.format_table(rows, COLUMNS))
     if args.json:
-        _common.write_json(args.json, {"machine": _common.machine(), "rows": rows})
+        payload = {"machine": machine, "args": vars(args), "rows": rows, "parity": checks}
+        _common.write_json(args.json, payload)
+        print(f"wrote {args.json}")
+    if failures:
+        for check in failures:
+            print(
+                f"error: {check['impl']} {check['preset']}:{check['size']}:{check['batch']} "
+                f"disagrees with jax beyond {args.tolerance:g} ({check['gate']:.2e})",
+                file=sys.stderr,
+            )
+        return 1
     return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except InputError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
