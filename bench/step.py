@@ -10,8 +10,10 @@ jax.devices()[0]).
 `--peer torch` adds a PyTorch eager row per case (`bench/torch_hafmat.py`: the same network, loss
 and AdamW written in torch, initialised from the JAX params, `torch.set_num_threads(cores)`), and
 `--torch-compile` a `torch.compile` row. Before timing, the first step of each peer is checked
-against JAX's first step on the same batch: the relative difference of the loss and of the updated
-params must be below --tolerance (1e-4), or the run fails. `--data DIR` (a dataset from
+against JAX's first step on the same batch and initial params: the relative differences of the
+loss and the gradient norm (float32, the timed step) and of the loss, the gradient norm and the
+updated params (the same step in float64, where AdamW's first step is well conditioned; see
+`parity_float64`) must be below --tolerance (1e-4), or the run exits 1. `--data DIR` (a dataset from
 `hafmat synth`) adds the dataset reader's samples/s and takes the steps' batch from the data when
 the resolutions agree (otherwise the batch is random, of the right shapes).
 
@@ -19,7 +21,9 @@ Run from the repository root:
 
     .venv/bin/python -m bench.step                                   # small 256², paper 512²
     .venv/bin/python -m bench.step --peer torch --cases small:256:1 --remat off --repeats 3
-    .venv/bin/python -m bench.step --cases small:128:1 small:256:2 --json /tmp/step.json
+    .venv/bin/python -m bench.step --cases scaling --remat off --data /tmp/synth256 --json s.json
+
+Bad arguments print one `error:` line and exit 2.
 """
 
 import argparse
@@ -44,7 +48,13 @@ from hafmat_jax.schema import GUIDANCE_COMPONENTS, MAP_CHANNELS  # noqa: E402
 from train import losses, step  # noqa: E402
 
 DEFAULT_CASES = ("small:256:1", "paper:512:1")
+SCALING_CASES = tuple(f"small:{size}:{batch}" for size in (128, 256, 512) for batch in (1, 2, 4))
+CASE_SETS = {"scaling": (*SCALING_CASES, "paper:512:1")}
+"""Named lists of cases for --cases: "scaling" is issue 12's table (small 128-512² x batch 1-4,
+paper 512²)."""
 PARITY_TOLERANCE = 1e-4
+GATED = ("loss_rel", "grad_norm_rel", "params_rel")
+"""The float64 parity differences that must be below the tolerance."""
 COLUMNS = [
     "impl", "preset", "size", "batch", "lights", "remat", "data", "trainable_M", "compile_s",
     "peak_gb", "temporaries_gb", "gflop", "step_ms", "cpu_ms", "images_per_s", "vs_torch",
@@ -198,7 +208,7 @@ def first_jax_step(
         dtype: np.float32, or np.float64 (params and batch cast, run with x64 enabled).
 
     Returns:
-        {"params": the initial params (numpy, `dtype`), "loss": the first step's loss,
+        {"params": the initial params (numpy, `dtype`), "loss" and "grad_norm" of the first step,
         "updated": the updated trainable params (numpy), "state": the state after the step}.
     """
     with jax.enable_x64(dtype == np.float64):
@@ -215,6 +225,7 @@ def first_jax_step(
         return {
             "params": params,
             "loss": float(metrics["loss"]),
+            "grad_norm": float(metrics["grad_norm"]),
             "updated": jax.device_get(state.params),
             "state": state,
         }
@@ -275,8 +286,12 @@ def compare(first: dict, peer, metrics: dict, floor: float = 1e-4) -> dict:
     lr, so a parameter initialised to 0 is then ~lr, and one whose exact gradient is 0 (the key
     bias of attention) moves by an arbitrary fraction of lr on either side.
 
+    The global gradient norm is compared too: AdamW's first step, g / (|g| + eps), barely depends
+    on the gradients' scale, so the params alone would not catch a gradient wrong by a factor.
+
     Returns:
-        {"loss_jax", "loss_torch", "loss_rel", "params_rel", "params_worst" (that leaf's path)}.
+        {"loss_jax", "loss_torch", "loss_rel", "grad_norm_rel", "params_rel", "params_worst" (that
+        leaf's path)}.
     """
     reference = jax.tree_util.tree_flatten_with_path(first["updated"])[0]
     values = jax.tree_util.tree_leaves(peer.trainable_jax_layout())
@@ -291,12 +306,13 @@ def compare(first: dict, peer, metrics: dict, floor: float = 1e-4) -> dict:
         "loss_jax": first["loss"],
         "loss_torch": metrics["loss"],
         "loss_rel": abs(metrics["loss"] - first["loss"]) / abs(first["loss"]),
+        "grad_norm_rel": abs(metrics["grad_norm"] - first["grad_norm"]) / first["grad_norm"],
         "params_rel": params_rel,
         "params_worst": worst,
     }
 
 
-def parity_float64(cfg, params, batch_arrays, lights, seed=0, **options) -> dict:
+def parity_float64(cfg, params, batch_arrays, lights, seed=0, grads=False, **options) -> dict:
     """The full-step parity check in float64: JAX's and the peer's first step, compared.
 
     float32 is what is timed, but its first AdamW step cannot be compared to 1e-4: the update
@@ -310,22 +326,48 @@ def parity_float64(cfg, params, batch_arrays, lights, seed=0, **options) -> dict
         batch_arrays: {name: [B, H, W, C]} numpy.
         lights: M of eq. 11.
         seed: the state key.
+        grads: also compare every gradient leaf with `jax.grad` of `train.step.loss_and_metrics`
+            (one more compile): "grads_rel" = max over leaves of max |torch - jax| / max |jax|,
+            leaves whose JAX gradient is below 1e-12 of the largest one skipped (exact zeros
+            such as the conv biases above).
         **options: `torch_hafmat.PeerConfig` fields.
 
     Returns:
-        `compare`'s dict.
+        `compare`'s dict (and "grads_rel", "grads_worst" with `grads`).
     """
     first = first_jax_step(cfg, batch_arrays, lights, params, seed, dtype=np.float64)
     peer, metrics, _ = first_torch_step(
         cfg, first["params"], batch_arrays, lights, "float64", **options
     )
-    return compare(first, peer, metrics)
+    check = compare(first, peer, metrics)
+    if grads:
+        with jax.enable_x64(True):
+            trainable, frozen = step.split_params(first["params"])
+            arrays = {k: np.asarray(batch_arrays[k], np.float64) for k in step.batch_keys(cfg)}
+            grad_fn = jax.jit(jax.grad(step.loss_and_metrics, has_aux=True), static_argnums=4)
+            reference, _ = grad_fn(
+                trainable, frozen, arrays, jax.random.key(seed), step_config(cfg, lights)
+            )
+            reference = jax.tree_util.tree_flatten_with_path(jax.device_get(reference))[0]
+        largest = max(float(np.abs(leaf).max()) for _, leaf in reference)
+        check["grads_rel"], check["grads_worst"] = 0.0, ""
+        for (path, leaf), value in zip(
+            reference, jax.tree_util.tree_leaves(peer.gradients()), strict=True
+        ):
+            scale = float(np.abs(leaf).max())
+            if scale <= 1e-12 * largest:
+                continue
+            difference = float(np.abs(value - leaf).max()) / scale
+            if difference >= check["grads_rel"]:
+                check["grads_rel"], check["grads_worst"] = difference, jax.tree_util.keystr(path)
+    return check
 
 
 def _format_check(name: str, check: dict) -> str:
     return (
         f"{name}: loss {check['loss_torch']:.9g} vs jax {check['loss_jax']:.9g} "
-        f"(rel {check['loss_rel']:.2e}), updated params rel {check['params_rel']:.2e} "
+        f"(rel {check['loss_rel']:.2e}), grad norm rel {check['grad_norm_rel']:.2e}, "
+        f"updated params rel {check['params_rel']:.2e} "
         f"(worst {check['params_worst']})"
     )
 
@@ -333,8 +375,9 @@ def _format_check(name: str, check: dict) -> str:
 def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[dict, dict]:
     """Check the peer against JAX, then time it. Returns (row, parity check).
 
-    The check (printed): the float32 first step's loss (the gate) and params (informational, see
-    `parity_float64`), then for eager torch the float64 parity of loss and params (the gate).
+    The check (printed): the float32 first step's loss and gradient norm (gated) and updated params
+    (informational, see `parity_float64`), then for eager torch the float64 parity of the loss, the
+    gradient norm and the updated params (gated, `GATED`).
     """
     from bench import torch_hafmat
 
@@ -350,15 +393,13 @@ def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[d
     row["compile_s"] = time.perf_counter() - start
     check = {"impl": impl, "float32": compare(first, peer, metrics)}
     print(f"parity {impl} " + _format_check("float32", check["float32"]), flush=True)
-    check["gate"] = check["float32"]["loss_rel"]
+    check["gate"] = max(check["float32"]["loss_rel"], check["float32"]["grad_norm_rel"])
     if impl == "torch" and not args.no_parity64:
         check["float64"] = parity_float64(
             cfg, first["params"], batch_arrays, args.lights, args.seed, **options
         )
         print(f"parity {impl} " + _format_check("float64", check["float64"]), flush=True)
-        check["gate"] = max(
-            check["gate"], check["float64"]["loss_rel"], check["float64"]["params_rel"]
-        )
+        check["gate"] = max(check["gate"], *(check["float64"][k] for k in GATED))
     print(
         f"parity {impl}: {'PASS' if check['gate'] <= args.tolerance else 'FAIL'} "
         f"(max gated difference {check['gate']:.2e}, tolerance {args.tolerance:g})",
@@ -398,7 +439,12 @@ def parse_case(text: str) -> tuple[str, int, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), help="PRESET:SIZE:BATCH")
+    parser.add_argument(
+        "--cases",
+        nargs="+",
+        default=list(DEFAULT_CASES),
+        help="PRESET:SIZE:BATCH entries, or 'scaling' (small 128/256/512 x batch 1/2/4, paper 512)",
+    )
     parser.add_argument("--remat", choices=("both", "on", "off"), default="both")
     parser.add_argument("--repeats", type=int, default=3, help="timed steps (0: compile only)")
     parser.add_argument("--lights", type=int, default=37, help="M of L_relit (default 37)")
@@ -433,7 +479,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def check_args(args) -> list:
     """Validates the arguments (InputError naming the bad one); returns the parsed cases."""
-    cases = [parse_case(text) for text in args.cases]
+    texts = [case for text in args.cases for case in CASE_SETS.get(text, (text,))]
+    cases = [parse_case(text) for text in texts]
     if args.lights < 1:
         raise InputError(f"--lights must be >= 1, got {args.lights}")
     if args.repeats < 0:

@@ -523,10 +523,18 @@ class TorchStep:
         self.loss_fn = torch.compile(loss_and_metrics) if compile else loss_and_metrics
 
     def __call__(self, batch: dict) -> dict:
-        """One step on a channels-first batch; returns the metrics (before the update) as floats."""
+        """One step on a channels-first batch.
+
+        Returns:
+            {"loss", "material", "relit_l1", "grad_norm" (global L2 norm of the gradients)}:
+            floats, of the params before the update.
+        """
         self.optimizer.zero_grad(set_to_none=True)
         loss, metrics = self.loss_fn(self.params, self.frozen, batch, self.cfg)
         loss.backward()
+        with torch.no_grad():
+            squares = [torch.sum(leaf.grad * leaf.grad) for leaf in tensors(self.params)]
+            metrics = {**metrics, "grad_norm": torch.sqrt(sum(squares))}
         self.optimizer.step()
         return {name: float(value.detach()) for name, value in metrics.items()}
 

@@ -1,0 +1,97 @@
+"""bench/step.py: the torch peer's full-step parity with JAX, --json rows, argument errors."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import ROOT
+
+ROW_KEYS = {"impl", "preset", "size", "batch", "lights", "step_ms", "images_per_s"}
+
+
+def run_bench(*args):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run(
+        [sys.executable, "-m", "bench.step", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+@pytest.mark.slow
+def test_torch_peer_matches_the_jax_step():
+    """One training step of the torch peer against JAX's on the same batch and initial params.
+
+    The tiny preset with its DinoV2 at 84 px (a 6 x 6 patch grid, so the position embeddings are
+    resized bicubically), 128², 2 lights: float32 loss and gradient norm, float64 loss, gradient
+    norm, every gradient leaf and the updated params, all to 1e-4 relative.
+    """
+    pytest.importorskip("torch")
+    from bench import step as bench_step
+    from hafmat_jax import config
+
+    cfg = dataclasses.replace(config.preset("tiny"), dino_resolution=84)
+    arrays = bench_step.random_batch(bench_step.batch_shapes(cfg, 1, 128), seed=1)
+    first = bench_step.first_jax_step(cfg, arrays, lights=2)
+    peer, metrics, _ = bench_step.first_torch_step(cfg, first["params"], arrays, lights=2)
+    single = bench_step.compare(first, peer, metrics)
+    assert single["loss_rel"] < 1e-4
+    assert single["grad_norm_rel"] < 1e-4
+
+    double = bench_step.parity_float64(cfg, first["params"], arrays, lights=2, grads=True)
+    for name in (*bench_step.GATED, "grads_rel"):
+        assert double[name] < 1e-4, (name, double)
+    # float64 agreement is far tighter than the tolerance: the peer computes the same function.
+    assert double["loss_rel"] < 1e-10
+
+
+@pytest.mark.slow
+def test_json_rows_and_the_reader(tmp_path, synth_dataset):
+    """--json writes {machine, rows}; --lights 1 works (VGG off); --data adds the reader's row."""
+    out = tmp_path / "step.json"
+    result = run_bench(
+        "--cases", "tiny:128:1", "--remat", "off", "--repeats", "1", "--lights", "1",
+        "--data", str(synth_dataset), "--json", str(out),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    payload = json.loads(out.read_text())
+    assert {"cpu", "cores", "jax"} <= set(payload["machine"])
+    rows = payload["rows"]
+    assert [row["impl"] for row in rows] == ["reader", "jax"]
+    for row in rows:
+        assert ROW_KEYS <= set(row), row
+        assert row["step_ms"] > 0 and row["images_per_s"] > 0
+    reader, jax_row = rows
+    assert reader["size"] == 128
+    assert jax_row["data"] == "data"  # the dataset is 128², so the step ran on its first sample
+    assert (jax_row["preset"], jax_row["size"], jax_row["batch"], jax_row["lights"]) == (
+        "tiny", 128, 1, 1,
+    )  # fmt: skip
+    assert jax_row["compile_s"] > 0 and jax_row["peak_gb"] > 0
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--lights", "0"), "error: --lights must be >= 1"),
+        (("--cases", "tiny:100:1"), "error: --cases 'tiny:100:1': size must be a positive"),
+        (("--cases", "huge:128:1"), "error: --cases 'huge:128:1': unknown preset 'huge'"),
+        (("--cases", "tiny:128"), "error: --cases entries are PRESET:SIZE:BATCH"),
+        (("--repeats", "x"), "error: argument --repeats: invalid int value"),
+        (("--data", "/nonexistent/dataset"), "error: "),
+    ],
+)
+def test_bad_arguments_give_one_line(args, message):
+    result = run_bench(*args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith(message), lines[0]
+    assert "Traceback" not in result.stderr
