@@ -84,7 +84,10 @@ def open_dataset(path):
     """The train split of a dataset folder, with every guidance component (train.data.Dataset)."""
     from train import data
 
-    return data.Dataset(path, "train", components=GUIDANCE_COMPONENTS)
+    dataset = data.Dataset(path, "train", components=GUIDANCE_COMPONENTS)
+    if not len(dataset):
+        raise InputError(f"--data {path}: the train split has no samples")
+    return dataset
 
 
 def data_batch(dataset, shapes: dict) -> dict | None:
@@ -98,7 +101,7 @@ def data_batch(dataset, shapes: dict) -> dict | None:
 
 def reader_row(dataset, repeats: int) -> dict:
     """The dataset reader's rate: samples/s of `Dataset.batches` (batch 1, default prefetch)."""
-    count = max(len(dataset), 1)
+    count = len(dataset)
     samples, start = 0, time.perf_counter()
     cpu_start = time.process_time()
     for _ in range(max(repeats, 1)):
@@ -254,7 +257,8 @@ def first_torch_step(cfg, params, batch_arrays, lights, dtype="float32", compile
         lights: M of eq. 11.
         dtype: "float32" or "float64".
         compile: wrap the loss in torch.compile.
-        **options: more `torch_hafmat.PeerConfig` fields (relit_chunk, relit_checkpoint).
+        **options: more `torch_hafmat.PeerConfig` fields (relit_chunk, relit_checkpoint,
+            channels_last).
 
     Returns:
         (peer, metrics of the first step, the batch as torch tensors).
@@ -266,7 +270,7 @@ def first_torch_step(cfg, params, batch_arrays, lights, dtype="float32", compile
     torch_dtype = getattr(torch, dtype)
     peer_cfg = torch_hafmat.PeerConfig(model=cfg, num_lights=lights, **options)
     peer = torch_hafmat.TorchStep(params, peer_cfg, compile=compile, dtype=torch_dtype)
-    batch = torch_hafmat.batch_from_numpy(batch_arrays, step.batch_keys(cfg), torch_dtype)
+    batch = peer.batch(batch_arrays, step.batch_keys(cfg))
     return peer, peer(batch), batch
 
 
@@ -364,6 +368,8 @@ def parity_float64(cfg, params, batch_arrays, lights, seed=0, grads=False, **opt
 
 
 def _format_check(name: str, check: dict) -> str:
+    if "size" in check:
+        name = f"{name} at {check['size']}²"
     return (
         f"{name}: loss {check['loss_torch']:.9g} vs jax {check['loss_jax']:.9g} "
         f"(rel {check['loss_rel']:.2e}), grad norm rel {check['grad_norm_rel']:.2e}, "
@@ -384,6 +390,7 @@ def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[d
     options = {
         "relit_chunk": args.torch_relit_chunk,
         "relit_checkpoint": not args.torch_no_checkpoint,
+        "channels_last": args.torch_channels_last,
     }
     row = {"impl": impl}
     start = time.perf_counter()
@@ -395,9 +402,12 @@ def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[d
     print(f"parity {impl} " + _format_check("float32", check["float32"]), flush=True)
     check["gate"] = max(check["float32"]["loss_rel"], check["float32"]["grad_norm_rel"])
     if impl == "torch" and not args.no_parity64:
+        side = args.parity_size or batch_arrays["image"].shape[1]
+        crop = {name: value[:, :side, :side] for name, value in batch_arrays.items()}
         check["float64"] = parity_float64(
-            cfg, first["params"], batch_arrays, args.lights, args.seed, **options
+            cfg, first["params"], crop, args.lights, args.seed, **options
         )
+        check["float64"]["size"] = side
         print(f"parity {impl} " + _format_check("float64", check["float64"]), flush=True)
         check["gate"] = max(check["gate"], *(check["float64"][k] for k in GATED))
     print(
@@ -459,9 +469,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep every light chunk's autograd graph instead of recomputing it (more memory)",
     )
     parser.add_argument(
+        "--torch-channels-last",
+        action="store_true",
+        help="run the peer in torch's channels_last memory format (default: contiguous NCHW)",
+    )
+    parser.add_argument(
         "--no-parity64",
         action="store_true",
         help="skip the float64 parity step (the float32 loss is still checked)",
+    )
+    parser.add_argument(
+        "--parity-size",
+        type=int,
+        default=None,
+        help="run the float64 parity step on the batch's top-left N x N crop (default: all of it)",
     )
     parser.add_argument(
         "--tolerance", type=float, default=PARITY_TOLERANCE, help="parity tolerance (1e-4)"
@@ -489,6 +510,13 @@ def check_args(args) -> list:
         raise InputError(f"--torch-relit-chunk must be >= 1, got {args.torch_relit_chunk}")
     if args.torch_threads is not None and args.torch_threads < 1:
         raise InputError(f"--torch-threads must be >= 1, got {args.torch_threads}")
+    if args.parity_size is not None and (
+        args.parity_size < 1 or args.parity_size % config.RESOLUTION_MULTIPLE
+    ):
+        raise InputError(
+            f"--parity-size must be a positive multiple of {config.RESOLUTION_MULTIPLE}, "
+            f"got {args.parity_size}"
+        )
     if args.tolerance <= 0:
         raise InputError(f"--tolerance must be positive, got {args.tolerance}")
     if args.torch_compile and args.peer is None:

@@ -66,6 +66,10 @@ def from_jax(params: dict, dtype=torch.float32) -> dict:
     return _map_tree(lambda leaf: _to_torch(leaf, dtype), params)
 
 
+def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
+    return tensor.contiguous(memory_format=torch.channels_last) if tensor.ndim == 4 else tensor
+
+
 def to_jax_layout(params: dict) -> dict:
     """The inverse of `from_jax`: numpy leaves in the JAX layout (conv kernels back to HWIO)."""
     return _map_tree(_to_numpy, params)
@@ -463,6 +467,8 @@ class PeerConfig:
         learning_rate, weight_decay: AdamW (betas (0.9, 0.999), eps 1e-8 as in train.step).
         relit_chunk: lights shaded per chunk.
         relit_checkpoint: recompute each light chunk in the backward pass.
+        channels_last: keep images and conv kernels in torch's channels_last memory format (the
+            tensors stay [B, C, H, W]; only their strides change).
     """
 
     model: object
@@ -472,17 +478,27 @@ class PeerConfig:
     weight_decay: float = 1e-2
     relit_chunk: int = 8
     relit_checkpoint: bool = True
+    channels_last: bool = False
 
 
-def loss_and_metrics(params: dict, frozen: dict, batch: dict, cfg: PeerConfig):
-    """eq. 9 without VGG: L_material (eq. 10) + the L1 of L_relit (eq. 11). Returns (loss, dict)."""
+def loss_and_metrics(params: dict, frozen: dict, batch: dict, rig: tuple, cfg: PeerConfig):
+    """eq. 9 without VGG: L_material (eq. 10) + the L1 of L_relit (eq. 11).
+
+    Args:
+        params, frozen: as for `forward`.
+        batch: the model inputs and the five ground-truth maps, [B, C, H, W].
+        rig: `hemisphere_rig(cfg.num_lights, cfg.light_radius)` in the batch's dtype.
+        cfg: PeerConfig.
+
+    Returns:
+        (loss [], {"loss", "material", "relit_l1"}).
+    """
     predicted = forward(params, frozen, batch, cfg.model)
     mask = batch["mask"]
     terms = {name: masked_l1(predicted[name], batch[name], mask) for name in MAP_NAMES}
     material = sum(terms.values())
     with torch.no_grad():
         target = materials({name: batch[name] for name in MAP_NAMES})
-    rig = hemisphere_rig(cfg.num_lights, cfg.light_radius, mask.dtype)
     relit = relit_l1(materials(predicted), target, mask, rig, cfg.relit_chunk, cfg.relit_checkpoint)
     loss = material + relit
     return loss, {"loss": loss, "material": material, "relit_l1": relit}
@@ -507,9 +523,11 @@ class TorchStep:
     """
 
     def __init__(self, jax_params: dict, cfg: PeerConfig, compile=False, dtype=torch.float32):
-        self.cfg = cfg
+        self.cfg, self.dtype = cfg, dtype
         trainable = {k: v for k, v in jax_params.items() if k != "dino"}
         self.params = from_jax(trainable, dtype)
+        if cfg.channels_last:
+            self.params = _map_tree(_channels_last, self.params)
         self.frozen = from_jax({k: v for k, v in jax_params.items() if k == "dino"}, dtype)
         for leaf in tensors(self.params):
             leaf.requires_grad_(True)
@@ -520,7 +538,13 @@ class TorchStep:
             eps=1e-8,
             weight_decay=cfg.weight_decay,
         )
+        self.rig = hemisphere_rig(cfg.num_lights, cfg.light_radius, dtype)
         self.loss_fn = torch.compile(loss_and_metrics) if compile else loss_and_metrics
+
+    def batch(self, arrays: dict, keys) -> dict:
+        """Channels-last numpy arrays -> the peer's batch tensors (dtype and memory format)."""
+        batch = batch_from_numpy(arrays, keys, self.dtype)
+        return _map_tree(_channels_last, batch) if self.cfg.channels_last else batch
 
     def __call__(self, batch: dict) -> dict:
         """One step on a channels-first batch.
@@ -530,7 +554,7 @@ class TorchStep:
             floats, of the params before the update.
         """
         self.optimizer.zero_grad(set_to_none=True)
-        loss, metrics = self.loss_fn(self.params, self.frozen, batch, self.cfg)
+        loss, metrics = self.loss_fn(self.params, self.frozen, batch, self.rig, self.cfg)
         loss.backward()
         with torch.no_grad():
             squares = [torch.sum(leaf.grad * leaf.grad) for leaf in tensors(self.params)]

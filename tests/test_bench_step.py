@@ -30,22 +30,20 @@ def test_torch_peer_matches_the_jax_step():
     """One training step of the torch peer against JAX's on the same batch and initial params.
 
     The tiny preset with its DinoV2 at 84 px (a 6 x 6 patch grid, so the position embeddings are
-    resized bicubically), 128², 2 lights: float32 loss and gradient norm, float64 loss, gradient
-    norm, every gradient leaf and the updated params, all to 1e-4 relative.
+    resized bicubically), 128², 2 lights, in float64 (the bench's gate; the float32 loss is
+    checked by every bench run): loss, gradient norm, every gradient leaf and the updated params
+    to 1e-4 relative.
     """
     pytest.importorskip("torch")
+    import jax
+
     from bench import step as bench_step
-    from hafmat_jax import config
+    from hafmat_jax import config, model
 
     cfg = dataclasses.replace(config.preset("tiny"), dino_resolution=84)
     arrays = bench_step.random_batch(bench_step.batch_shapes(cfg, 1, 128), seed=1)
-    first = bench_step.first_jax_step(cfg, arrays, lights=2)
-    peer, metrics, _ = bench_step.first_torch_step(cfg, first["params"], arrays, lights=2)
-    single = bench_step.compare(first, peer, metrics)
-    assert single["loss_rel"] < 1e-4
-    assert single["grad_norm_rel"] < 1e-4
-
-    double = bench_step.parity_float64(cfg, first["params"], arrays, lights=2, grads=True)
+    params = jax.device_get(model.init_params(jax.random.key(0), cfg))
+    double = bench_step.parity_float64(cfg, params, arrays, lights=2, grads=True)
     for name in (*bench_step.GATED, "grads_rel"):
         assert double[name] < 1e-4, (name, double)
     # float64 agreement is far tighter than the tolerance: the peer computes the same function.
