@@ -286,6 +286,7 @@ def masked_l1(prediction, target, mask):
 
 
 def srgb_to_linear(x):
+    """The sRGB decoding curve (IEC 61966-2-1) of values in [0, 1]."""
     power = torch.pow((x + 0.055) / 1.055, 2.4)
     return torch.where(x <= SRGB_ENCODED_KNEE, x / 12.92, power)
 
