@@ -28,6 +28,7 @@ Bad arguments print one `error:` line and exit 2.
 
 import argparse
 import dataclasses
+import gc
 import os
 import pathlib
 import sys
@@ -381,9 +382,10 @@ def _format_check(name: str, check: dict) -> str:
 def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[dict, dict]:
     """Check the peer against JAX, then time it. Returns (row, parity check).
 
-    The check (printed): the float32 first step's loss and gradient norm (gated) and updated params
-    (informational, see `parity_float64`), then for eager torch the float64 parity of the loss, the
-    gradient norm and the updated params (gated, `GATED`).
+    The check (printed): for eager torch the float64 parity of the loss, the gradient norm and the
+    updated params (gated, `GATED`; on a --parity-size crop of the batch if given), then the
+    float32 first step's loss and gradient norm (gated) and updated params (informational, see
+    `parity_float64`).
     """
     from bench import torch_hafmat
 
@@ -392,16 +394,9 @@ def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[d
         "relit_checkpoint": not args.torch_no_checkpoint,
         "channels_last": args.torch_channels_last,
     }
-    row = {"impl": impl}
-    start = time.perf_counter()
-    peer, metrics, batch = first_torch_step(
-        cfg, first["params"], batch_arrays, args.lights, compile=impl == "torch.compile", **options
-    )  # also the warm-up (and compile) step
-    row["compile_s"] = time.perf_counter() - start
-    check = {"impl": impl, "float32": compare(first, peer, metrics)}
-    print(f"parity {impl} " + _format_check("float32", check["float32"]), flush=True)
-    check["gate"] = max(check["float32"]["loss_rel"], check["float32"]["grad_norm_rel"])
+    check = {"impl": impl}
     if impl == "torch" and not args.no_parity64:
+        # First, so that its float64 copies of the model are freed before the timed peer exists.
         side = args.parity_size or batch_arrays["image"].shape[1]
         crop = {name: value[:, :side, :side] for name, value in batch_arrays.items()}
         check["float64"] = parity_float64(
@@ -409,6 +404,17 @@ def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[d
         )
         check["float64"]["size"] = side
         print(f"parity {impl} " + _format_check("float64", check["float64"]), flush=True)
+        gc.collect()
+    row = {"impl": impl}
+    start = time.perf_counter()
+    peer, metrics, batch = first_torch_step(
+        cfg, first["params"], batch_arrays, args.lights, compile=impl == "torch.compile", **options
+    )  # also the warm-up (and compile) step
+    row["compile_s"] = time.perf_counter() - start
+    check["float32"] = compare(first, peer, metrics)
+    print(f"parity {impl} " + _format_check("float32", check["float32"]), flush=True)
+    check["gate"] = max(check["float32"]["loss_rel"], check["float32"]["grad_norm_rel"])
+    if "float64" in check:
         check["gate"] = max(check["gate"], *(check["float64"][k] for k in GATED))
     print(
         f"parity {impl}: {'PASS' if check['gate'] <= args.tolerance else 'FAIL'} "
