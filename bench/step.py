@@ -15,7 +15,12 @@ loss and the gradient norm (float32, the timed step) and of the loss, the gradie
 updated params (the same step in float64, where AdamW's first step is well conditioned; see
 `parity_float64`) must be below --tolerance (1e-4), or the run exits 1. `--data DIR` (a dataset from
 `hafmat synth`) adds the dataset reader's samples/s and takes the steps' batch from the data when
-the resolutions agree (otherwise the batch is random, of the right shapes).
+the resolutions agree (otherwise the batch is random, of the right shapes). A peer row's compile_s
+is the wall time of its first step (for torch.compile: the compilation).
+
+Time the peers on a quiet machine: torch's OpenMP threads wait at barriers, so on an oversubscribed
+box its wall and CPU times blow up (2026-12-15, 2-core Xeon at load 9-12: the small 256² step with
+4 lights took 14.1 s with 2 threads and 1.16 s with `--torch-threads 1`).
 
 Run from the repository root:
 
