@@ -63,8 +63,10 @@ def test_ground_truth_as_prediction_scores_the_maximum(synth_dataset):
     summary, per_image = evaluate.evaluate(lambda b: {k: b[k] for k in maps}, batches, lights)
     for column in evaluate.MATERIAL_COLUMNS:
         assert summary[column] == evaluate.PSNR_CAP
-    for column in evaluate.RELIT_COLUMNS:  # only 8-bit quantisation of the stored maps differs
-        assert summary[column] > 40.0, (column, summary[column])
+    # The stored relit images have cast shadows that the shadowless shader cannot reproduce (the
+    # renderer gap, docs/data.md): high, but short of the cap.
+    for column in evaluate.RELIT_COLUMNS:
+        assert 25.0 < summary[column] < evaluate.PSNR_CAP, (column, summary[column])
     assert len(per_image) == len(dataset)
 
 
