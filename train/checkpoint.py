@@ -5,14 +5,24 @@ included, paths joined by "/"), ``opt_state.safetensors`` and ``meta.json`` (con
 order position, seed, PRNG key, flags). A checkpoint is written into a temporary folder, every
 file fsync'ed, then renamed into place; ``checkpoints/latest`` (a one-line text file) then names
 it. A crash mid-write therefore leaves the previous checkpoint as the latest loadable one.
+
+Integrity: meta.json's ``files`` entry records the size and SHA-256 of ``params.safetensors`` and
+``opt_state.safetensors``; `verify_checkpoint` checks them (``--resume``, ``--init``, ``eval`` and
+``predict`` call it) and `resume_checkpoint` falls back to the newest intact checkpoint when the
+latest is damaged. A write that fails (a full disk above all) raises `CheckpointWriteError` after
+removing the temporary folder, so the previous checkpoint stays ``latest`` and loadable.
 """
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import json
 import os
 import pathlib
 import shutil
+import sys
+from collections.abc import Callable
 from typing import Any
 
 from hafmat_jax.errors import InputError
@@ -28,6 +38,36 @@ PARAMS_FILE = "params.safetensors"
 OPT_STATE_FILE = "opt_state.safetensors"
 META_FILE = "meta.json"
 CHECKPOINT_FILES = (PARAMS_FILE, OPT_STATE_FILE, META_FILE)
+HASHED_FILES = (PARAMS_FILE, OPT_STATE_FILE)
+"""The files whose size and SHA-256 meta.json records (under "files")."""
+_HASH_CHUNK = 1 << 22
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written (e.g. the disk is full); the previous one is intact."""
+
+
+class DamagedCheckpointError(InputError):
+    """A checkpoint file is missing, truncated or altered: its size or SHA-256 is not meta.json's.
+
+    Attributes:
+        file: the damaged file.
+    """
+
+    def __init__(self, message: str, file: pathlib.Path):
+        super().__init__(message)
+        self.file = file
+
+
+def file_digest(path) -> dict[str, Any]:
+    """{"size": bytes, "sha256": hex digest} of a file, read in chunks."""
+    digest = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as file:
+        while chunk := file.read(_HASH_CHUNK):
+            digest.update(chunk)
+            size += len(chunk)
+    return {"size": size, "sha256": digest.hexdigest()}
 
 
 def checkpoint_name(step: int) -> str:
@@ -68,27 +108,53 @@ def save_checkpoint(run_dir, model_params, opt_state, meta: dict) -> pathlib.Pat
     from hafmat_jax import weights
 
     root = pathlib.Path(run_dir) / CHECKPOINTS
-    root.mkdir(parents=True, exist_ok=True)
     name = checkpoint_name(int(meta["step"]))
     final = root / name
     temporary = root / f".tmp-{name}-{os.getpid()}"
-    if temporary.exists():
-        shutil.rmtree(temporary)
-    temporary.mkdir()
-    weights.save_params(
-        temporary / PARAMS_FILE,
-        jax.tree_util.tree_map(to_host, model_params),
-        config=meta.get("config"),
-    )
-    weights.save_params(temporary / OPT_STATE_FILE, jax.tree_util.tree_map(to_host, opt_state))
-    weights.atomic_write(temporary / META_FILE, json.dumps(meta, indent=1, sort_keys=True) + "\n")
-    weights.fsync_dir(temporary)
-    if final.exists():  # the same step saved again (e.g. Ctrl-C right after a periodic save)
-        shutil.rmtree(final)
-    os.rename(temporary, final)
-    weights.fsync_dir(root)
-    weights.atomic_write(root / LATEST, name + "\n")
+    writing = temporary
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        if temporary.exists():
+            shutil.rmtree(temporary)
+        temporary.mkdir()
+        writing = temporary / PARAMS_FILE
+        weights.save_params(
+            writing, jax.tree_util.tree_map(to_host, model_params), config=meta.get("config")
+        )
+        writing = temporary / OPT_STATE_FILE
+        weights.save_params(writing, jax.tree_util.tree_map(to_host, opt_state))
+        files = {file: file_digest(temporary / file) for file in HASHED_FILES}
+        writing = temporary / META_FILE
+        text = json.dumps({**meta, "files": files}, indent=1, sort_keys=True) + "\n"
+        weights.atomic_write(writing, text)
+        weights.fsync_dir(temporary)
+        writing = final
+        if final.exists():  # the same step saved again (e.g. Ctrl-C right after a periodic save)
+            shutil.rmtree(final)
+        os.rename(temporary, final)
+        weights.fsync_dir(root)
+        writing = root / LATEST
+        weights.atomic_write(writing, name + "\n")
+    except BaseException as error:
+        # Nothing half-written stays visible; `latest` still names the previous checkpoint.
+        shutil.rmtree(temporary, ignore_errors=True)
+        if isinstance(error, OSError) and not isinstance(error, CheckpointWriteError):
+            what = "disk full" if error.errno == errno.ENOSPC else (error.strerror or str(error))
+            previous = _named_by_latest(root)
+            kept = f"; {previous} is still the latest checkpoint" if previous else ""
+            shown = final / writing.name if writing.parent == temporary else writing
+            failure = CheckpointWriteError(f"{what} while writing {shown}{kept}")
+            failure.errno = error.errno
+            raise failure from error
+        raise
     return final
+
+
+def _named_by_latest(root: pathlib.Path) -> pathlib.Path | None:
+    try:
+        return root / (root / LATEST).read_text().strip()
+    except OSError:
+        return None
 
 
 def latest_checkpoint(run_dir) -> pathlib.Path | None:
@@ -130,6 +196,121 @@ def read_meta(checkpoint) -> dict:
     return meta
 
 
+def verify_checkpoint(checkpoint, files: tuple[str, ...] = HASHED_FILES) -> bool:
+    """Check a checkpoint's files against the sizes and SHA-256 digests its meta.json records.
+
+    Args:
+        checkpoint: a checkpoint folder.
+        files: which of HASHED_FILES to check (e.g. only PARAMS_FILE when the optimiser state is
+            not needed).
+
+    Returns:
+        True when every file matched, False for a checkpoint written before digests were recorded
+        (it is loaded unchecked).
+
+    Raises:
+        DamagedCheckpointError: meta.json is missing or unreadable, or a file is missing or its
+            size or digest differs (the message names the file).
+    """
+    checkpoint = pathlib.Path(checkpoint)
+    try:
+        meta = read_meta(checkpoint)
+    except InputError as e:
+        raise DamagedCheckpointError(str(e), checkpoint / META_FILE) from None
+    recorded = meta.get("files")
+    if recorded is None:
+        return False
+    for file in files:
+        path = checkpoint / file
+        entry = recorded.get(file) if isinstance(recorded, dict) else None
+        if not isinstance(entry, dict):
+            raise DamagedCheckpointError(f"{checkpoint / META_FILE}: no digest of {file}", path)
+        if not path.is_file():
+            raise DamagedCheckpointError(f"{path}: missing", path)
+        size = path.stat().st_size
+        if size != entry.get("size"):
+            raise DamagedCheckpointError(
+                f"{path}: {size} bytes, meta.json records {entry.get('size')} (truncated or "
+                "altered)",
+                path,
+            )
+        if file_digest(path)["sha256"] != entry.get("sha256"):
+            raise DamagedCheckpointError(f"{path}: SHA-256 differs from meta.json's", path)
+    return True
+
+
+def verify_params_file(path) -> bool:
+    """Verify a params file given on its own (``--init``) when it sits in a checkpoint folder.
+
+    Returns:
+        True when it was checked against its checkpoint's meta.json, False when there is no such
+        record (a params file outside a checkpoint, or an old checkpoint).
+
+    Raises:
+        DamagedCheckpointError: its size or digest differs from the record.
+    """
+    path = pathlib.Path(path)
+    if path.name != PARAMS_FILE or not (path.parent / META_FILE).is_file():
+        return False
+    return verify_checkpoint(path.parent, files=(PARAMS_FILE,))
+
+
+def checkpoints_newest_first(run_dir) -> list[pathlib.Path]:
+    """The run's checkpoint folders, newest (highest step) first; temporary folders excluded."""
+    root = pathlib.Path(run_dir) / CHECKPOINTS
+    if not root.is_dir():
+        return []
+    return sorted((p for p in root.glob("step_*") if p.is_dir()), reverse=True)
+
+
+def resume_checkpoint(run_dir, warn: Callable[[str], None] | None = None) -> pathlib.Path | None:
+    """The newest intact checkpoint of a run, for ``--resume``.
+
+    The checkpoint `latest` names is tried first, then the others newest first; each damaged one
+    is reported through `warn` (one line naming the file) and skipped.
+
+    Args:
+        run_dir: the run folder.
+        warn: called with one line per damaged checkpoint (default: print to stderr).
+
+    Returns:
+        The checkpoint folder, or None when the run has no checkpoints at all.
+
+    Raises:
+        DamagedCheckpointError: there are checkpoints, but none is intact.
+    """
+    if warn is None:
+        warn = lambda line: print(f"warning: {line}", file=sys.stderr)  # noqa: E731
+    root = pathlib.Path(run_dir) / CHECKPOINTS
+    candidates = checkpoints_newest_first(run_dir)
+    named = _named_by_latest(root)
+    if named is not None:
+        candidates = [named] + [c for c in candidates if c.name != named.name]
+    if not candidates:
+        return None
+    damaged = []
+    for folder in candidates:
+        try:
+            verify_checkpoint(folder)
+        except DamagedCheckpointError as e:
+            damaged.append(e)
+            warn(f"skipping damaged checkpoint {folder.name}: {e}")
+            continue
+        return folder
+    raise DamagedCheckpointError(
+        f"--resume: no intact checkpoint in {root} ({len(damaged)} damaged; first: {damaged[0]})",
+        damaged[0].file,
+    )
+
+
+def set_latest(run_dir, folder) -> None:
+    """Point RUN/checkpoints/latest at `folder` (e.g. the intact one a resume fell back to)."""
+    from hafmat_jax import weights
+
+    pointer = pathlib.Path(run_dir) / CHECKPOINTS / LATEST
+    weights.atomic_write(pointer, pathlib.Path(folder).name + "\n")
+
+
 def load_checkpoint(checkpoint, params_like, opt_state_like=None) -> tuple[Any, Any, dict]:
     """A checkpoint's model params, optimiser state and metadata.
 
@@ -143,11 +324,13 @@ def load_checkpoint(checkpoint, params_like, opt_state_like=None) -> tuple[Any, 
 
     Raises:
         InputError: a file is missing, unreadable or does not match the templates.
+        DamagedCheckpointError: a file's size or SHA-256 differs from meta.json's record.
     """
     from hafmat_jax import weights
 
     checkpoint = pathlib.Path(checkpoint)
     meta = read_meta(checkpoint)
+    verify_checkpoint(checkpoint, (PARAMS_FILE,) if opt_state_like is None else HASHED_FILES)
     params = weights.load_params(checkpoint / PARAMS_FILE, like=params_like)
     opt_state = None
     if opt_state_like is not None:

@@ -38,6 +38,25 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
+def _count(low: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= `low` (a bad one is an `error:` line naming the flag)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {value}")
+        return value
+
+    return parse
+
+
+_POSITIVE = _count(1)
+_NON_NEGATIVE = _count(0)
+
+
 Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 
 #: `hafmat train`'s defaults are TrainConfig's (one definition).
@@ -51,13 +70,13 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
     from train.demo import DEFAULTS
 
     p.add_argument("--out", default="demo_out", help="output folder")
-    p.add_argument("--steps", type=int, default=DEFAULTS["steps"], help="training steps")
-    p.add_argument("--subjects", type=int, default=DEFAULTS["subjects"], help="subjects")
-    p.add_argument("--views", type=int, default=DEFAULTS["views"], help="views per subject")
+    p.add_argument("--steps", type=_POSITIVE, default=DEFAULTS["steps"], help="training steps")
+    p.add_argument("--subjects", type=_POSITIVE, default=DEFAULTS["subjects"], help="subjects")
+    p.add_argument("--views", type=_POSITIVE, default=DEFAULTS["views"], help="views per subject")
     p.add_argument(
-        "--resolution", type=int, default=DEFAULTS["resolution"], help="image size (x128)"
+        "--resolution", type=_POSITIVE, default=DEFAULTS["resolution"], help="image size (x128)"
     )
-    p.add_argument("--seed", type=int, default=DEFAULTS["seed"], help="random seed")
+    p.add_argument("--seed", type=_NON_NEGATIVE, default=DEFAULTS["seed"], help="random seed")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -73,10 +92,12 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _synth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("out", metavar="OUT", help="dataset folder to write (new or empty)")
-    p.add_argument("--subjects", type=int, default=8, help="number of subjects")
-    p.add_argument("--views", type=int, default=2, help="views per subject")
-    p.add_argument("--resolution", type=int, default=256, help="image size (a multiple of 128)")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--subjects", type=_POSITIVE, default=8, help="number of subjects")
+    p.add_argument("--views", type=_POSITIVE, default=2, help="views per subject")
+    p.add_argument(
+        "--resolution", type=_POSITIVE, default=256, help="image size (a multiple of 128)"
+    )
+    p.add_argument("--seed", type=_NON_NEGATIVE, default=0, help="random seed")
     p.add_argument(
         "--test-fraction", type=float, default=0.25, metavar="F",
         help="fraction of the subjects held out as the test split",
@@ -87,8 +108,9 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--preview", metavar="PNG", help="also write a contact sheet of samples")
     p.add_argument(
-        "--preview-count", type=int, default=4, metavar="N", help="samples on the --preview sheet"
-    )
+        "--preview-count", type=_POSITIVE, default=4, metavar="N",
+        help="samples on the --preview sheet",
+    )  # fmt: skip
     p.add_argument(
         "--preview-split", default="train", choices=("train", "test"),
         help="split the --preview samples come from",
@@ -206,6 +228,31 @@ def _train(args: argparse.Namespace) -> int:
     return train.run(train_config(args)).exit_code
 
 
+def _check_data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("data", metavar="DIR", help="dataset folder (DESIGN §6 layout)")
+    p.add_argument(
+        "--every", type=_POSITIVE, default=500, metavar="N",
+        help="without a terminal: a progress line every N files",
+    )  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or lines")
+
+
+def _check_data(args: argparse.Namespace) -> int:
+    from train import datacheck
+
+    quiet = (lambda line: None) if args.no_progress else None
+    checked, problems = datacheck.check_dataset(
+        args.data, progress=False if args.no_progress else None, every=args.every, report=quiet
+    )
+    for problem in problems:
+        print(f"error: {problem}", file=sys.stderr)
+    if problems:
+        print(f"{args.data}: {len(problems)} problems ({checked} files decoded)", file=sys.stderr)
+        return 2
+    print(f"{args.data}: all {checked} files decode and check out")
+    return 0
+
+
 # --- eval, ablate ---------------------------------------------------------------------------------
 
 
@@ -220,9 +267,9 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--split", default="test", help="dataset split")
     p.add_argument("--json", default=None, help="also write the table as JSON (and CSV beside it)")
-    p.add_argument("--batch", type=int, default=1, help="images per forward pass")
+    p.add_argument("--batch", type=_POSITIVE, default=1, help="images per forward pass")
     p.add_argument(
-        "--refine", type=int, default=0, metavar="N",
+        "--refine", type=_NON_NEGATIVE, default=0, metavar="N",
         help="also score test-time refined maps (N solver steps under each photo's fitted light)",
     )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -268,9 +315,11 @@ def _eval(args: argparse.Namespace) -> int:
 def _ablate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder (DESIGN §6 layout)")
     p.add_argument("--out", required=True, help="folder for one run per config")
-    p.add_argument("--steps", type=int, default=1000, help="training steps per config")
+    p.add_argument("--steps", type=_POSITIVE, default=1000, help="training steps per config")
     p.add_argument("--preset", default=_TRAIN_DEFAULTS["preset"], help="model preset")
-    p.add_argument("--seed", type=int, default=_TRAIN_DEFAULTS["seed"], help="seed of every run")
+    p.add_argument(
+        "--seed", type=_NON_NEGATIVE, default=_TRAIN_DEFAULTS["seed"], help="seed of every run"
+    )
     p.add_argument(
         "--json", default=None, help="Table 2 as JSON, and CSV (default: OUT/table2.json)"
     )
@@ -300,7 +349,7 @@ def _predict_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask", default=None, help="foreground mask (else alpha, else whole frame)")
     p.add_argument("--guidance", default=None, help="folder of guidance maps (NAME.png)")
     p.add_argument(
-        "--resolution", type=int, default=None,
+        "--resolution", type=_POSITIVE, default=None,
         help="model-side size, a multiple of 128 (default: the checkpoint's training size)",
     )  # fmt: skip
     p.add_argument(
@@ -308,7 +357,7 @@ def _predict_args(p: argparse.ArgumentParser) -> None:
         help="fit the photo's lighting to the prediction; write light.json/.exr and a re-render",
     )  # fmt: skip
     p.add_argument(
-        "--refine", type=int, default=0, metavar="N",
+        "--refine", type=_NON_NEGATIVE, default=0, metavar="N",
         help="with --estimate-light: N solver steps of test-time map refinement",
     )  # fmt: skip
     p.add_argument("--light-model", default="sh9", choices=("sh9", "dirs"), help="light model")
@@ -363,8 +412,10 @@ def _relight_args(p: argparse.ArgumentParser) -> None:
     light.add_argument("--point", action="store_true", help="the Table 1 point light")
     p.add_argument("--yaw", type=float, default=0.0, help="environment rotation, degrees")
     p.add_argument("--exposure", type=float, default=1.0, help="environment radiance scale")
-    p.add_argument("--samples", type=int, default=1024, help="environment light samples")
-    p.add_argument("--turntable", type=int, default=0, help="write N frames turning the envmap")
+    p.add_argument("--samples", type=_POSITIVE, default=1024, help="environment light samples")
+    p.add_argument(
+        "--turntable", type=_NON_NEGATIVE, default=0, help="write N frames turning the envmap"
+    )
 
 
 def _relight(args: argparse.Namespace) -> int:
@@ -402,7 +453,9 @@ def _view_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("materials", metavar="MATERIALS_DIR", help="maps as predict or a dataset writes")
     p.add_argument("--out", default=None, help="the HTML page (default MATERIALS_DIR/viewer.html)")
     p.add_argument("--photo", default=None, help="photo beside the maps (default: image.png there)")
-    p.add_argument("--samples", type=int, default=None, help="lights per environment (default 128)")
+    p.add_argument(
+        "--samples", type=_POSITIVE, default=None, help="lights per environment (default 128)"
+    )
 
 
 def _view(args: argparse.Namespace) -> int:
@@ -451,6 +504,7 @@ COMMANDS: list[Command] = [
     ("demo", _demo_args, _demo),
     ("synth", _synth_args, _synth),
     ("train", _train_args, _train),
+    ("check-data", _check_data_args, _check_data),
     ("eval", _eval_args, _eval),
     ("ablate", _ablate_args, _ablate),
     ("predict", _predict_args, _predict),
@@ -478,6 +532,7 @@ HELP = {
     "demo": "the whole pipeline on a small synthetic set and a real photo, in a few minutes",
     "synth": "write a synthetic human dataset (DESIGN §6 layout) from the vendored assets",
     "train": "train HAFMat on a dataset (data parallel over local devices)",
+    "check-data": "decode every file of a dataset and list every problem (before a long run)",
     "eval": "print Table 1 (masked PSNR of maps and relit images) of a checkpoint",
     "ablate": "train the full config and the six ablations, print Table 2",
     "predict": "estimate the five material maps of a photo",

@@ -287,6 +287,20 @@ def _binary_mask(path: str, mask: np.ndarray) -> np.ndarray:
     return (mask >= 0.5).astype(np.float32)
 
 
+class BadSampleError(InputError):
+    """A file of a sample failed to decode or check on load.
+
+    Attributes:
+        file: the file.
+        sample: the sample's VIEW folder.
+    """
+
+    def __init__(self, message: str, file: str, sample: str):
+        super().__init__(message)
+        self.file = file
+        self.sample = sample
+
+
 # --------------------------------------------------------------------------------------------------
 # The dataset
 
@@ -491,8 +505,12 @@ class Dataset:
         out: dict[str, Any] = {}
         for name, channels in self.channels.items():
             path = sample.files[name]
-            array = _check_pixels(path, _decode(path), self.resolution, channels)
-            out[name] = _binary_mask(path, array) if name == schema.MASK else array
+            try:
+                array = _check_pixels(path, _decode(path), self.resolution, channels)
+                out[name] = _binary_mask(path, array) if name == schema.MASK else array
+            except InputError as e:
+                sample_name = os.path.relpath(sample.path, self.root)
+                raise BadSampleError(f"{e} (sample {sample_name})", path, sample.path) from None
         out["path"] = sample.path
         return out
 

@@ -9,13 +9,16 @@ A run folder RUN holds ``metrics.jsonl`` (one JSON object per logged step, and o
 evaluation) and ``checkpoints/`` (see `train.checkpoint`). With ``resume=True`` the params,
 optimiser state, PRNG key and the position in the data order are restored, so the resumed run is
 bit-identical to one that never stopped. A NaN/inf loss stops the run (exit code 1) with a message
-naming the step, leaving the last good checkpoint in place; Ctrl-C finishes the step in flight,
-saves and stops (exit code 130).
+naming the step, leaving the last good checkpoint in place; SIGINT (Ctrl-C) or SIGTERM (cluster
+preemption) finishes the step in flight, saves and stops (exit code 130 or 143); a file that fails
+to decode stops the run after saving the last finished step (exit code 2); a checkpoint that
+cannot be written (a full disk) stops it with exit code 3, the previous checkpoint intact.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import math
 import pathlib
@@ -32,7 +35,11 @@ METRICS_FILE = "metrics.jsonl"
 
 EXIT_DONE = 0
 EXIT_NONFINITE_LOSS = 1
+EXIT_BAD_DATA = 2
+EXIT_WRITE_FAILED = 3
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+_EXIT_FOR_SIGNAL = {signal.SIGINT: EXIT_INTERRUPTED, signal.SIGTERM: EXIT_TERMINATED}
 
 
 class RunResult(NamedTuple):
@@ -45,8 +52,9 @@ class RunResult(NamedTuple):
         metrics: the last logged training metrics ({"loss", "material", ...}; empty if no step
             ran).
         evaluation: the last held-out PSNR ({"psnr_normal", ..., "psnr_material"}; empty if none).
-        exit_code: 0 finished (or nothing to do), 1 stopped at a non-finite loss, 130 stopped by
-            Ctrl-C after saving.
+        exit_code: 0 finished (or nothing to do), 1 stopped at a non-finite loss, 2 stopped at a
+            file that failed to decode (after saving), 3 a checkpoint could not be written (disk
+            full), 130 stopped by SIGINT (Ctrl-C) and 143 by SIGTERM after saving.
     """
 
     run_dir: pathlib.Path
@@ -228,11 +236,26 @@ def _initial_state(session: Session, vgg_params):
     from train import step
 
     config = session.config
-    checkpoint = ckpt.latest_checkpoint(config.out)
-    if checkpoint is not None and not config.resume:
-        raise InputError(
-            f"{config.out} already holds checkpoints; pass --resume or choose a new --out"
+    if not config.resume:
+        if (
+            ckpt.checkpoints_newest_first(config.out)
+            or (config.out / ckpt.CHECKPOINTS / ckpt.LATEST).exists()
+        ):
+            raise InputError(
+                f"{config.out} already holds checkpoints; pass --resume or choose a new --out"
+            )
+        checkpoint = None
+    else:
+        warn = (
+            (lambda line: print(f"warning: {line}", file=sys.stderr))
+            if session.is_main
+            else (lambda line: None)
         )
+        checkpoint = ckpt.resume_checkpoint(config.out, warn=warn)
+        if checkpoint is not None and session.is_main:
+            latest = config.out / ckpt.CHECKPOINTS / ckpt.LATEST
+            if not latest.is_file() or latest.read_text().strip() != checkpoint.name:
+                ckpt.set_latest(config.out, checkpoint)  # fell back past a damaged one
     template = jax.eval_shape(
         lambda key: model.init_params(key, session.model_config), jax.random.key(0)
     )
@@ -253,6 +276,10 @@ def _initial_state(session: Session, vgg_params):
     else:
         init_key, rng = jax.random.split(jax.random.key(config.seed))
         if config.init:
+            try:
+                ckpt.verify_params_file(config.init)
+            except ckpt.DamagedCheckpointError as e:
+                raise InputError(f"--init {config.init}: {e}") from None
             params = weights.load_params(config.init, like=template)
         else:
             params = model.init_params(init_key, session.model_config)
@@ -353,8 +380,15 @@ def save(session: Session, step: int) -> pathlib.Path | None:
 def _log(session: Session, record: dict) -> None:
     """Append one JSON line to RUN/metrics.jsonl (process 0)."""
     if session.is_main:
-        with open(session.run_dir / METRICS_FILE, "a") as file:
-            file.write(json.dumps(record, sort_keys=True) + "\n")
+        path = session.run_dir / METRICS_FILE
+        try:
+            with open(path, "a") as file:
+                file.write(json.dumps(record, sort_keys=True) + "\n")
+        except OSError as e:
+            what = "disk full" if e.errno == errno.ENOSPC else (e.strerror or str(e))
+            failure = ckpt.CheckpointWriteError(f"{what} while writing {path}")
+            failure.errno = e.errno
+            raise failure from e
 
 
 def evaluate_held_out(session: Session) -> dict[str, float]:
@@ -397,35 +431,53 @@ def evaluate_held_out(session: Session) -> dict[str, float]:
 
 
 class _StopRequest:
-    """Turns the first Ctrl-C into a flag the loop checks between steps (a second one raises)."""
+    """Turns the first SIGINT or SIGTERM into a flag the loop checks between steps.
+
+    A second signal (of either kind) raises KeyboardInterrupt at once; the atomic checkpoint
+    writes make that safe at any point.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
-        self.requested = False
-        self._previous = None
+        self.signal: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signal is not None
 
     def __enter__(self):
         import threading
 
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            for signum in self.SIGNALS:
+                self._previous[signum] = signal.signal(signum, self._handle)
         return self
 
     def _handle(self, signum, frame):
         if self.requested:
             raise KeyboardInterrupt
-        self.requested = True
+        self.signal = signum
+        print(
+            f"{signal.Signals(signum).name}: saving after the step in flight "
+            "(send it again to abort at once)",
+            file=sys.stderr,
+        )
 
     def __exit__(self, *exc_info):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
 
 
 def train_steps(session: Session) -> RunResult:
     """Step a session to its `total_steps`, logging and checkpointing on the way.
 
     Returns:
-        The RunResult: exit_code 0 (finished or nothing to do), 1 (non-finite loss) or 130
-        (Ctrl-C; the step in flight was finished and saved).
+        The RunResult: exit_code 0 (finished or nothing to do), 1 (non-finite loss), 2 (a file
+        failed to decode; the last finished step was saved), 3 (a checkpoint or log could not be
+        written, e.g. disk full; the previous checkpoint is intact), 130 (SIGINT) or 143 (SIGTERM;
+        the step in flight was finished and saved).
     """
     import jax
     import numpy as np
@@ -466,11 +518,26 @@ def train_steps(session: Session) -> RunResult:
     current = start
     last_saved = start if ckpt.latest_checkpoint(run_dir) is not None else None
     window_start, window_steps = time.perf_counter(), 0
+
+    def save_unsaved() -> str:
+        """Save the current step unless it is saved already; where it is, for a message."""
+        if last_saved != current:
+            save(session, current)
+        return str(ckpt.latest_checkpoint(run_dir))
+
     try:
         with _StopRequest() as stop:
-            for epoch, position, batch in batches:
-                if current >= session.total_steps:
-                    break
+            while current < session.total_steps:
+                try:
+                    epoch, position, batch = next(batches)
+                except data.BadSampleError as e:
+                    where = (
+                        f"step {current + 1} (epoch {current // session.steps_per_epoch}, batch "
+                        f"{current % session.steps_per_epoch})"
+                    )
+                    kept = f"saved step {current} to {save_unsaved()}" if current else "no step ran"
+                    print(f"error: bad data at {where}: {e}; {kept}", file=sys.stderr)
+                    return result(current, EXIT_BAD_DATA)
                 sharded = step.shard_batch(batch, session.mesh, session.model_config)
                 session.state, metrics = session.train_step(session.state, sharded)
                 loss = float(ckpt.to_host(metrics["loss"]))
@@ -507,11 +574,13 @@ def train_steps(session: Session) -> RunResult:
                     evaluation = evaluate_held_out(session)
                     _log(session, {"step": current, "eval": evaluation})
                 if stop.requested:
-                    if last_saved != current:
-                        save(session, current)
-                    saved = ckpt.latest_checkpoint(run_dir)
-                    print(f"interrupted: saved step {current} to {saved}", file=sys.stderr)
-                    return result(current, EXIT_INTERRUPTED)
+                    saved = save_unsaved()
+                    name = signal.Signals(stop.signal).name
+                    print(f"stopped by {name}: saved step {current} to {saved}", file=sys.stderr)
+                    return result(current, _EXIT_FOR_SIGNAL[stop.signal])
+    except ckpt.CheckpointWriteError as e:
+        print(f"error: {e}; stopping at step {current}", file=sys.stderr)
+        return result(current, EXIT_WRITE_FAILED)
     finally:
         bar.close()
         batches.close()
