@@ -151,7 +151,7 @@ def test_kill_9_at_a_random_point_then_resume_matches_the_uninterrupted_run(
     out = tmp_path / "killed"
     rng = random.Random(15)
     kill_after, delay = rng.choice([1, 2]), rng.uniform(0.0, 0.5)
-    command = [sys.executable, "-m", "train", *_flags(synth_dataset, out, "--steps", str(STEPS))]
+    command = [sys.executable, "-m", "train.cli", *_flags(synth_dataset, out, "--steps", str(STEPS))]
     process = subprocess.Popen(
         command, cwd=tmp_path, env=subprocess_env, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -173,7 +173,7 @@ def test_sigterm_saves_the_step_in_flight_and_exits_143(
 ):
     out = _copy_run(straight, tmp_path / "preempted", 1)
     command = [
-        sys.executable, "-m", "train",
+        sys.executable, "-m", "train.cli",
         *_flags(synth_dataset, out, "--steps", "1000", "--checkpoint-every", "1000", "--resume"),
     ]  # fmt: skip
     process = subprocess.Popen(
@@ -201,6 +201,7 @@ def test_sigterm_saves_the_step_in_flight_and_exits_143(
         _assert_same_checkpoint(checkpoint.latest_checkpoint(out), _step_folder(straight, STEPS))
 
 
+@pytest.mark.slow
 def test_a_truncated_checkpoint_falls_back_to_the_previous_one(
     synth_dataset, straight, tmp_path, capsys
 ):
@@ -239,6 +240,7 @@ def test_checkpoints_without_digests_still_load(tmp_path):
     np.testing.assert_array_equal(loaded["w"], params["w"])
 
 
+@pytest.mark.slow
 def test_a_full_disk_mid_save_stops_the_run_and_keeps_the_previous_checkpoint(
     synth_dataset, straight, tmp_path, monkeypatch, capsys
 ):
@@ -270,6 +272,7 @@ def _corrupt_png(path):
     path.write_bytes(bytes(raw))
 
 
+@pytest.mark.slow
 def test_a_corrupt_png_mid_epoch_names_file_and_sample_after_saving(
     synth_dataset, straight, tmp_path, capsys
 ):

@@ -204,7 +204,7 @@ def test_ctrl_c_saves_and_exits(dataset, init_file, tmp_path, monkeypatch, capsy
     _patch_batches(monkeypatch, 2, interrupt)
     out = tmp_path / "interrupted"
     assert cli.main(_args(dataset, out, init_file, "--steps", "5")) == 130
-    assert "interrupted" in capsys.readouterr().err
+    assert "stopped by SIGINT: saved step 2" in capsys.readouterr().err
     meta = checkpoint.read_meta(checkpoint.latest_checkpoint(out))
     assert meta["step"] == 2
 

@@ -458,12 +458,7 @@ class _StopRequest:
     def _handle(self, signum, frame):
         if self.requested:
             raise KeyboardInterrupt
-        self.signal = signum
-        print(
-            f"{signal.Signals(signum).name}: saving after the step in flight "
-            "(send it again to abort at once)",
-            file=sys.stderr,
-        )
+        self.signal = signum  # no printing here: the handler may interrupt a write to stderr
 
     def __exit__(self, *exc_info):
         for signum, previous in self._previous.items():
