@@ -14,7 +14,8 @@ Validation happens in two stages so that thousands of samples open quickly:
 * on load: the decoded pixels are finite and in [0, 1] and the mask is binary (anti-aliased edges
   allowed).
 
-A problem is an `InputError` naming the file and the problem, unless ``skip_bad=True``: then the
+A problem is an `InputError` naming the file and the problem (on load a `BadSampleError`, which
+also names the sample and keeps ``file`` and ``sample``), unless ``skip_bad=True``: then the
 sample is logged once (``logging.warning``) and skipped. A sample found bad on construction leaves
 the dataset; one found bad while batching is replaced by the next loadable sample in dataset order
 (deterministic, so every process and every resumed run builds the same batches).
