@@ -377,12 +377,34 @@ def _write_light_files(out: pathlib.Path, mask: np.ndarray, light_fit: LightFit)
     return written
 
 
-def _light_preview(light_fit: LightFit) -> np.ndarray:
-    """The fitted light as a small sRGB equirect image, scaled so its brightest pixel is white."""
+def _light_preview(light_fit: LightFit, height: int, width: int) -> np.ndarray:
+    """The fitted light as an sRGB equirect image scaled so its brightest pixel is white,
+    letterboxed to [height, width, 3]."""
     from hafmat_jax import lighting
 
     env = np.asarray(lighting.light_to_envmap(light_fit.estimate))
-    return np.asarray(bsdf.linear_to_srgb(env / max(float(env.max()), 1e-12)))
+    srgb = np.asarray(bsdf.linear_to_srgb(env / max(float(env.max()), 1e-12)))
+    return figures.letterbox(srgb, height, width)
+
+
+def sheet_cells(image, mask, maps, relit, light_fit=None, extra_rows=None) -> tuple[list, list]:
+    """(cells, labels) of a prediction's sheet: photo, [re-render, fitted light,] mask, the five
+    maps (roughness, specular, sss in viridis with a stated colour bar) and the point-lit preview
+    (at `figures.POINT_LIGHT_EXPOSURE`, as its label says), then `extra_rows`."""
+    relit_tile, relit_label = figures.relit_cell("point", relit)
+    cells = [image, mask, *figures.map_cells(maps, mask), relit_tile]
+    labels = ["input", "mask", *figures.MAP_LABELS.values(), relit_label]
+    if light_fit is not None:
+        preview = _light_preview(light_fit, *np.shape(image)[:2])
+        cells[1:1] = [np.asarray(light_fit.estimate.render), preview]
+        labels[1:1] = ["rerender", "light (max=1)"]
+        if light_fit.refinement is not None:
+            cells.insert(2, np.asarray(light_fit.refinement.render_after))
+            labels.insert(2, "rerender refined")
+    for label, tile in (extra_rows or {}).items():
+        cells.append(tile)
+        labels.append(label)
+    return cells, labels
 
 
 def _write_files(out, image, mask, maps, extra_rows, light_fit) -> list[pathlib.Path]:
@@ -402,15 +424,8 @@ def _write_files(out, image, mask, maps, extra_rows, light_fit) -> list[pathlib.
     relit_path = out / f"{schema.relit_name('point')}.png"
     io.write_png(relit_path, relit)
     written.append(relit_path)
-    tiles = [image, inside, *(maps[name] for name in schema.MAP_NAMES), relit]
-    labels = ["input", "mask", "N", "D", "R", "S", "SSS", "relit"]
-    if light_fit is not None:
-        tiles[1:1] = [np.asarray(light_fit.estimate.render), _light_preview(light_fit)]
-        labels[1:1] = ["rerender", "light"]
-    for label, tile in (extra_rows or {}).items():
-        tiles.append(tile)
-        labels.append(label)
-    io.write_png(out / SHEET, figures.contact_sheet([tiles], labels))
+    cells, labels = sheet_cells(image, inside, maps, relit, light_fit, extra_rows)
+    io.write_png(out / SHEET, figures.contact_sheet([cells], labels))
     written.append(out / SHEET)
     if light_fit is not None:
         written += _write_light_files(out, inside, light_fit)
@@ -435,8 +450,8 @@ def write_prediction(
     """Write one prediction as a folder holding nothing else, swapped in when complete.
 
     Files: the five maps as PNG (stored encodings) and EXR (float, linear albedo), all zero outside
-    the mask; `mask.png` ({0, 1}); `relit_point.png`; `sheet.png` (photo, [re-render, light,]
-    mask, maps, point-lit preview); `prediction.json` (the list of files); and with `light_fit`
+    the mask; `mask.png` ({0, 1}); `relit_point.png`; `sheet.png` (`sheet_cells`: photo,
+    [re-render, fitted light,] mask, maps with colour bars, point-lit preview); `prediction.json` (the list of files); and with `light_fit`
     (from `fit_light`) `light.json`, `light.exr`, `rerender.png` and, after refinement,
     `refined/` (maps and mask) and `rerender_refined.png`. Everything is written into a temporary
     sibling folder first, so `out_dir` holds either the old result or the whole new one, never a

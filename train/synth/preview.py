@@ -19,7 +19,6 @@ from hafmat_jax.schema import (
     relit_name,
 )
 
-MAP_LABELS = {"normal": "N", "diffuse": "D", "roughness": "R", "specular": "S", "sss": "SSS"}
 CELL = 128  # cells larger than this are shrunk to it
 
 
@@ -30,18 +29,29 @@ def _label(name: str) -> str:
 PREVIEW_COLUMNS: tuple[tuple[str, str], ...] = (
     (IMAGE, _label(IMAGE)),
     (MASK, _label(MASK)),
-    *((name, MAP_LABELS[name]) for name in MAP_NAMES),
+    *((name, figures.MAP_LABELS[name]) for name in MAP_NAMES),
     *((f"{GUIDANCE_DIR}/{name}", _label(name)) for name in GUIDANCE_FILES),
-    *((relit_name(name), _label(name)) for name in RELIT_NAMES),
+    *((relit_name(name), figures.relit_cell(name, 0.0)[1]) for name in RELIT_NAMES),
 )
-"""(file stem, column label) of the sheet, left to right."""
+"""(file stem, column label) of the sheet, left to right; the point-lit column is shown brighter,
+at `figures.POINT_LIGHT_EXPOSURE` (its label says so)."""
+
+
+def _shrunk(image):
+    """An image larger than CELL px, box-filtered down to CELL px."""
+    if image.shape[0] <= CELL:
+        return image
+    step = image.shape[0] // CELL
+    return image[: step * CELL, : step * CELL].reshape(CELL, step, CELL, step, -1).mean((1, 3))
 
 
 def preview_sheet(dataset_dir, out_png, *, count: int = 4, split: str = "train") -> pathlib.Path:
     """A labelled PNG contact sheet of the first `count` views of a split (like the paper's Fig. 3).
 
     One row per view; columns: photo, mask, the five GT maps, the eleven guidance maps and the six
-    relit images (PREVIEW_COLUMNS). Cells larger than 128 px are shrunk to 128 px.
+    relit images (PREVIEW_COLUMNS). Roughness, specular and sss are drawn in viridis over their
+    stated range (`figures.MAP_DISPLAY_RANGES`, with a colour bar); the point-lit image at
+    `figures.POINT_LIGHT_EXPOSURE`. Cells larger than 128 px are shrunk to 128 px.
 
     Args:
         dataset_dir: a dataset written by `generate`.
@@ -75,18 +85,12 @@ def preview_sheet(dataset_dir, out_png, *, count: int = 4, split: str = "train")
         raise InputError(f"{dataset_dir / split}: holds no views")
     rows = []
     for view in view_dirs:
-        row = []
-        for name, _ in PREVIEW_COLUMNS:
-            image = io.read_image(view / f"{name}.png")
-            if image.shape[0] > CELL:
-                step = image.shape[0] // CELL
-                image = (
-                    image[: step * CELL, : step * CELL]
-                    .reshape(CELL, step, CELL, step, -1)
-                    .mean((1, 3))
-                )
-            row.append(image)
-        rows.append(row)
+        images = {name: _shrunk(io.read_image(view / f"{name}.png")) for name, _ in PREVIEW_COLUMNS}
+        mask = images[MASK][..., :1]
+        cells = {name: figures.map_cell(name, image, mask) for name, image in images.items()}
+        for name in RELIT_NAMES:
+            cells[relit_name(name)] = figures.relit_cell(name, images[relit_name(name)])[0]
+        rows.append([cells[name] for name, _ in PREVIEW_COLUMNS])
     sheet = figures.contact_sheet(
         rows,
         column_labels=[label for _, label in PREVIEW_COLUMNS],
