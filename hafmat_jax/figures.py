@@ -287,3 +287,22 @@ def contact_sheet(
                 bar = colour_bar(cell_w, scale, image.low, image.high, background)
                 canvas[top + cell_h : top + cell_h + bars, left : left + cell_w] = bar
     return canvas
+
+
+def labelled_grid(rows: Sequence[Sequence[tuple]], *, background: float = 0.12) -> np.ndarray:
+    """A grid whose every cell has its own label: rows of (cell, label) pairs (cells as in
+    `contact_sheet`), each row a `contact_sheet` with its labels above it, stacked.
+
+    Returns:
+      [H', W', 3] float32 in [0, 1].
+    """
+    sheets = [
+        contact_sheet([[cell for cell, _ in row]], [label for _, label in row], background=background)
+        for row in rows
+    ]
+    width = max(sheet.shape[1] for sheet in sheets)
+    padded = [
+        np.pad(sheet, ((0, 0), (0, width - sheet.shape[1]), (0, 0)), constant_values=background)
+        for sheet in sheets
+    ]
+    return np.concatenate(padded, axis=0)

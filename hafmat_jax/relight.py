@@ -19,6 +19,7 @@ import numpy as np
 import bsdf
 from hafmat_jax import io, schema
 from hafmat_jax.errors import InputError
+from hafmat_jax.weights import atomic_write
 
 DEFAULT_ENV_SAMPLES = 1024
 
@@ -128,7 +129,8 @@ def relight_files(
     Args:
       materials: Materials with [1, H, W, C] leaves.
       mask: [H, W, 1].
-      out: the PNG path; the EXR gets the same stem. Turntable frames are OUT_NNN.png / .exr.
+      out: the PNG path; the EXR gets the same stem. A turntable writes `turntable_paths`: frames
+        OUT_NNN.png / .exr, the strip OUT_strip.png and the animation OUT.gif.
       envmap: an equirect .exr, or None for the Table 1 point light.
       yaw: environment rotation in degrees (the first frame of a turntable).
       exposure: environment radiance scale.
@@ -137,7 +139,7 @@ def relight_files(
       turntable: number of frames turning the environment through 360 degrees (0: one image).
 
     Returns:
-      The PNG paths written.
+      The PNG paths written (a turntable's frames, then its strip and GIF).
     """
     out = pathlib.Path(out)
     if out.suffix.lower() != ".png":
@@ -148,18 +150,70 @@ def relight_files(
         raise InputError(f"{envmap}: an equirect map is H x 2H, got {env.shape[0]}x{env.shape[1]}")
     frames = max(turntable, 1)
     mask = jnp.asarray(mask, jnp.float32)[None]
-    written = []
+    written, images, angles = [], [], []
     for frame in range(frames):
+        angle = yaw + 360.0 * frame / frames
         if env is None:
             lights = bsdf.eval_point_light()
         else:
-            angle = yaw + 360.0 * frame / frames
             lights = environment_lights(
                 env, samples=samples, seed=seed, yaw_deg=angle, exposure=exposure
             )
         linear = np.asarray(render_linear(materials, mask, lights))[0]
-        path = out if not turntable else out.with_name(f"{out.stem}_{frame:03d}.png")
-        io.write_png(path, np.asarray(bsdf.linear_to_srgb(linear)))
+        path = out if not turntable else turntable_paths(out, frames)["frames"][frame]
+        images.append(np.asarray(bsdf.linear_to_srgb(linear)))
+        angles.append(angle)
+        io.write_png(path, images[-1])
         io.write_exr(path.with_suffix(".exr"), linear)
         written.append(path)
+    if turntable:
+        paths = turntable_paths(out, frames)
+        write_turntable_strip(paths["strip"], images, angles)
+        write_gif(paths["gif"], images)
+        written += [paths["strip"], paths["gif"]]
     return written
+
+
+#: Frames per row of a turntable strip.
+STRIP_COLUMNS = 8
+#: Seconds a turntable GIF shows each frame.
+GIF_FRAME_SECONDS = 0.1
+
+
+def turntable_paths(out, frames: int) -> dict:
+    """The files of an N-frame turntable written for `--out OUT.png`.
+
+    Returns:
+        {"frames": [OUT_000.png, ...] (each with an .exr beside it), "strip": OUT_strip.png (every
+        frame in a labelled grid), "gif": OUT.gif (the frames as a looping animation)}.
+    """
+    out = pathlib.Path(out)
+    return {
+        "frames": [out.with_name(f"{out.stem}_{frame:03d}.png") for frame in range(frames)],
+        "strip": out.with_name(f"{out.stem}_strip.png"),
+        "gif": out.with_suffix(".gif"),
+    }
+
+
+def write_turntable_strip(path, images, angles) -> pathlib.Path:
+    """Every frame [H, W, 3] sRGB in rows of `STRIP_COLUMNS`, each labelled with its yaw."""
+    from hafmat_jax import figures
+
+    columns = min(len(images), STRIP_COLUMNS)
+    cells = [(image, f"yaw {angle % 360:.0f}") for image, angle in zip(images, angles)]
+    rows = [cells[i : i + columns] for i in range(0, len(cells), columns)]
+    sheet = figures.labelled_grid(rows)
+    io.write_png(path, sheet)
+    return pathlib.Path(path)
+
+
+def write_gif(path, images, seconds_per_frame: float = GIF_FRAME_SECONDS) -> pathlib.Path:
+    """The frames [H, W, 3] sRGB in [0, 1] as a looping animated GIF."""
+    import imageio.v3
+
+    frames = np.stack([np.round(np.clip(image, 0, 1) * 255) for image in images]).astype(np.uint8)
+    encoded = imageio.v3.imwrite(
+        "<bytes>", frames, extension=".gif", duration=seconds_per_frame * 1000, loop=0
+    )
+    atomic_write(path, encoded)
+    return pathlib.Path(path)

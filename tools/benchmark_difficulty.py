@@ -153,10 +153,15 @@ def figure(root: pathlib.Path, split: str, out: pathlib.Path) -> pathlib.Path:
         for name, short in (("normal", "N"), ("diffuse", "D"), ("roughness", "R")):
             for source, folder, prefix in (("GT", "", ""), ("HM", "guidance", "hm_"),
                                            ("AFHR", "guidance", "afhr_")):  # fmt: skip
-                cells[f"{source} {short}"] = read(view / folder / f"{prefix}{name}.png")
-        cells["RELIT REAL1"] = read(view / "relit_real_1.png")
-        cells["NO SHADOW"] = np.asarray(bare)[0]  # render_srgb: already sRGB
-        cells["GAP X4"] = np.clip(4 * (cells["NO SHADOW"] - cells["RELIT REAL1"]), 0, 1)
+                cells[f"{source} {short}"] = figures.map_cell(
+                    name, read(view / folder / f"{prefix}{name}.png"), mask
+                )
+        shadowed = read(view / "relit_real_1.png")
+        bare = np.asarray(bare)[0]  # render_srgb: already sRGB
+        cells["relit real_1"] = shadowed
+        cells["real_1 no shadow"] = bare
+        # The shadow as the sRGB difference, in viridis over a stated 0..0.25 (not brightened).
+        cells["shadow gap"] = figures.ScalarMap(bare - shadowed, 0.0, 0.25, mask)
         labels = list(cells)
         rows.append(list(cells.values()))
     io.write_png(out, figures.contact_sheet(rows, labels))

@@ -364,7 +364,10 @@ def _relight_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--yaw", type=float, default=0.0, help="environment rotation, degrees")
     p.add_argument("--exposure", type=float, default=1.0, help="environment radiance scale")
     p.add_argument("--samples", type=int, default=1024, help="environment light samples")
-    p.add_argument("--turntable", type=int, default=0, help="write N frames turning the envmap")
+    p.add_argument(
+        "--turntable", type=int, default=0, metavar="N",
+        help="write N frames turning the envmap (OUT_NNN.png/.exr), OUT_strip.png and OUT.gif",
+    )  # fmt: skip
 
 
 def _relight(args: argparse.Namespace) -> int:
@@ -381,7 +384,26 @@ def _relight(args: argparse.Namespace) -> int:
         envmap=args.envmap, yaw=args.yaw, exposure=args.exposure, samples=args.samples,
         turntable=args.turntable,
     )  # fmt: skip
-    print(f"wrote {written[0]}" + (f" and {len(written) - 1} more" if len(written) > 1 else ""))
+    if args.turntable:
+        frames = written[: args.turntable]
+        print(
+            f"wrote {len(frames)} frames {frames[0]} .. {frames[-1].name} (and .exr), the strip "
+            f"{written[-2]} and the animation {written[-1]}"
+        )
+    else:
+        print(f"wrote {written[0]} and {written[0].with_suffix('.exr')}")
+    return 0
+
+
+def _plot_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", metavar="RUN", help="training run folder (holds metrics.jsonl)")
+    p.add_argument("--out", default=None, help="the PNG to write (default: RUN/curves.png)")
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from train import plot
+
+    print(f"wrote {plot.plot_run(args.run, args.out)}")
     return 0
 
 
@@ -453,6 +475,7 @@ COMMANDS: list[Command] = [
     ("train", _train_args, _train),
     ("eval", _eval_args, _eval),
     ("ablate", _ablate_args, _ablate),
+    ("plot", _plot_args, _plot),
     ("predict", _predict_args, _predict),
     ("relight", _relight_args, _relight),
     ("view", _view_args, _view),
@@ -480,6 +503,7 @@ HELP = {
     "train": "train HAFMat on a dataset (data parallel over local devices)",
     "eval": "print Table 1 (masked PSNR of maps and relit images) of a checkpoint",
     "ablate": "train the full config and the six ablations, print Table 2",
+    "plot": "draw a run's training curves (loss terms, held-out PSNR) from RUN/metrics.jsonl",
     "predict": "estimate the five material maps of a photo",
     "relight": "render material maps under an environment map or the point light",
     "view": "write an interactive relighting viewer (one offline HTML file)",

@@ -108,19 +108,19 @@ def demo(
         )
 
     written["figure"] = out / "demo.png"
-    io.write_png(written["figure"], demo_figure(image, maps, relit, out / "data_preview.png"))
+    io.write_png(written["figure"], demo_figure(image, maps, relit, out / "data_preview.png", mask))
     for name, path in written.items():
         print(f"[demo] {name}: {path}", file=sys.stderr)
     return written
 
 
-def demo_figure(image, maps, relit, preview_path) -> np.ndarray:
-    """The astronaut, its five maps and relit images above the data preview."""
+def demo_figure(image, maps, relit, preview_path, mask=None) -> np.ndarray:
+    """The astronaut, its five maps (scalar maps in viridis with their colour bars, black outside
+    `mask` [H, W, 1] when given) and relit images, above the data preview."""
     top = figures.contact_sheet(
-        [[image, maps["normal"], maps["diffuse"], maps["roughness"], maps["specular"], maps["sss"],
-          *relit.values()]],
-        ["astronaut", "N", "D", "R", "S", "SSS", *(f"relit {n}" for n in relit)],
-    )  # fmt: skip
+        [[image, *figures.map_cells(maps, mask), *relit.values()]],
+        ["astronaut", *figures.MAP_LABELS.values(), *(f"relit {n}" for n in relit)],
+    )
     preview = io.read_image(preview_path)
     width = max(top.shape[1], preview.shape[1])
     pad = lambda a: np.pad(a, ((0, 0), (0, width - a.shape[1]), (0, 0)), constant_values=0.12)  # noqa: E731
