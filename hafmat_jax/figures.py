@@ -63,6 +63,8 @@ _GLYPHS = {
     "+": "00000 00100 00100 11111 00100 00100 00000",
     "=": "00000 00000 11111 00000 11111 00000 00000",
     "%": "11001 11010 00010 00100 01000 01011 10011",
+    ",": "00000 00000 00000 00000 01100 00100 01000",
+    "|": "00100 00100 00100 00100 00100 00100 00100",
     "\u00d7": "00000 10001 01010 00100 01010 10001 00000",
     "<": "00010 00100 01000 10000 01000 00100 00010",
     ">": "01000 00100 00010 00001 00010 00100 01000",
@@ -306,3 +308,11 @@ def labelled_grid(rows: Sequence[Sequence[tuple]], *, background: float = 0.12) 
         for sheet in sheets
     ]
     return np.concatenate(padded, axis=0)
+
+
+def titled(sheet: np.ndarray, title: str, background: float = 0.12) -> np.ndarray:
+    """`sheet` [H, W, 3] with a line of text above it."""
+    scale = max(1, sheet.shape[0] // 400)
+    band = np.full(((GLYPH_HEIGHT + 6) * scale, sheet.shape[1], 3), background, np.float32)
+    draw_text(band, title, 3 * scale, 4 * scale, scale)
+    return np.concatenate([band, sheet], axis=0)

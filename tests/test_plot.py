@@ -49,3 +49,16 @@ def test_plot_refuses_a_non_png_output(tmp_path):
     run = _write_run(tmp_path / "run", [json.dumps({"step": 1, "loss": 1.0})])
     with pytest.raises(InputError, match="--out"):
         plot.plot_run(run, tmp_path / "curves.jpg")
+
+
+def test_plot_command_writes_the_png(tmp_path, capsys):
+    from train import cli
+
+    records = [json.dumps({"step": s, "loss": 1.0 / s, "material": 0.8 / s}) for s in range(1, 6)]
+    run = _write_run(tmp_path / "run", records)
+    out = tmp_path / "curves.png"
+    assert cli.main(["plot", str(run), "--out", str(out)]) == 0
+    assert str(out) in capsys.readouterr().out
+    assert np.std(io.read_image(out)) > 0.05
+    assert cli.main(["plot", str(tmp_path / "missing")]) == 2
+    assert "no such metrics file" in capsys.readouterr().err

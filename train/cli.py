@@ -225,6 +225,12 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
         "--refine", type=int, default=0, metavar="N",
         help="also score test-time refined maps (N solver steps under each photo's fitted light)",
     )  # fmt: skip
+    p.add_argument(
+        "--figures", default=None, metavar="DIR",
+        help="write DIR/per_sample.csv (every column, one row per view) and sheets of prediction, "
+        "ground truth and error for the first --figures-count views",
+    )  # fmt: skip
+    p.add_argument("--figures-count", type=int, default=4, metavar="N", help="views with a sheet")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -237,6 +243,9 @@ def _eval(args: argparse.Namespace) -> int:
         raise InputError("eval needs --checkpoint RUN, --priors, or both")
     if args.refine and args.checkpoint is None:
         raise InputError("--refine refines a model's predictions: it needs --checkpoint")
+    if args.figures is not None and (args.checkpoint is None or args.figures_count < 0):
+        raise InputError("--figures draws a model's predictions: it needs --checkpoint, and "
+                         "--figures-count must be >= 0")  # fmt: skip
     rows = {}
     if args.priors:
         rows.update(
@@ -255,10 +264,20 @@ def _eval(args: argparse.Namespace) -> int:
     )
     for steps in (0, args.refine) if args.refine else (0,):
         label = name if not steps else f"{name} + refine {steps}"
+        figures = None
+        if args.figures is not None:
+            import pathlib
+
+            from train.eval_figures import CSV_FILE, EvalFigures
+
+            folder = pathlib.Path(args.figures) / (f"refine_{steps}" if steps else "")
+            figures = EvalFigures(folder, args.figures_count)
         rows[label] = experiments.evaluate_model(
             params, cfg, args.data, args.split, batch_size=args.batch,
-            progress=not args.no_progress, refine_steps=steps,
+            progress=not args.no_progress, refine_steps=steps, figures=figures,
         )  # fmt: skip
+        if figures is not None:
+            print(f"wrote {figures.out_dir / CSV_FILE} and {len(figures.kept)} sheets there")
     print(evaluate.format_table(rows, f"Table 1 ({args.data}, {args.split})"))
     if args.json:
         print("wrote " + ", ".join(evaluate.write_results(args.json, rows)))
@@ -396,14 +415,15 @@ def _relight(args: argparse.Namespace) -> int:
 
 
 def _plot_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", metavar="RUN", help="training run folder (holds metrics.jsonl)")
+    # dest run_dir: `run` is the attribute holding the chosen command.
+    p.add_argument("run_dir", metavar="RUN", help="training run folder (holds metrics.jsonl)")
     p.add_argument("--out", default=None, help="the PNG to write (default: RUN/curves.png)")
 
 
 def _plot(args: argparse.Namespace) -> int:
     from train import plot
 
-    print(f"wrote {plot.plot_run(args.run, args.out)}")
+    print(f"wrote {plot.plot_run(args.run_dir, args.out)}")
     return 0
 
 

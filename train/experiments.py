@@ -67,8 +67,11 @@ def evaluate_model(
     batch_size: int = 1,
     progress: bool = True,
     refine_steps: int = 0,
+    figures=None,
 ) -> dict[str, float]:
     """The Table 1 row of a model on a dataset split (DESIGN §8).
+
+    With `figures` (a `train.eval_figures.EvalFigures`), its per-sample CSV and sheets are written.
 
     With `refine_steps`, every prediction is refined at test time first: the photo's light is
     fitted to the predicted maps and the maps corrected under it (hafmat_jax.lighting), using only
@@ -86,6 +89,8 @@ def evaluate_model(
         maps = jax.device_get(_predict_maps(params, inputs, cfg))
         if refine_steps:
             maps = _refined(maps, batch, refine_steps)
+        if figures is not None:
+            figures.add(batch, maps)
         return maps
 
     with dataset:
@@ -95,7 +100,9 @@ def evaluate_model(
             desc=f"eval {split}", unit="batch", disable=not progress, dynamic_ncols=True,
         )  # fmt: skip
         valid_batches = (_valid_only(batch) for batch in bar)
-        summary, _ = evaluate.evaluate(predict, valid_batches, lights)
+        summary, per_image = evaluate.evaluate(predict, valid_batches, lights)
+    if figures is not None:
+        figures.write(per_image, lights)
     return summary
 
 

@@ -90,9 +90,9 @@ def plot_run(run_dir, out=None) -> pathlib.Path:
     out = pathlib.Path(out) if out is not None else run_dir / "curves.png"
     if out.suffix.lower() != ".png":
         raise InputError(f"--out: {out} must end in .png")
+    records, skipped = read_metrics(run_dir / METRICS_FILE)  # first: names a missing run
     if not out.parent.is_dir():
         raise InputError(f"--out: folder {out.parent} does not exist")
-    records, skipped = read_metrics(run_dir / METRICS_FILE)
 
     figure, (losses, psnrs) = plt.subplots(1, 2, figsize=(12, 4.5), dpi=100)
     for key in LOSS_TERMS:
