@@ -211,7 +211,7 @@ def _number(value: float) -> str:
 def colour_bar(
     width: int, scale: int, low: float, high: float, background: float = 0.12
 ) -> np.ndarray:
-    """A [bar_height(scale), width, 3] strip: the viridis ramp with `low` and `high` written below."""
+    """A [bar_height(scale), width, 3] strip: the viridis ramp, `low` and `high` written below."""
     strip = np.full((bar_height(scale), width, 3), background, np.float32)
     margin = 3 * scale  # keeps the labels of neighbouring bars apart
     inner = max(width - 2 * margin, 1)
@@ -299,7 +299,9 @@ def labelled_grid(rows: Sequence[Sequence[tuple]], *, background: float = 0.12) 
       [H', W', 3] float32 in [0, 1].
     """
     sheets = [
-        contact_sheet([[cell for cell, _ in row]], [label for _, label in row], background=background)
+        contact_sheet(
+            [[cell for cell, _ in row]], [label for _, label in row], background=background
+        )
         for row in rows
     ]
     width = max(sheet.shape[1] for sheet in sheets)

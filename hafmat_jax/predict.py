@@ -451,11 +451,11 @@ def write_prediction(
 
     Files: the five maps as PNG (stored encodings) and EXR (float, linear albedo), all zero outside
     the mask; `mask.png` ({0, 1}); `relit_point.png`; `sheet.png` (`sheet_cells`: photo,
-    [re-render, fitted light,] mask, maps with colour bars, point-lit preview); `prediction.json` (the list of files); and with `light_fit`
-    (from `fit_light`) `light.json`, `light.exr`, `rerender.png` and, after refinement,
-    `refined/` (maps and mask) and `rerender_refined.png`. Everything is written into a temporary
-    sibling folder first, so `out_dir` holds either the old result or the whole new one, never a
-    mixture.
+    [re-render, fitted light,] mask, maps with colour bars, point-lit preview); `prediction.json`
+    (the list of files); and with `light_fit` (from `fit_light`) `light.json`, `light.exr`,
+    `rerender.png` and, after refinement, `refined/` (maps and mask) and `rerender_refined.png`.
+    Everything is written into a temporary sibling folder first, so `out_dir` holds either the old
+    result or the whole new one, never a mixture.
 
     Args:
         out_dir: the output folder: new, empty, or (with `overwrite`) a previous prediction.

@@ -152,7 +152,9 @@ def test_eval_figures_writes_a_csv_row_per_view_and_n_sheets(synth_dataset, tiny
     with open(out / "per_sample.csv") as f:
         rows = list(csv.DictReader(f))
     views = sorted(synth_dataset.glob("test/*/view_*"))
-    assert sorted((r["subject"], r["view"]) for r in rows) == [(v.parent.name, v.name) for v in views]
+    assert sorted((r["subject"], r["view"]) for r in rows) == [
+        (v.parent.name, v.name) for v in views
+    ]
     assert all(float(r["Total"]) > 0 and float(r["S"]) > 0 for r in rows)
     sheets = sorted(out.glob("*.png"))
     assert len(sheets) == 1 and sheets[0].name == f"{rows[0]['subject']}_{rows[0]['view']}.png"
@@ -174,6 +176,6 @@ def test_demo_figure_has_colour_bars_and_relit_labels(tmp_path):
     io.write_png(tmp_path / "preview.png", np.full((10, 40, 3), 0.5, np.float32))
     relit = {"sunset": maps["diffuse"], "studio": maps["diffuse"]}
     figure = demo.demo_figure(image, maps, relit, tmp_path / "preview.png", mask)
-    top = figure[: -10]
+    top = figure[:-10]
     assert top.shape[0] >= SIZE[0] + figures.bar_height(1)
     assert top.shape[1] > 8 * SIZE[1]

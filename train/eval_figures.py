@@ -55,9 +55,12 @@ class EvalFigures:
         for b, path in enumerate(batch["path"]):
             self.names.append(sample_name(str(path)))
             if len(self.kept) < self.count:
-                truth = {k: np.asarray(v[b]) for k, v in batch.items() if isinstance(v, np.ndarray)
-                         and np.ndim(v) == 4}  # fmt: skip
-                self.kept.append((truth, {n: np.asarray(predicted[n][b]) for n in schema.MAP_NAMES}))
+                arrays = {
+                    k: v for k, v in batch.items() if isinstance(v, np.ndarray) and v.ndim == 4
+                }
+                truth = {k: np.asarray(v[b]) for k, v in arrays.items()}
+                prediction = {n: np.asarray(predicted[n][b]) for n in schema.MAP_NAMES}
+                self.kept.append((truth, prediction))
 
     def write(self, per_image: Sequence[Mapping[str, float]], lights) -> list[pathlib.Path]:
         """Write the CSV (one row per recorded view) and the sheets; returns the paths.
