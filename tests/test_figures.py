@@ -145,7 +145,9 @@ def tiny_run(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_eval_figures_writes_a_csv_row_per_view_and_n_sheets(synth_dataset, tiny_run, tmp_path):
+def test_eval_figures_writes_a_csv_row_per_view_and_n_sheets(
+    synth_dataset, tiny_run, tmp_path, capsys
+):
     out = tmp_path / "figs"
     argv = ["eval", "--data", str(synth_dataset), "--checkpoint", str(tiny_run), "--no-progress"]
     assert cli.main([*argv, "--figures", str(out), "--figures-count", "1"]) == 0
@@ -161,6 +163,15 @@ def test_eval_figures_writes_a_csv_row_per_view_and_n_sheets(synth_dataset, tiny
     sheet = io.read_image(sheets[0])
     assert sheet.shape[0] > 3 * 128 and sheet.shape[1] > 12 * 128  # truth, pred, error rows
     assert sheet.std() > 0.05
+    # A rerun replaces the previous figures (no stale sheet); a foreign folder is refused.
+    assert cli.main([*argv, "--figures", str(out), "--figures-count", "0"]) == 0
+    assert not list(out.glob("*.png")) and (out / "per_sample.csv").is_file()
+    capsys.readouterr()
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    assert cli.main([*argv, "--figures", str(tmp_path / "other")]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert (tmp_path / "other" / "notes.txt").read_text() == "mine"
 
 
 def test_eval_figures_needs_a_checkpoint(synth_dataset, tmp_path, capsys):

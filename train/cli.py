@@ -258,20 +258,23 @@ def _eval(args: argparse.Namespace) -> int:
         if args.json:
             print("wrote " + ", ".join(evaluate.write_results(args.json, rows)))
         return 0
+    refine_steps = (0, args.refine) if args.refine else (0,)
+    figure_writers = dict.fromkeys(refine_steps)  # checked before anything is evaluated
+    if args.figures is not None:
+        import pathlib
+
+        from train.eval_figures import CSV_FILE, EvalFigures
+
+        for steps in refine_steps:
+            folder = pathlib.Path(args.figures) / (f"refine_{steps}" if steps else "")
+            figure_writers[steps] = EvalFigures(folder, args.figures_count)
     params, cfg, meta = experiments.load_model(args.checkpoint)
     name = f"HAFMat {meta.get('preset') or cfg.name}" + (
         f" ({meta['ablation']})" if meta.get("ablation") else ""
     )
-    for steps in (0, args.refine) if args.refine else (0,):
+    for steps in refine_steps:
         label = name if not steps else f"{name} + refine {steps}"
-        figures = None
-        if args.figures is not None:
-            import pathlib
-
-            from train.eval_figures import CSV_FILE, EvalFigures
-
-            folder = pathlib.Path(args.figures) / (f"refine_{steps}" if steps else "")
-            figures = EvalFigures(folder, args.figures_count)
+        figures = figure_writers[steps]
         rows[label] = experiments.evaluate_model(
             params, cfg, args.data, args.split, batch_size=args.batch,
             progress=not args.no_progress, refine_steps=steps, figures=figures,

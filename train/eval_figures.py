@@ -22,6 +22,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from hafmat_jax import figures, io, schema
+from hafmat_jax.errors import InputError
 from hafmat_jax.weights import atomic_write
 from train import evaluate
 
@@ -40,12 +41,24 @@ class EvalFigures:
     """Collects what the figures of one evaluation need; `write` draws them.
 
     Args:
-      out_dir: the folder to write into (created).
+      out_dir: the folder to write into (created): new, empty, or one a previous run wrote (its
+        CSV and sheets are replaced, so the folder never mixes two evaluations).
       count: number of views that get a sheet (the first ones in evaluation order), >= 0.
+
+    Raises:
+      InputError: `out_dir` is a file, or a non-empty folder that holds no previous `per_sample.csv`
+        (checked here, before the evaluation runs).
     """
 
     def __init__(self, out_dir, count: int = 4):
         self.out_dir = pathlib.Path(out_dir)
+        if self.out_dir.exists() and not self.out_dir.is_dir():
+            raise InputError(f"--figures {self.out_dir}: is a file, not a folder")
+        if self.out_dir.is_dir() and any(self.out_dir.iterdir()):
+            if not (self.out_dir / CSV_FILE).is_file():
+                raise InputError(
+                    f"--figures {self.out_dir}: not empty, and holds no previous {CSV_FILE}"
+                )
         self.count = count
         self.names: list[tuple[str, str]] = []
         self.kept: list[tuple[dict, dict]] = []  # (ground truth, prediction) of one view
@@ -72,6 +85,8 @@ class EvalFigures:
         if len(per_image) != len(self.names):
             raise ValueError(f"{len(per_image)} scored views but {len(self.names)} recorded")
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        for subject, view in read_per_sample_names(self.out_dir / CSV_FILE):
+            (self.out_dir / f"{subject}_{view}.png").unlink(missing_ok=True)  # a previous run's
         written = [write_per_sample_csv(self.out_dir / CSV_FILE, self.names, per_image)]
         for (truth, predicted), name, row in zip(self.kept, self.names, per_image):
             path = self.out_dir / f"{name[0]}_{name[1]}.png"
@@ -90,6 +105,15 @@ def write_per_sample_csv(path, names, per_image) -> pathlib.Path:
         writer.writerow([subject, view, *(_value(full.get(c)) for c in evaluate.COLUMNS)])
     atomic_write(path, buffer.getvalue())
     return pathlib.Path(path)
+
+
+def read_per_sample_names(path) -> list[tuple[str, str]]:
+    """(subject, view) of every row of a per-sample CSV; [] when there is none."""
+    try:
+        with open(path, newline="") as f:
+            return [(row["subject"], row["view"]) for row in csv.DictReader(f)]
+    except (OSError, KeyError, csv.Error):
+        return []
 
 
 def _value(value) -> str:
