@@ -272,6 +272,12 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
         "--refine", type=_NON_NEGATIVE, default=0, metavar="N",
         help="also score test-time refined maps (N solver steps under each photo's fitted light)",
     )  # fmt: skip
+    p.add_argument(
+        "--figures", default=None, metavar="DIR",
+        help="write DIR/per_sample.csv (every column, one row per view) and sheets of prediction, "
+        "ground truth and error for the first --figures-count views",
+    )  # fmt: skip
+    p.add_argument("--figures-count", type=int, default=4, metavar="N", help="views with a sheet")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -284,6 +290,9 @@ def _eval(args: argparse.Namespace) -> int:
         raise InputError("eval needs --checkpoint RUN, --priors, or both")
     if args.refine and args.checkpoint is None:
         raise InputError("--refine refines a model's predictions: it needs --checkpoint")
+    if args.figures is not None and (args.checkpoint is None or args.figures_count < 0):
+        raise InputError("--figures draws a model's predictions: it needs --checkpoint, and "
+                         "--figures-count must be >= 0")  # fmt: skip
     rows = {}
     if args.priors:
         rows.update(
@@ -296,16 +305,29 @@ def _eval(args: argparse.Namespace) -> int:
         if args.json:
             print("wrote " + ", ".join(evaluate.write_results(args.json, rows)))
         return 0
+    refine_steps = (0, args.refine) if args.refine else (0,)
+    figure_writers = dict.fromkeys(refine_steps)  # checked before anything is evaluated
+    if args.figures is not None:
+        import pathlib
+
+        from train.eval_figures import CSV_FILE, EvalFigures
+
+        for steps in refine_steps:
+            folder = pathlib.Path(args.figures) / (f"refine_{steps}" if steps else "")
+            figure_writers[steps] = EvalFigures(folder, args.figures_count)
     params, cfg, meta = experiments.load_model(args.checkpoint)
     name = f"HAFMat {meta.get('preset') or cfg.name}" + (
         f" ({meta['ablation']})" if meta.get("ablation") else ""
     )
-    for steps in (0, args.refine) if args.refine else (0,):
+    for steps in refine_steps:
         label = name if not steps else f"{name} + refine {steps}"
+        figures = figure_writers[steps]
         rows[label] = experiments.evaluate_model(
             params, cfg, args.data, args.split, batch_size=args.batch,
-            progress=not args.no_progress, refine_steps=steps,
+            progress=not args.no_progress, refine_steps=steps, figures=figures,
         )  # fmt: skip
+        if figures is not None:
+            print(f"wrote {figures.out_dir / CSV_FILE} and {len(figures.kept)} sheets there")
     print(evaluate.format_table(rows, f"Table 1 ({args.data}, {args.split})"))
     if args.json:
         print("wrote " + ", ".join(evaluate.write_results(args.json, rows)))
@@ -414,8 +436,9 @@ def _relight_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--exposure", type=float, default=1.0, help="environment radiance scale")
     p.add_argument("--samples", type=_POSITIVE, default=1024, help="environment light samples")
     p.add_argument(
-        "--turntable", type=_NON_NEGATIVE, default=0, help="write N frames turning the envmap"
-    )
+        "--turntable", type=_NON_NEGATIVE, default=0, metavar="N",
+        help="write N frames turning the envmap (OUT_NNN.png/.exr), OUT_strip.png and OUT.gif",
+    )  # fmt: skip
 
 
 def _relight(args: argparse.Namespace) -> int:
@@ -432,7 +455,27 @@ def _relight(args: argparse.Namespace) -> int:
         envmap=args.envmap, yaw=args.yaw, exposure=args.exposure, samples=args.samples,
         turntable=args.turntable,
     )  # fmt: skip
-    print(f"wrote {written[0]}" + (f" and {len(written) - 1} more" if len(written) > 1 else ""))
+    if args.turntable:
+        frames = written[: args.turntable]
+        print(
+            f"wrote {len(frames)} frames {frames[0]} .. {frames[-1].name} (and .exr), the strip "
+            f"{written[-2]} and the animation {written[-1]}"
+        )
+    else:
+        print(f"wrote {written[0]} and {written[0].with_suffix('.exr')}")
+    return 0
+
+
+def _plot_args(p: argparse.ArgumentParser) -> None:
+    # dest run_dir: `run` is the attribute holding the chosen command.
+    p.add_argument("run_dir", metavar="RUN", help="training run folder (holds metrics.jsonl)")
+    p.add_argument("--out", default=None, help="the PNG to write (default: RUN/curves.png)")
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from train import plot
+
+    print(f"wrote {plot.plot_run(args.run_dir, args.out)}")
     return 0
 
 
@@ -507,6 +550,7 @@ COMMANDS: list[Command] = [
     ("check-data", _check_data_args, _check_data),
     ("eval", _eval_args, _eval),
     ("ablate", _ablate_args, _ablate),
+    ("plot", _plot_args, _plot),
     ("predict", _predict_args, _predict),
     ("relight", _relight_args, _relight),
     ("view", _view_args, _view),
@@ -535,6 +579,7 @@ HELP = {
     "check-data": "decode every file of a dataset and list every problem (before a long run)",
     "eval": "print Table 1 (masked PSNR of maps and relit images) of a checkpoint",
     "ablate": "train the full config and the six ablations, print Table 2",
+    "plot": "draw a run's training curves (loss terms, held-out PSNR) from RUN/metrics.jsonl",
     "predict": "estimate the five material maps of a photo",
     "relight": "render material maps under an environment map or the point light",
     "view": "write an interactive relighting viewer (one offline HTML file)",
