@@ -68,7 +68,7 @@ class Estimate(NamedTuple):
         albedo_mean: [3] masked mean linear albedo: the gauge the light's scale is tied to.
         success: bool, the solver converged.
         result: the optimistix RESULTS item.
-        message: "" on success, else the solver's message.
+        message: "" on success, else what went wrong in the user's terms (`fit_message`).
         num_steps: solver steps taken.
     """
 
@@ -290,6 +290,54 @@ def solver_message(result, normal_stops=(optx.RESULTS.successful,)):
         return ""
 
 
+#: What a failed light fit says, by optimistix outcome (others: `_OTHER_FAILURE`). Pairs, not a
+#: dict: RESULTS items are not hashable.
+_FAILURES = (
+    (optx.RESULTS.nonlinear_max_steps_reached, "light fit did not converge in {max_steps} steps"),
+    (optx.RESULTS.nonlinear_divergence, "light fit diverged after {num_steps} steps"),
+    (
+        optx.RESULTS.singular,
+        "light fit stopped after {num_steps} steps: the fit is degenerate "
+        "(too few lit pixels in the mask?)",
+    ),
+)
+_OTHER_FAILURE = "light fit failed after {num_steps} steps"
+
+
+def fit_message(result, num_steps, max_steps) -> str:
+    """The outcome of a light fit in the user's terms: '' when it converged (or while traced).
+
+    The solver's own wording (optimistix's `RESULTS` text, which speaks of `max_steps` and lineax
+    solvers) never reaches the user; a fit that ran out of steps says how many it had, so the
+    caller can name its flag to raise them (`hafmat predict --light-steps`).
+
+    Args:
+        result: the optimistix RESULTS item of the solve.
+        num_steps: the steps it took.
+        max_steps: the step limit it ran under.
+
+    Returns:
+        e.g. "light fit did not converge in 64 steps", or "".
+    """
+    try:
+        if bool(result == optx.RESULTS.successful):
+            return ""
+        template = next(
+            (text for item, text in _FAILURES if bool(result == item)), _OTHER_FAILURE
+        )
+        return template.format(num_steps=int(num_steps), max_steps=int(max_steps))
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError):
+        return ""
+
+
+def ran_out_of_steps(estimate) -> bool:
+    """True when a light fit stopped at its step limit (more steps may let it converge)."""
+    try:
+        return bool(estimate.result == optx.RESULTS.nonlinear_max_steps_reached)
+    except jax.errors.ConcretizationTypeError:
+        return False
+
+
 # --------------------------------------------------------------------------------------------
 # estimate
 
@@ -384,10 +432,11 @@ def estimate(
         num_dirs: K, the number of "dirs" lights on a Fibonacci sphere.
         num_samples: quadrature directions of the "sh9" model.
         brdf: the BSDF, `bsdf.hafmat_bsdf` (the losses' form) by default.
-        max_steps: solver step limit.
+        max_steps: solver step limit (`hafmat predict --light-steps`).
 
     Returns:
-        Estimate; a failed solve has `success` False and the solver's `message`.
+        Estimate; a failed solve has `success` False and a `message` for the user (`fit_message`:
+        e.g. "light fit did not converge in 64 steps").
 
     Raises:
         InputError: wrong shapes, an empty mask, a photo outside [0, 1] or black inside the mask.
@@ -420,7 +469,7 @@ def estimate(
         albedo_mean=albedo_mean,
         success=result == optx.RESULTS.successful,
         result=result,
-        message=solver_message(result),
+        message=fit_message(result, num_steps, max_steps),
         num_steps=num_steps,
     )
 
@@ -490,6 +539,7 @@ def light_to_json(estimate):
 
 
 __all__ = [
+    "DEFAULT_MAX_STEPS",
     "DEFAULT_NUM_DIRS",
     "DEFAULT_NUM_SAMPLES",
     "MODELS",
@@ -497,8 +547,10 @@ __all__ = [
     "dirs_renders",
     "estimate",
     "estimate_lights",
+    "fit_message",
     "light_to_envmap",
     "light_to_json",
+    "ran_out_of_steps",
     "render_sh9",
     "sh9_basis_renders",
     "sh9_lights",

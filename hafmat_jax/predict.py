@@ -193,7 +193,7 @@ def load_guidance(
         where = f"--guidance {folder}" if folder is not None else "no --guidance folder"
         raise InputError(
             f"{where}: the checkpoint needs guidance {', '.join(missing)}; "
-            f"configs that do without them: {', '.join(options)}"
+            f"configs that do without them: {', '.join(options)} (see docs/predict.md)"
         )
     maps = {}
     for name, path in found.items():
@@ -530,6 +530,7 @@ def fit_light(
     fit_size: int = 128,
     model: str = "sh9",
     refine_steps: int = 0,
+    light_steps: int | None = None,
 ):
     """Fit the photo's light to predicted maps on a copy shrunk to `fit_size`; optionally refine.
 
@@ -544,6 +545,8 @@ def fit_light(
       fit_size: the longer side of the copy the fits run on.
       model: "sh9" or "dirs" (hafmat_jax.lighting).
       refine_steps: solver steps of test-time refinement (0: none).
+      light_steps: the light fit's step limit (`hafmat predict --light-steps`; default
+        `lighting.DEFAULT_MAX_STEPS`).
 
     Returns:
       LightFit(estimate, refinement or None, refined maps [H, W, C] in stored encodings or None).
@@ -555,7 +558,10 @@ def fit_light(
     small_maps = {name: _downsample_for_fit(maps[name], size) for name in schema.MAP_NAMES}
     small_image = _downsample_for_fit(image, size)
     small_mask = (_downsample_for_fit(mask, size, order=0) > 0.5).astype(np.float32)
-    estimate = lighting.estimate(materials_of(small_maps), small_image, small_mask, model=model)
+    max_steps = lighting.DEFAULT_MAX_STEPS if light_steps is None else light_steps
+    estimate = lighting.estimate(
+        materials_of(small_maps), small_image, small_mask, model=model, max_steps=max_steps
+    )
     if not refine_steps:
         return LightFit(estimate, None, None)
     refinement = refine.refine(small_maps, small_image, small_mask, estimate, steps=refine_steps)

@@ -225,18 +225,48 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
         "--refine", type=int, default=0, metavar="N",
         help="also score test-time refined maps (N solver steps under each photo's fitted light)",
     )  # fmt: skip
+    _light_steps_arg(p, "with --refine: ")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _eval_record(args: argparse.Namespace, found, step) -> dict:
+    """What a Table 1 was computed from: data, split, its sample count, checkpoint and step."""
+    from train import data
+
+    with data.Dataset(args.data, args.split, validate=False) as dataset:
+        samples = len(dataset)
+    return {
+        "data": str(args.data), "split": args.split, "samples": samples,
+        "checkpoint": None if found is None else str(found), "step": step,
+        "refine_steps": args.refine, "light_steps": args.light_steps if args.refine else None,
+    }  # fmt: skip
+
+
+def _eval_title(record: dict) -> str:
+    """The table's header: e.g. `Table 1: data/syn, split test, 4 samples; RUN/... (step 200)`."""
+    what = f"{record['data']}, split {record['split']}, {record['samples']} samples"
+    if record["checkpoint"] is None:
+        return f"Table 1: {what}; dataset priors only"
+    return f"Table 1: {what}; checkpoint {record['checkpoint']} (step {record['step']})"
+
+
 def _eval(args: argparse.Namespace) -> int:
-    from train import evaluate, experiments
+    from train import checkpoint, evaluate, experiments
 
     if args.batch < 1 or args.refine < 0:
         raise InputError("--batch must be >= 1 and --refine >= 0")
+    if args.light_steps < 1:
+        raise InputError(f"--light-steps must be >= 1, got {args.light_steps}")
     if args.checkpoint is None and not args.priors:
         raise InputError("eval needs --checkpoint RUN, --priors, or both")
     if args.refine and args.checkpoint is None:
         raise InputError("--refine refines a model's predictions: it needs --checkpoint")
+    found, params, cfg, meta = None, None, None, {}
+    if args.checkpoint is not None:
+        # The checkpoint folder itself, so the record names the one scored.
+        found = checkpoint.latest_checkpoint(args.checkpoint)
+        params, cfg, meta = experiments.load_model(found or args.checkpoint)
+    record = _eval_record(args, found, meta.get("step"))
     rows = {}
     if args.priors:
         rows.update(
@@ -244,24 +274,19 @@ def _eval(args: argparse.Namespace) -> int:
                 args.data, args.split, batch_size=max(args.batch, 8), progress=not args.no_progress
             )
         )
-    if args.checkpoint is None:
-        print(evaluate.format_table(rows, f"Table 1 ({args.data}, {args.split})"))
-        if args.json:
-            print("wrote " + ", ".join(evaluate.write_results(args.json, rows)))
-        return 0
-    params, cfg, meta = experiments.load_model(args.checkpoint)
-    name = f"HAFMat {meta.get('preset') or cfg.name}" + (
-        f" ({meta['ablation']})" if meta.get("ablation") else ""
-    )
-    for steps in (0, args.refine) if args.refine else (0,):
-        label = name if not steps else f"{name} + refine {steps}"
-        rows[label] = experiments.evaluate_model(
-            params, cfg, args.data, args.split, batch_size=args.batch,
-            progress=not args.no_progress, refine_steps=steps,
-        )  # fmt: skip
-    print(evaluate.format_table(rows, f"Table 1 ({args.data}, {args.split})"))
+    if params is not None:
+        name = f"HAFMat {meta.get('preset') or cfg.name}" + (
+            f" ({meta['ablation']})" if meta.get("ablation") else ""
+        )
+        for steps in (0, args.refine) if args.refine else (0,):
+            label = name if not steps else f"{name} + refine {steps}"
+            rows[label] = experiments.evaluate_model(
+                params, cfg, args.data, args.split, batch_size=args.batch,
+                progress=not args.no_progress, refine_steps=steps, light_steps=args.light_steps,
+            )  # fmt: skip
+    print(evaluate.format_table(rows, _eval_title(record)))
     if args.json:
-        print("wrote " + ", ".join(evaluate.write_results(args.json, rows)))
+        print("wrote " + ", ".join(evaluate.write_results(args.json, rows, meta=record)))
     return 0
 
 
@@ -293,6 +318,25 @@ def _ablate(args: argparse.Namespace) -> int:
 # --- predict, relight -----------------------------------------------------------------------------
 
 
+def _light_steps_arg(p: argparse.ArgumentParser, when: str) -> None:
+    """--light-steps: the light fit's solver step limit (hafmat_jax.lighting.estimate)."""
+    from hafmat_jax.lighting import DEFAULT_MAX_STEPS
+
+    p.add_argument(
+        "--light-steps", type=int, default=DEFAULT_MAX_STEPS, metavar="N",
+        help=f"{when}most solver steps of the light fit (raise it when the fit does not converge)",
+    )  # fmt: skip
+
+
+def _light_fit_warning(estimate, light_steps: int) -> str:
+    """The `warning:` text of a light fit that did not converge, naming the flag to raise."""
+    from hafmat_jax import lighting
+
+    if lighting.ran_out_of_steps(estimate):
+        return f"{estimate.message}; try --light-steps {4 * light_steps}"
+    return estimate.message
+
+
 def _predict_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("image", help="a photo (PNG or JPEG, any size)")
     p.add_argument("--checkpoint", required=True, help="run folder (or one checkpoint folder)")
@@ -312,6 +356,7 @@ def _predict_args(p: argparse.ArgumentParser) -> None:
         help="with --estimate-light: N solver steps of test-time map refinement",
     )  # fmt: skip
     p.add_argument("--light-model", default="sh9", choices=("sh9", "dirs"), help="light model")
+    _light_steps_arg(p, "with --estimate-light: ")
     p.add_argument(
         "--overwrite", action="store_true",
         help="replace a previous prediction in OUT (else OUT must be new or empty)",
@@ -326,6 +371,8 @@ def _predict(args: argparse.Namespace) -> int:
         raise InputError(f"--refine must be >= 0, got {args.refine}")
     if args.refine and not args.estimate_light:
         raise InputError("--refine needs --estimate-light (it refines under the estimated light)")
+    if args.light_steps < 1:
+        raise InputError(f"--light-steps must be >= 1, got {args.light_steps}")
     predict.check_output_folder(args.out, args.overwrite)  # refuse before the slow work
     params, cfg, _ = experiments.load_model(args.checkpoint)
     image, mask = predict.photo_and_mask(args.image, args.mask, warn=experiments.print_warning)
@@ -334,8 +381,9 @@ def _predict(args: argparse.Namespace) -> int:
     light_fit = None
     if args.estimate_light:
         light_fit = predict.fit_light(
-            maps, image, mask, refine_steps=args.refine, model=args.light_model
-        )
+            maps, image, mask, refine_steps=args.refine, model=args.light_model,
+            light_steps=args.light_steps,
+        )  # fmt: skip
     written = predict.write_prediction(
         args.out, image, mask, maps, light_fit=light_fit, overwrite=args.overwrite
     )
@@ -344,7 +392,7 @@ def _predict(args: argparse.Namespace) -> int:
     if light_fit is not None:
         report = predict.light_report(light_fit)
         if not report["success"]:
-            experiments.print_warning(f"light fit did not converge: {report['message']}")
+            experiments.print_warning(_light_fit_warning(light_fit.estimate, args.light_steps))
         print(f"self-consistency PSNR (re-render vs photo): {report['psnr']:.2f} dB")
         if report["psnr_refined"] is not None:
             print(

@@ -153,11 +153,21 @@ def _cell(value: float | None, width: int) -> str:
     return f"{value:.2f}".rjust(width)
 
 
-def write_results(path: str | pathlib.Path, rows: Mapping[str, Mapping[str, float]]) -> list[str]:
-    """Write a table as JSON at `path` and as CSV beside it (same stem); returns both paths."""
+def write_results(
+    path: str | pathlib.Path,
+    rows: Mapping[str, Mapping[str, float]],
+    meta: Mapping[str, object] | None = None,
+) -> list[str]:
+    """Write a table as JSON at `path` and as CSV beside it (same stem); returns both paths.
+
+    The JSON is `{"meta": ..., "columns": [...], "rows": {method: {column: PSNR}}}`; `meta` (what
+    the table was computed from: `hafmat eval` records data, split, samples, checkpoint and step)
+    is left out when not given.
+    """
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"columns": list(COLUMNS), "rows": rows}, indent=2) + "\n")
+    record = {**({"meta": dict(meta)} if meta is not None else {}), "columns": list(COLUMNS)}
+    path.write_text(json.dumps({**record, "rows": rows}, indent=2) + "\n")
     csv_path = path.with_suffix(".csv")
     with open(csv_path, "w", newline="") as f:
         writer = csv.writer(f)

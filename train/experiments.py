@@ -67,12 +67,14 @@ def evaluate_model(
     batch_size: int = 1,
     progress: bool = True,
     refine_steps: int = 0,
+    light_steps: int | None = None,
 ) -> dict[str, float]:
     """The Table 1 row of a model on a dataset split (DESIGN §8).
 
     With `refine_steps`, every prediction is refined at test time first: the photo's light is
     fitted to the predicted maps and the maps corrected under it (hafmat_jax.lighting), using only
-    the photo and mask, never the ground truth.
+    the photo and mask, never the ground truth; `light_steps` is that light fit's step limit
+    (`hafmat eval --light-steps`, default `hafmat_jax.lighting.DEFAULT_MAX_STEPS`).
     """
     components = tuple(c for c in guidance.components_for(cfg) if c != "image")
     dataset = data.Dataset(data_dir, split, components=components, with_relit=True)
@@ -85,7 +87,7 @@ def evaluate_model(
         inputs = {name: np.asarray(batch[name]) for name in input_names}
         maps = jax.device_get(_predict_maps(params, inputs, cfg))
         if refine_steps:
-            maps = _refined(maps, batch, refine_steps)
+            maps = _refined(maps, batch, refine_steps, light_steps)
         return maps
 
     with dataset:
@@ -142,7 +144,7 @@ def evaluate_priors(
     return {method: evaluate.summarise(rows) for method, rows in per_image.items()}
 
 
-def _refined(maps: dict, batch: dict, steps: int) -> dict:
+def _refined(maps: dict, batch: dict, steps: int, light_steps: int | None = None) -> dict:
     """Test-time refinement of each image's predicted maps under its own fitted light."""
     from hafmat_jax import predict as predict_lib
 
@@ -150,7 +152,7 @@ def _refined(maps: dict, batch: dict, steps: int) -> dict:
     for b in range(len(batch["mask"])):
         one = {name: np.asarray(maps[name][b]) for name in MAP_NAMES}
         _, _, refined = predict_lib.fit_light(
-            one, batch["image"][b], batch["mask"][b], refine_steps=steps
+            one, batch["image"][b], batch["mask"][b], refine_steps=steps, light_steps=light_steps
         )
         rows.append(refined)
     return {name: np.stack([row[name] for row in rows]) for name in MAP_NAMES}
