@@ -293,15 +293,20 @@ def solver_message(result, normal_stops=(optx.RESULTS.successful,)):
 #: What a failed light fit says, by optimistix outcome (others: `_OTHER_FAILURE`). Pairs, not a
 #: dict: RESULTS items are not hashable.
 _FAILURES = (
-    (optx.RESULTS.nonlinear_max_steps_reached, "light fit did not converge in {max_steps} steps"),
-    (optx.RESULTS.nonlinear_divergence, "light fit diverged after {num_steps} steps"),
+    (optx.RESULTS.nonlinear_max_steps_reached, "light fit did not converge in {max_steps}"),
+    (optx.RESULTS.nonlinear_divergence, "light fit diverged after {num_steps}"),
     (
         optx.RESULTS.singular,
-        "light fit stopped after {num_steps} steps: the fit is degenerate "
+        "light fit stopped after {num_steps}: the fit is degenerate "
         "(too few lit pixels in the mask?)",
     ),
 )
-_OTHER_FAILURE = "light fit failed after {num_steps} steps"
+_OTHER_FAILURE = "light fit failed after {num_steps}"
+
+
+def _steps(count) -> str:
+    count = int(count)
+    return f"{count} step" if count == 1 else f"{count} steps"
 
 
 def fit_message(result, num_steps, max_steps) -> str:
@@ -325,7 +330,7 @@ def fit_message(result, num_steps, max_steps) -> str:
         template = next(
             (text for item, text in _FAILURES if bool(result == item)), _OTHER_FAILURE
         )
-        return template.format(num_steps=int(num_steps), max_steps=int(max_steps))
+        return template.format(num_steps=_steps(num_steps), max_steps=_steps(max_steps))
     except (jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError):
         return ""
 

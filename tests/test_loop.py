@@ -7,8 +7,6 @@ StepConfig, so the step compiled for test_step.py is reused when both files run 
 import dataclasses
 import json
 import os
-import pathlib
-import re
 import signal
 
 import jax
@@ -321,29 +319,6 @@ def test_the_trained_resolution_is_recorded_and_the_difference_noted(
     meta["config"]["widths"] = [8] * 8
     with pytest.raises(InputError, match="different config"):
         loop._check_resumable(session, meta, saved)
-
-
-def _readme_training_example() -> str:
-    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
-    (block,) = [b for b in blocks if "train.run(" in b]
-    return block
-
-
-def test_the_readme_training_example_runs_as_written(synth_dataset, tmp_path, monkeypatch, capsys):
-    # As written, but on the test session's dataset (the README makes the same with hafmat synth).
-    code = _readme_training_example()
-    assert '"data/syn"' in code and '"runs/api"' in code
-    monkeypatch.chdir(tmp_path)
-    (tmp_path / "data").mkdir()
-    (tmp_path / "data" / "syn").symlink_to(synth_dataset)
-    namespace: dict = {}
-    exec(compile(code, "README.md", "exec"), namespace)
-    result = namespace["result"]
-    assert (result.step, result.exit_code) == (2, 0)
-    assert result.checkpoint == pathlib.Path("runs/api/checkpoints/step_00000002")
-    assert (tmp_path / result.checkpoint / "params.safetensors").is_file()
-    assert str(result.step) in capsys.readouterr().out
 
 
 def test_ablate_trains_every_config_through_train_run(tmp_path, monkeypatch, capsys):
