@@ -1,5 +1,9 @@
 """The `hafmat` entry point: dispatch and the error convention of DESIGN §9."""
 
+import argparse
+import itertools
+import pathlib
+import re
 import subprocess
 import sys
 
@@ -165,3 +169,180 @@ def test_python_m_train_is_hafmat_train():
     )
     assert proc.returncode == 0, proc.stderr
     assert "--batch-per-device" in proc.stdout
+
+
+# --- the README's command list, light-fit messages, eval's record ---------------------------------
+
+_PLACEHOLDERS = re.compile(r"^[A-Z][A-Z0-9_.:]*$|^N$")
+
+
+def _readme_commands() -> dict[str, str]:
+    """README.md's Commands block: {sub-command: its usage text, comments stripped}."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    block = readme.split("## Commands", 1)[1].split("```", 2)[1]
+    usages: dict[str, str] = {}
+    current = None
+    for line in block.splitlines():
+        text = line.split("#", 1)[0]
+        if text.startswith("hafmat "):
+            current = text.split()[1]
+            usages[current] = text
+        elif current and text.strip():
+            usages[current] += " " + text
+    return usages
+
+
+def _options(command: str) -> dict[str, object]:
+    """{flag: default} of a sub-command's parser (no --help)."""
+    parser = cli.build_parser(command)
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return {
+        option: action.default
+        for action in sub.choices[command]._actions
+        for option in action.option_strings
+        if option not in ("-h", "--help")
+    }
+
+
+def test_readme_command_list_matches_every_parser():
+    usages = _readme_commands()
+    assert set(usages) == {name for name, _, _ in cli.COMMANDS}
+    for command, usage in usages.items():
+        options = _options(command)
+        tokens = re.findall(r"--[a-z0-9-]+|[^\s\[\]()|]+(?:\|[^\s\[\]()]+)*", usage)
+        listed = {token for token in tokens if token.startswith("--")}
+        assert listed == set(options), (command, listed ^ set(options))
+        # A value shown after a flag is its default, unless it is a placeholder or has none.
+        for flag, value in itertools.pairwise(tokens):
+            default = options.get(flag)
+            if not flag.startswith("--") or value.startswith("--") or _PLACEHOLDERS.match(value):
+                continue
+            if default is None or default is False:
+                continue
+            shown = value.split("|")[0]
+            if isinstance(default, (int, float)):
+                assert float(shown) == float(default), (command, flag, value, default)
+            else:
+                assert shown == str(default), (command, flag, value, default)
+
+
+@pytest.mark.parametrize("command", ["predict", "eval"])
+def test_light_steps_flag_shows_the_solver_default(command, capsys):
+    from hafmat_jax.lighting import DEFAULT_MAX_STEPS
+
+    text = _help(capsys, command)
+    assert "--light-steps N" in text and f"(default: {DEFAULT_MAX_STEPS})" in text
+
+
+@pytest.fixture(scope="module")
+def sphere_fit():
+    """Maps and photo of a small lit sphere: what a light fit needs."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import bsdf
+
+    size = 16
+    positions = np.asarray(bsdf.pixel_positions(size, size), np.float64)
+    x, y = positions[..., 0] * 1.1, positions[..., 1] * 1.1
+    inside = (x * x + y * y < 1.0)[..., None]
+    normal = np.stack([x, y, np.sqrt(np.clip(1.0 - x * x - y * y, 0.0, 1.0))], -1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    ones = np.ones((size, size, 1))
+    materials = bsdf.Materials(
+        normal=normal, diffuse=0.5 * np.ones((size, size, 3)), roughness=0.5 * ones,
+        specular=0.04 * ones, sss=0.2 * ones,
+    )  # fmt: skip
+    materials = bsdf.Materials(*(jnp.asarray(a, jnp.float32) for a in materials))
+    mask = jnp.asarray(inside, jnp.float32)
+    linear = 0.1 * bsdf.render(materials, bsdf.hemisphere_rig(8))
+    photo = jnp.clip(bsdf.linear_to_srgb(linear), 0.0, 1.0)
+    return materials, photo * mask, mask
+
+
+@pytest.mark.slow
+def test_a_light_fit_out_of_steps_says_so_in_the_users_terms(sphere_fit):
+    from hafmat_jax import lighting
+
+    materials, photo, mask = sphere_fit
+    stopped = lighting.estimate(materials, photo, mask, num_samples=16, max_steps=1)
+    assert not bool(stopped.success) and lighting.ran_out_of_steps(stopped)
+    assert stopped.message == "light fit did not converge in 1 step"
+    assert lighting.light_to_json(stopped)["message"] == stopped.message
+    warning = cli._light_fit_warning(stopped, 1)
+    assert warning == "light fit did not converge in 1 step; try --light-steps 4"
+    assert "max_steps" not in warning and "nonlinear" not in warning
+    done = lighting.estimate(materials, photo, mask, num_samples=16, max_steps=64)
+    assert bool(done.success) and done.message == "" and not lighting.ran_out_of_steps(done)
+
+
+@pytest.mark.slow
+def test_predict_passes_light_steps_to_the_solver(sphere_fit, tmp_path, monkeypatch, capsys):
+    import numpy as np
+
+    from hafmat_jax import io, lighting, predict, schema
+    from train import experiments
+
+    materials, sphere_photo, mask = sphere_fit
+    maps = {k: np.asarray(v) for k, v in schema.encoded_from_materials(materials).items()}
+    photo = tmp_path / "photo.png"
+    io.write_png(photo, np.concatenate([np.asarray(sphere_photo), np.asarray(mask)], -1))
+    monkeypatch.setattr(experiments, "load_model", lambda path: ({}, None, {}))
+    monkeypatch.setattr(predict, "load_guidance", lambda *args: {})
+    monkeypatch.setattr(predict, "predict_photo", lambda *args: maps)
+    steps_asked = []
+    real_estimate = lighting.estimate
+
+    def estimate(*args, **kwargs):
+        # The fit of the sphere at full size, which 1 step does not converge (the test above).
+        steps_asked.append(kwargs["max_steps"])
+        return real_estimate(*sphere_fit, num_samples=16, max_steps=kwargs["max_steps"])
+
+    monkeypatch.setattr(lighting, "estimate", estimate)
+    argv = ["predict", str(photo), "--checkpoint", "RUN", "--out", str(tmp_path / "out"),
+            "--estimate-light", "--light-steps", "1"]  # fmt: skip
+    assert cli.main(argv) == 0
+    assert steps_asked == [1]
+    err = capsys.readouterr().err
+    assert "warning: light fit did not converge in 1 step; try --light-steps 4" in err
+    assert cli.main([*argv[:-1], "0"]) == 2
+    assert "--light-steps must be >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_eval_names_checkpoint_step_split_and_samples(synth_dataset, tmp_path, monkeypatch, capsys):
+    import json
+
+    import jax
+    import numpy as np
+
+    from hafmat_jax import config, model
+    from train import checkpoint, data, evaluate, experiments
+
+    cfg = config.ablation(config.preset("tiny"), "wo_pguid")
+    meta = {
+        "format": checkpoint.CHECKPOINT_FORMAT, "step": 7, "preset": "tiny",
+        "ablation": "wo_pguid", "config": config.to_dict(cfg),
+    }  # fmt: skip
+    params = model.init_params(jax.random.key(0), cfg)
+    saved = checkpoint.save_checkpoint(tmp_path / "run", params, {"n": np.zeros(())}, meta)
+    row = {column: 20.0 for column in evaluate.COLUMNS}
+    monkeypatch.setattr(experiments, "evaluate_model", lambda *args, **kwargs: row)
+    out = tmp_path / "t1.json"
+    argv = ["eval", "--data", str(synth_dataset), "--checkpoint", str(tmp_path / "run"),
+            "--json", str(out), "--no-progress"]  # fmt: skip
+    assert cli.main(argv) == 0
+    samples = len(data.Dataset(synth_dataset, "test", validate=False))
+    title = capsys.readouterr().out.splitlines()[0]
+    assert title == (
+        f"Table 1: {synth_dataset}, split test, {samples} samples; checkpoint {saved} (step 7)"
+    )
+    record = json.loads(out.read_text())
+    assert record["meta"] == {
+        "data": str(synth_dataset), "split": "test", "samples": samples,
+        "checkpoint": str(saved), "step": 7, "refine_steps": 0, "light_steps": None,
+    }  # fmt: skip
+    assert record["columns"] == list(evaluate.COLUMNS) and list(record["rows"]) == [
+        "HAFMat tiny (wo_pguid)"
+    ]
