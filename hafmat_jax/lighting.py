@@ -327,9 +327,7 @@ def fit_message(result, num_steps, max_steps) -> str:
     try:
         if bool(result == optx.RESULTS.successful):
             return ""
-        template = next(
-            (text for item, text in _FAILURES if bool(result == item)), _OTHER_FAILURE
-        )
+        template = next((text for item, text in _FAILURES if bool(result == item)), _OTHER_FAILURE)
         return template.format(num_steps=_steps(num_steps), max_steps=_steps(max_steps))
     except (jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError):
         return ""
