@@ -187,7 +187,8 @@ def _readme_commands() -> dict[str, str]:
         text = line.split("#", 1)[0]
         if text.startswith("hafmat "):
             current = text.split()[1]
-            usages[current] = text
+            # "hafmat eval ... --figures DIR": more flags of a command already listed
+            usages[current] = usages.get(current, "") + " " + text
         elif current and text.strip():
             usages[current] += " " + text
     return usages
