@@ -347,3 +347,10 @@ def test_eval_names_checkpoint_step_split_and_samples(synth_dataset, tmp_path, m
     assert record["columns"] == list(evaluate.COLUMNS) and list(record["rows"]) == [
         "HAFMat tiny (wo_pguid)"
     ]
+
+
+def test_help_shows_zero_defaults(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["relight", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: 0)" in text  # --turntable; 0 is a default worth showing, unlike None/False

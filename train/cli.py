@@ -33,7 +33,8 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Each flag's help ends with its default, except flags that are off or unset by default."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.default in (None, False) or action.required:
+        # `is`, not `in (None, False)`: 0 == False, and a default of 0 is worth showing.
+        if action.default is None or action.default is False or action.required:
             return action.help
         return super()._get_help_string(action)
 
