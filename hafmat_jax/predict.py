@@ -218,6 +218,21 @@ def _apply(params, inputs, cfg):
     return out.maps
 
 
+DINO_RANDOM_AT_INFERENCE = (
+    "this checkpoint's DinoV2 branch has random weights (it was trained without --dino): its "
+    "bottleneck features come from a random frozen network"
+)
+
+
+def dino_is_random(cfg: config_lib.ModelConfig, meta: dict) -> bool:
+    """Whether a checkpoint runs a DinoV2 branch that never had pretrained weights.
+
+    A run records its `--dino` (and `--init`) file in meta.json; with neither, DinoV2 kept its
+    random initialisation.
+    """
+    return bool(cfg.use_dino) and not meta.get("dino") and not meta.get("init")
+
+
 def predict_photo(
     params,
     cfg: config_lib.ModelConfig,

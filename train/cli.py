@@ -265,28 +265,94 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+class _TrainFlags:
+    """Lets `_train_args` add its flags to another parser, leaving some out or changing them.
+
+    `hafmat ablate` takes `hafmat train`'s flags from their one definition this way.
+    """
+
+    def __init__(self, target, leave_out=(), changes=None):
+        self.target, self.leave_out, self.changes = target, set(leave_out), changes or {}
+
+    def add_argument(self, *names, **options):
+        dest = options.get("dest") or names[0].lstrip("-").replace("-", "_")
+        if dest in self.leave_out:
+            return None
+        return self.target.add_argument(*names, **{**options, **self.changes.get(dest, {})})
+
+    def add_mutually_exclusive_group(self, **options):
+        group = self.target.add_mutually_exclusive_group(**options)
+        return _TrainFlags(group, self.leave_out, self.changes)
+
+
+#: `hafmat train` flags `ablate` sets per row itself.
+_ABLATE_OWN = ("ablation", "seed", "resume")
+_ABLATE_STEPS = 1000
+
+
 def _ablate_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="dataset folder (DESIGN §6 layout)")
-    p.add_argument("--out", required=True, help="folder for one run per config")
-    p.add_argument("--steps", type=int, default=1000, help="training steps per config")
-    p.add_argument("--preset", default=_TRAIN_DEFAULTS["preset"], help="model preset")
-    p.add_argument("--seed", type=int, default=_TRAIN_DEFAULTS["seed"], help="seed of every run")
+    from train.experiments import SPREAD_ROWS, STUDY_ROWS
+
+    _train_args(
+        _TrainFlags(
+            p, leave_out=_ABLATE_OWN,
+            changes={
+                "out": {"help": "study folder: one run per row and seed (OUT/ROW/seedN)"},
+                "steps": {"default": _ABLATE_STEPS, "help": "training steps per config"},
+                "epochs": {"help": "total epochs per config (instead of --steps)"},
+            },
+        )  # fmt: skip
+    )
+    p.add_argument(
+        "--rows", default=",".join(STUDY_ROWS),
+        help="comma-separated Table 2 rows (Full is always trained)",
+    )  # fmt: skip
+    p.add_argument(
+        "--seeds", "--seed", default=str(_TRAIN_DEFAULTS["seed"]),
+        help="comma-separated seeds: every row runs with the first; --seed-rows with all",
+    )  # fmt: skip
+    p.add_argument(
+        "--seed-rows", default=",".join(SPREAD_ROWS),
+        help="rows trained with every --seeds seed (their seed spread is reported)",
+    )  # fmt: skip
     p.add_argument(
         "--json", default=None, help="Table 2 as JSON, and CSV (default: OUT/table2.json)"
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _command_line(command: str, args: argparse.Namespace) -> str:
+    """A command line that repeats `args` (every flag that is set), for the study's record."""
+    import shlex
+
+    words = ["hafmat", command]
+    for name, value in vars(args).items():
+        if name in ("command", "run") or value is None or value is False:
+            continue
+        words.append("--" + name.replace("_", "-"))
+        if value is not True:
+            words.append(str(value))
+    return shlex.join(words)
 
 
 def _ablate(args: argparse.Namespace) -> int:
-    from train import evaluate, experiments
+    from train import experiments
 
-    rows = experiments.ablate(
-        args.data, args.out, steps=args.steps, preset=args.preset, seed=args.seed,
-        progress=not args.no_progress,
+    options = {
+        field.name: getattr(args, field.name)
+        for field in dataclasses.fields(TrainConfig)
+        if hasattr(args, field.name) and field.name not in ("data", "out", "steps", "preset")
+    }
+    steps = None if args.epochs is not None else args.steps
+    study = experiments.ablate(
+        args.data, args.out, steps=steps, preset=args.preset,
+        seeds=experiments.parse_list(args.seeds, "--seeds", int),
+        names=experiments.parse_list(args.rows, "--rows"),
+        spread_rows=experiments.parse_list(args.seed_rows, "--seed-rows"),
+        progress=not args.no_progress, command=_command_line("ablate", args), **options,
     )  # fmt: skip
-    print(evaluate.format_table(rows, f"Table 2 ({args.preset}, {args.steps} steps)"))
+    print(experiments.format_study(study))
     json_path = args.json or f"{args.out}/table2.json"
-    print("wrote " + ", ".join(evaluate.write_results(json_path, rows)))
+    print("wrote " + ", ".join(experiments.write_study(json_path, study)))
     return 0
 
 
@@ -327,7 +393,9 @@ def _predict(args: argparse.Namespace) -> int:
     if args.refine and not args.estimate_light:
         raise InputError("--refine needs --estimate-light (it refines under the estimated light)")
     predict.check_output_folder(args.out, args.overwrite)  # refuse before the slow work
-    params, cfg, _ = experiments.load_model(args.checkpoint)
+    params, cfg, meta = experiments.load_model(args.checkpoint)
+    if predict.dino_is_random(cfg, meta):
+        experiments.print_warning(predict.DINO_RANDOM_AT_INFERENCE)
     image, mask = predict.photo_and_mask(args.image, args.mask, warn=experiments.print_warning)
     guidance_maps = predict.load_guidance(args.guidance, cfg, image.shape[:2])
     maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, args.resolution)

@@ -7,21 +7,24 @@ These glue the layers below (data, loop, evaluate, hafmat_jax.predict); the comm
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import json
 import pathlib
 import sys
 import time
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import numpy as np
-from tqdm import tqdm
 
 from hafmat_jax import config as config_lib
 from hafmat_jax import guidance, model, schema
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import lights_from_meta
 from hafmat_jax.schema import MAP_NAMES
+from hafmat_jax.weights import atomic_write
 from train import checkpoint, data, evaluate, loop
 from train.config import TrainConfig
 from train.loop import RunResult
@@ -90,12 +93,9 @@ def evaluate_model(
 
     with dataset:
         batches = dataset.batches(batch_size, seed=0, drop_last=False, prefetch=2, shard=(0, 1))
-        bar = tqdm(
-            batches, total=dataset.epoch_batches(batch_size, drop_last=False, shard=(0, 1)),
-            desc=f"eval {split}", unit="batch", disable=not progress, dynamic_ncols=True,
-        )  # fmt: skip
-        valid_batches = (_valid_only(batch) for batch in bar)
-        summary, _ = evaluate.evaluate(predict, valid_batches, lights)
+        with loop.Progress(len(dataset), f"eval {split}", "sample", progress) as bar:
+            valid_batches = (_valid_only(bar.advance(batch, _valid_count(batch))) for batch in batches)
+            summary, _ = evaluate.evaluate(predict, valid_batches, lights)
     return summary
 
 
@@ -123,11 +123,8 @@ def evaluate_priors(
     per_image = {method: [] for method in PRIOR_METHODS}
     with dataset:
         batches = dataset.batches(batch_size, seed=0, drop_last=False, prefetch=2, shard=(0, 1))
-        bar = tqdm(
-            batches, total=dataset.epoch_batches(batch_size, drop_last=False, shard=(0, 1)),
-            desc=f"priors {split}", unit="batch", disable=not progress, dynamic_ncols=True,
-        )  # fmt: skip
-        for batch in (_valid_only(batch) for batch in bar):
+        bar = loop.Progress(len(dataset), f"priors {split}", "sample", progress)
+        for batch in (_valid_only(bar.advance(batch, _valid_count(batch))) for batch in batches):
             for method, prefix in PRIOR_METHODS.items():
                 maps, scored = {}, []
                 for name in schema.MAP_NAMES:
@@ -139,6 +136,7 @@ def evaluate_priors(
                         maps[name] = np.zeros_like(np.asarray(batch[name]))
                 rows = evaluate.score_batch(maps, batch, lights, scored=scored)
                 per_image[method].extend(rows)
+        bar.close()
     return {method: evaluate.summarise(rows) for method, rows in per_image.items()}
 
 
@@ -154,6 +152,11 @@ def _refined(maps: dict, batch: dict, steps: int) -> dict:
         )
         rows.append(refined)
     return {name: np.stack([row[name] for row in rows]) for name in MAP_NAMES}
+
+
+def _valid_count(batch: dict) -> int:
+    """Real (non-padding) samples in a batch."""
+    return int(np.sum(np.asarray(batch.get("valid", np.ones(len(batch["mask"]), bool)), bool)))
 
 
 def _valid_only(batch: dict) -> dict:
@@ -176,53 +179,354 @@ def train_or_raise(config: TrainConfig) -> RunResult:
     return result
 
 
+# --- Table 2: the ablation study ------------------------------------------------------------------
+
+#: Every row `ablate` knows, in the paper's order, plus the extra "eq. 8 + residual" reading
+#: (issue 14). A row runs only when `hafmat_jax.config.ABLATIONS` has it (`available_rows`).
+STUDY_ROWS = ("full", "wo_guid", "wo_pguid", "wo_maffm", "wo_dino", "wo_hm", "wo_afhr",
+              "eq8_residual")  # fmt: skip
+ABLATION_LABELS["eq8_residual"] = "eq. 8 + residual"
+#: Rows trained with every `--seeds` seed by default (issue 14: their seed spread is reported).
+SPREAD_ROWS = ("full", "wo_guid")
+ROW_FILE = "row.json"
+"""A finished row's result inside its run folder: what makes `ablate` resumable."""
+NEEDS_DINO = "needs DinoV2 weights"
+
+
+class StudyRow(NamedTuple):
+    """One planned Table 2 run.
+
+    Attributes:
+        name: the ablation name ("full" for the unablated model).
+        label: the Table 2 row label.
+        seed: the training seed.
+        skip: why the row is not trained (None: it is).
+    """
+
+    name: str
+    label: str
+    seed: int
+    skip: str | None
+
+
+def available_rows() -> tuple[str, ...]:
+    """The study rows this build can train: STUDY_ROWS that `config.ABLATIONS` defines."""
+    return tuple(name for name in STUDY_ROWS if name in config_lib.ABLATIONS)
+
+
+def parse_list(text: str, flag: str, kind=str) -> tuple:
+    """A comma-separated flag value as a tuple (`kind` converts each item).
+
+    Raises:
+        InputError: an empty or unconvertible item, naming the flag.
+    """
+    items = tuple(item.strip() for item in str(text).split(","))
+    if not all(items):
+        raise InputError(f"{flag}: empty item in {text!r}")
+    try:
+        return tuple(kind(item) for item in items)
+    except ValueError:
+        raise InputError(f"{flag}: expected comma-separated {kind.__name__}s, got {text!r}") from None
+
+
+def plan_rows(
+    names: Sequence[str] | None = None,
+    seeds: Sequence[int] = (0,),
+    spread_rows: Sequence[str] = SPREAD_ROWS,
+    *,
+    base: TrainConfig,
+) -> list[StudyRow]:
+    """The study's runs: each row once with `seeds[0]`, the `spread_rows` with every seed.
+
+    A row is skipped (kept in the plan with its reason) when it cannot differ from Full: w/o
+    DinoV2 without `--dino` weights (DinoV2 is then absent or random), or any row whose model
+    config equals Full's; a row this build does not define (eq. 8 + residual needs
+    `ModelConfig.deep_residual`) is skipped too.
+
+    Args:
+        names: rows (STUDY_ROWS names); None: all of STUDY_ROWS. "full" is always planned first.
+        seeds: the seeds; `seeds[0]` is every row's.
+        spread_rows: rows that also run with `seeds[1:]`.
+        base: the shared TrainConfig (its ablation and seed are replaced per row).
+
+    Raises:
+        InputError: an unknown row name or no seed.
+    """
+    names = tuple(STUDY_ROWS if names is None else names)
+    unknown = [n for n in (*names, *spread_rows) if n not in STUDY_ROWS]
+    if unknown:
+        raise InputError(f"--rows: unknown row {unknown[0]!r} (valid: {', '.join(STUDY_ROWS)})")
+    if not seeds:
+        raise InputError("--seeds: give at least one seed")
+    names = ("full", *(n for n in STUDY_ROWS if n in names and n != "full"))
+    full_model = _model_config(base, "full")
+    rows = []
+    for name in names:
+        label = ABLATION_LABELS.get(name, name)
+        skip = None
+        if name not in config_lib.ABLATIONS:
+            skip = f"not in this build (hafmat_jax.config.ABLATIONS has no {name!r})"
+        elif name == "wo_dino" and base.dino is None:
+            skip = f"{NEEDS_DINO} (--dino): without them it equals Full or drops random features"
+        elif name != "full" and _model_config(base, name) == full_model:
+            skip = "identical to Full with these settings"
+        row_seeds = seeds if name in spread_rows else seeds[:1]
+        rows.extend(StudyRow(name, label, seed, skip) for seed in row_seeds)
+    return rows
+
+
+def _model_config(base: TrainConfig, name: str):
+    config = base.replace(ablation=None if name == "full" else name)
+    return dataclasses.replace(loop.model_config_for(config), name="")
+
+
+def row_dir(out_dir, name: str, seed: int) -> pathlib.Path:
+    """The run folder of one study row: OUT/<name>/seed<seed>."""
+    return pathlib.Path(out_dir) / name / f"seed{seed}"
+
+
+def _settings(config: TrainConfig) -> dict:
+    """The fields that define a row's result (not where it runs or how it reports)."""
+    skip = {"out", "resume", "progress", "log_every", "checkpoint_every", "keep", "devices",
+            "coordinator", "num_processes", "process_id"}  # fmt: skip
+    values = {}
+    for field in dataclasses.fields(config):
+        if field.name not in skip:
+            value = getattr(config, field.name)
+            values[field.name] = str(value) if isinstance(value, pathlib.Path) else value
+    return values
+
+
+def machine() -> dict:
+    """The machine a study ran on: host, CPU, JAX devices (recorded in table2.json)."""
+    import platform
+
+    devices = jax.devices()
+    return {
+        "host": platform.node(),
+        "cpu": platform.processor() or platform.machine(),
+        "platform": devices[0].platform,
+        "devices": f"{len(devices)} x {devices[0].device_kind}",
+        "jax": jax.__version__,
+    }
+
+
 def ablate(
     data_dir,
     out_dir,
     *,
-    steps: int,
+    steps: int | None = None,
     preset: str = "small",
-    seed: int = 0,
-    names: Sequence[str] = config_lib.ABLATIONS,
+    seeds: Sequence[int] = (0,),
+    names: Sequence[str] | None = None,
+    spread_rows: Sequence[str] = SPREAD_ROWS,
     progress: bool = True,
+    command: str | None = None,
     **train_options,
-) -> dict[str, dict[str, float]]:
-    """Train the full config and each ablation with the same seed, data and steps; Table 2 rows.
+) -> dict:
+    """Train Full and the ablations (same data, steps and settings) and score them: Table 2.
+
+    Resumable: a row whose OUT/<name>/seed<s>/row.json matches its settings is not retrained; a
+    row with a checkpoint but no result resumes from it. So a study cut off part-way continues
+    when the same command is run again.
 
     Args:
         data_dir: the dataset.
-        out_dir: one run folder per config is made inside (OUT/full, OUT/wo_guid, ...); a run
-            that already has a checkpoint is resumed.
-        steps: training steps per config.
+        out_dir: the study folder (one run folder per row and seed, see `row_dir`).
+        steps: training steps per row (None: the TrainConfig default length).
         preset: the model preset.
-        seed: the seed of every run.
-        names: the configs (hafmat_jax.config.ABLATIONS names; "full" is the unablated model).
-        progress: progress bars.
-        **train_options: any other TrainConfig field, the same for every run.
+        seeds: the seeds (`plan_rows`).
+        names: the rows (STUDY_ROWS names; None: all).
+        spread_rows: rows trained with every seed.
+        progress: progress reporting.
+        command: the command line, recorded in the result.
+        **train_options: any other TrainConfig field (not `ablation`, `seed`, `resume`), shared
+            by every row.
 
     Returns:
-        {Table 2 row label: Table 1 columns on the test split}.
+        The study: {"rows": [row dicts], "skipped": [...], "table": {label: mean columns},
+        "spread": {label: half-range columns}, "difference": {label: columns minus Full's},
+        "steps", "preset", "seeds", "machine", "command", "settings"}.
 
     Raises:
-        InputError: a bad setting (every run's TrainConfig is checked before the first trains).
+        InputError: a bad setting (every row's TrainConfig is checked before the first trains),
+            or a run that stopped early.
     """
     out_dir = pathlib.Path(out_dir)
-    configs = {}
-    for name in names:
-        run_dir = out_dir / name
-        configs[name] = TrainConfig(
-            data=data_dir, out=run_dir, preset=preset, steps=steps, seed=seed,
-            ablation=None if name == "full" else name, progress=progress,
-            resume=checkpoint.latest_checkpoint(run_dir) is not None, **train_options,
+    base = TrainConfig(
+        data=data_dir, out=out_dir, preset=preset, steps=steps, seed=seeds[0] if seeds else 0,
+        progress=progress, **train_options,
+    )  # fmt: skip
+    plan = plan_rows(names, seeds, spread_rows, base=base)
+    configs = {
+        row: base.replace(
+            out=row_dir(out_dir, row.name, row.seed), seed=row.seed,
+            ablation=None if row.name == "full" else row.name,
+            resume=checkpoint.latest_checkpoint(row_dir(out_dir, row.name, row.seed)) is not None,
         )  # fmt: skip
-    rows = {}
-    for name, config in configs.items():
-        label = ABLATION_LABELS.get(name, name)
-        print(f"[ablate] training {label} -> {config.out}", file=sys.stderr)
-        train_or_raise(config)
-        params, cfg, _ = load_model(config.out)
-        rows[label] = evaluate_model(params, cfg, data_dir, progress=progress)
-    return rows
+        for row in plan
+        if row.skip is None
+    }
+    _print_plan(plan, base)
+    results, skipped = [], []
+    with loop.notes_once():
+        for row in plan:
+            if row.skip is not None:
+                skipped.append({"name": row.name, "label": row.label, "reason": row.skip})
+                continue
+            results.append(_run_row(row, configs[row], data_dir, progress))
+    study = summarise_study(results, skipped)
+    study.update(
+        steps=steps, preset=preset, seeds=list(seeds), machine=machine(), command=command,
+        settings=_settings(base.replace(ablation=None)),
+    )  # fmt: skip
+    return study
+
+
+def _print_plan(plan: Sequence[StudyRow], base: TrainConfig) -> None:
+    length = f"{base.steps} steps" if base.steps else f"{base.epochs or 'paper'} epochs"
+    print(f"[ablate] {len(plan)} runs, preset {base.preset}, {length} each:", file=sys.stderr)
+    for row in plan:
+        state = f"skipped: {row.skip}" if row.skip else str(row_dir(base.out, row.name, row.seed))
+        print(f"[ablate]   {row.label:<18} seed {row.seed}  {state}", file=sys.stderr)
+
+
+def _run_row(row: StudyRow, config: TrainConfig, data_dir, progress: bool) -> dict:
+    """Train (or resume) one row and score it on the test split; reuse a finished result."""
+    result_path = config.out / ROW_FILE
+    settings = _settings(config)
+    if result_path.is_file():
+        done = json.loads(result_path.read_text())
+        if done.get("settings") == settings:
+            print(f"[ablate] {row.label} seed {row.seed}: finished earlier ({result_path})",
+                  file=sys.stderr)  # fmt: skip
+            return done
+    print(f"[ablate] training {row.label} seed {row.seed} -> {config.out}", file=sys.stderr)
+    timing_path = config.out / "ablate_timing.json"
+    timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"train_s": 0.0}
+    start = time.perf_counter()
+    try:
+        run = train_or_raise(config)
+    finally:  # a cut-off session still counts towards the row's wall time
+        timing["train_s"] += time.perf_counter() - start
+        if config.out.is_dir():
+            atomic_write(timing_path, json.dumps(timing))
+    start = time.perf_counter()
+    params, cfg, _ = load_model(config.out)
+    columns = evaluate_model(params, cfg, data_dir, progress=progress)
+    result = {
+        "name": row.name, "label": row.label, "seed": row.seed, "steps": run.step,
+        "train_wall_s": round(timing["train_s"], 1),
+        "eval_wall_s": round(time.perf_counter() - start, 1),
+        "run": str(config.out), "settings": settings, "columns": columns,
+    }  # fmt: skip
+    atomic_write(result_path, json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def summarise_study(results: Sequence[dict], skipped: Sequence[dict] = ()) -> dict:
+    """Table 2 from the per-row results: mean and half-range over seeds, difference to Full.
+
+    Returns:
+        {"rows": results with "difference" added, "skipped", "table": {label: mean columns},
+        "spread": {label: half-range columns} (rows with 2+ seeds), "difference": {label: mean
+        minus Full's mean}}.
+    """
+    by_label: dict[str, list[dict]] = {}
+    for result in results:
+        by_label.setdefault(result["label"], []).append(result["columns"])
+    table, spread = {}, {}
+    for label, runs in by_label.items():
+        columns = [c for c in evaluate.COLUMNS if all(c in run for run in runs)]
+        table[label] = {c: float(np.mean([run[c] for run in runs])) for c in columns}
+        if len(runs) > 1:
+            spread[label] = {
+                c: float((max(r[c] for r in runs) - min(r[c] for r in runs)) / 2) for c in columns
+            }
+    full = table.get(ABLATION_LABELS["full"])
+    difference = {}
+    if full is not None:
+        for label, row in table.items():
+            difference[label] = {c: row[c] - full[c] for c in row if c in full}
+    rows = []
+    for result in results:
+        own = result["columns"]
+        diff = {c: own[c] - full[c] for c in own if full and c in full} if full else {}
+        rows.append({**result, "difference": diff})
+    return {"rows": rows, "skipped": list(skipped), "table": table, "spread": spread,
+            "difference": difference}  # fmt: skip
+
+
+def format_study(study: dict) -> str:
+    """Table 2 as text: mean columns (± half-range over seeds in a second block), the difference
+    to Full, the skipped rows and their reasons."""
+    title = f"Table 2 ({study.get('preset')}, {study.get('steps')} steps)"
+    parts = [evaluate.format_table(study["table"], title)]
+    if study["spread"]:
+        parts.append(evaluate.format_table(study["spread"], "seed spread (± half-range, dB)"))
+    if study["difference"]:
+        parts.append(evaluate.format_table(study["difference"], "difference to Full (dB)"))
+    parts.extend(f"skipped {s['label']}: {s['reason']}" for s in study["skipped"])
+    return "\n\n".join(parts)
+
+
+def write_study(path, study: dict) -> list[str]:
+    """The study as JSON at `path` (atomic) and its mean table as CSV beside it."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    csv_path = evaluate.write_results(path, study["table"])[1]
+    atomic_write(path, json.dumps({"columns": list(evaluate.COLUMNS), **study}, indent=2) + "\n")
+    return [str(path), csv_path]
+
+
+# --- the convergence rule ------------------------------------------------------------------------
+
+CONVERGENCE_DB = 0.2
+CONVERGENCE_FRACTION = 0.25
+
+
+def convergence(metrics_path, tolerance_db: float = CONVERGENCE_DB,
+                fraction: float = CONVERGENCE_FRACTION) -> dict:  # fmt: skip
+    """The study's convergence rule on one run's held-out PSNRs (RUN/metrics.jsonl "eval" lines).
+
+    The run has converged when its held-out Total (or, when only map PSNRs are logged, the
+    material mean "psnr_material") moved by less than `tolerance_db` over the last `fraction` of
+    its steps: max - min over the evaluations at or after step (1 - fraction) x last step, plus
+    the last evaluation before that point (the value the window starts from).
+
+    Returns:
+        {"converged": bool, "moved_db": float | None, "key": str | None, "window": [first, last]
+        step, "evaluations": count in the window, "reason": why undecided (or None)}.
+
+    Raises:
+        InputError: the file is missing.
+    """
+    path = pathlib.Path(metrics_path)
+    if path.is_dir():
+        path = path / loop.METRICS_FILE
+    if not path.is_file():
+        raise InputError(f"{path}: no such metrics file")
+    evals = []
+    for line in path.read_text().splitlines():
+        record = json.loads(line) if line.strip() else {}
+        if "eval" in record and record["eval"]:
+            evals.append((int(record["step"]), record["eval"]))
+    undecided = {"converged": False, "moved_db": None, "key": None, "window": None,
+                 "evaluations": len(evals)}  # fmt: skip
+    if not evals:
+        return {**undecided, "reason": "no held-out evaluation logged (--eval-every)"}
+    key = "Total" if "Total" in evals[-1][1] else "psnr_material"
+    series = [(s, e[key]) for s, e in evals if key in e]
+    last_step = series[-1][0]
+    boundary = (1 - fraction) * last_step
+    before = [p for p in series if p[0] < boundary]
+    window = before[-1:] + [p for p in series if p[0] >= boundary]
+    if len(window) < 2:
+        return {**undecided, "key": key, "reason": "fewer than 2 evaluations in the last quarter"}
+    values = [v for _, v in window]
+    moved = float(max(values) - min(values))
+    return {"converged": moved < tolerance_db, "moved_db": moved, "key": key,
+            "window": [window[0][0], window[-1][0]], "evaluations": len(window), "reason": None}
 
 
 def print_warning(message: str) -> None:

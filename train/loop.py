@@ -15,6 +15,7 @@ saves and stops (exit code 130).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -29,6 +30,102 @@ from train import checkpoint as ckpt
 from train.config import PAPER_EPOCHS, TrainConfig, flag
 
 METRICS_FILE = "metrics.jsonl"
+
+#: When set (inside `notes_once`), the notes and summary lines already printed: each is shown once.
+_shown: set[str] | None = None
+
+
+@contextlib.contextmanager
+def notes_once():
+    """Within this block, every note, warning and summary line of `run` is printed only once
+    (`hafmat ablate` trains many configs on the same data: the shared lines appear once)."""
+    global _shown
+    previous, _shown = _shown, set()
+    try:
+        yield
+    finally:
+        _shown = previous
+
+
+def say(line: str) -> None:
+    """Print one line for the user on stderr, once per `notes_once` block."""
+    if _shown is not None:
+        if line in _shown:
+            return
+        _shown.add(line)
+    print(line, file=sys.stderr, flush=True)
+
+
+DINO_RANDOM = (
+    "DinoV2 runs with random weights (no --dino): its bottleneck features are a frozen random "
+    "network's, not DinoV2's (convert real ones with hafmat convert-dinov2)"
+)
+"""The warning whenever a DinoV2 branch runs without pretrained weights (train, ablate, predict)."""
+
+
+class Progress:
+    """Progress of a loop: a tqdm bar on a terminal, else a plain line every `every` units.
+
+    A log file (stderr not a terminal) thus gets whole lines, never `\\r` frames. Disabled
+    (`--no-progress`), it prints nothing; the commands print their own final line.
+
+    Args:
+        total: units expected.
+        desc: what is counted (printed first on each line).
+        unit: the unit's name ("step", "sample").
+        enabled: report at all.
+        every: units between plain lines (default: a 20th of `total`).
+        initial: units already done (a resumed run).
+    """
+
+    def __init__(self, total: int, desc: str, unit: str, enabled: bool = True, every=None,
+                 initial: int = 0):  # fmt: skip
+        self.total, self.desc, self.unit, self.enabled = total, desc, unit, enabled
+        self.every = max(1, every or -(-total // 20))
+        self.done, self.postfix, self._printed = initial, "", initial
+        self._bar = None
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, initial=initial, desc=desc, unit=unit,
+                             dynamic_ncols=True)  # fmt: skip
+
+    def update(self, count: int = 1, **postfix) -> None:
+        """Count `count` more units; `postfix` values are shown beside the count."""
+        self.done += count
+        if postfix:
+            self.postfix = "  ".join(f"{k} {v}" for k, v in postfix.items())
+        if self._bar is not None:
+            self._bar.update(count)
+            if postfix:
+                self._bar.set_postfix(postfix)
+        elif self.enabled and (self.done - self._printed >= self.every or self.done >= self.total):
+            self._line()
+
+    def advance(self, item, count: int = 1):
+        """`update(count)`, returning `item` (to count inside a generator expression)."""
+        self.update(count)
+        return item
+
+    def _line(self) -> None:
+        self._printed = self.done
+        tail = f"  {self.postfix}" if self.postfix else ""
+        print(f"{self.desc}: {self.done}/{self.total} {self.unit}s{tail}", file=sys.stderr,
+              flush=True)  # fmt: skip
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+        elif self.enabled and self._printed != self.done:
+            self._line()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
 
 EXIT_DONE = 0
 EXIT_NONFINITE_LOSS = 1
@@ -171,6 +268,7 @@ def init_or_resume(config: TrainConfig) -> Session:
     vgg_params = vgg.load_file(config.vgg) if config.vgg else None
     if vgg_params is None:
         notes.append("no --vgg weights: the VGG term of L_relit (eq. 11) is off")
+    dino_random = cfg.use_dino and config.dino is None and config.init is None
     step_config = step.StepConfig(
         model=cfg,
         loss=losses.LossConfig(
@@ -215,10 +313,48 @@ def init_or_resume(config: TrainConfig) -> Session:
         is_main=is_main,
     )
     session.state = _initial_state(session, vgg_params)
-    if is_main:
+    if is_main:  # only now: nothing is said about a run that fails to set up
+        for line in summary_lines(session, vgg_params is not None, dino_random):
+            say(line)
         for note in notes:
-            print(f"note: {note}", file=sys.stderr)
+            say(f"note: {note}")
+        if dino_random:
+            say(f"warning: {DINO_RANDOM}")
     return session
+
+
+def summary_lines(session: Session, vgg_on: bool, dino_random: bool) -> list[str]:
+    """The start-of-run summary (issue 17): data, model, devices and batch, length, what is off."""
+    import jax
+    import numpy as np
+
+    config, cfg = session.config, session.model_config
+    splits = session.train_set.meta.get("splits", {})
+    counts = [f"train {len(session.train_set)} samples ({len(splits.get('train', ()))} subjects)"]
+    if session.test_set is not None:
+        counts.append(f"test {len(session.test_set)} samples")
+    else:  # not evaluating: the held-out split is not opened, only its subjects are counted
+        counts += [f"{n} {len(v)} subjects" for n, v in splits.items() if n != "train"]
+    resolution = session.train_set.resolution
+    trainable = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(
+        session.state.params))  # fmt: skip
+    ablation = config.ablation or "none (full model)"
+    dino = "off" if not cfg.use_dino else ("random, frozen" if dino_random else "pretrained, frozen")
+    kind = session.mesh.devices.flat[0].device_kind
+    off = [] if vgg_on else ["VGG term (no --vgg)"]
+    if dino_random:
+        off.append("pretrained DinoV2 (random weights, no --dino)")
+    epochs = session.total_steps / session.steps_per_epoch
+    return [
+        f"data: {config.data} ({', '.join(counts)}; {resolution}x{resolution})",
+        f"model: preset {config.preset}, ablation {ablation}; {trainable:,} trainable parameters; "
+        f"DinoV2 {dino}",
+        f"devices: {session.mesh.devices.size} x {kind}, {config.batch_per_device} per device: "
+        f"global batch {session.global_batch}",
+        f"length: {session.total_steps} steps = {epochs:.3g} epochs of "
+        f"{session.steps_per_epoch} steps",
+        "off: " + (", ".join(off) if off else "nothing"),
+    ]
 
 
 def _initial_state(session: Session, vgg_params):
@@ -429,7 +565,6 @@ def train_steps(session: Session) -> RunResult:
     """
     import jax
     import numpy as np
-    from tqdm import tqdm
 
     from train import data, step
 
@@ -456,13 +591,10 @@ def train_steps(session: Session) -> RunResult:
         start % session.steps_per_epoch,
         shard=session.shard,
     )
-    bar = tqdm(
-        total=session.total_steps,
-        initial=start,
-        unit="step",
-        disable=not config.progress or not session.is_main,
-        dynamic_ncols=True,
-    )
+    bar = Progress(
+        session.total_steps, "train", "step", config.progress and session.is_main,
+        every=max(config.log_every, -(-session.total_steps // 100)), initial=start,
+    )  # fmt: skip
     current = start
     last_saved = start if ckpt.latest_checkpoint(run_dir) is not None else None
     window_start, window_steps = time.perf_counter(), 0
@@ -486,8 +618,7 @@ def train_steps(session: Session) -> RunResult:
                     return result(current, EXIT_NONFINITE_LOSS)
                 elapsed = time.perf_counter() - window_start
                 images_per_s = window_steps * session.global_batch / max(elapsed, 1e-9)
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss:.4f}", img_s=f"{images_per_s:.2f}")
+                bar.update(1, loss=f"{loss:.4f}", img_s=f"{images_per_s:.2f}")
                 if current % config.log_every == 0 or current == session.total_steps:
                     metrics_record = {
                         k: float(np.asarray(ckpt.to_host(v))) for k, v in metrics.items()

@@ -1,0 +1,182 @@
+"""`hafmat ablate` end to end on a tiny dataset (with the resume of a cut-off study), Fig. 5 on its
+Full checkpoint, and the start summary / plain progress lines of `hafmat train` in a log."""
+
+import json
+
+import numpy as np
+import pytest
+
+from train import cli, experiments, fig5
+from train.experiments import row_dir
+
+COMMON = [
+    "--preset", "tiny", "--devices", "1", "--batch-per-device", "2", "--relit-lights", "4",
+    "--vgg-lights", "2", "--eval-every", "0", "--log-every", "1", "--steps", "2",
+]  # fmt: skip
+
+
+def _ablate(data, out, *extra):
+    return cli.main(["ablate", "--data", str(data), "--out", str(out), *COMMON, *extra])
+
+
+def _mtimes(run):
+    return sorted((p.name, p.stat().st_mtime_ns) for p in run.rglob("*") if p.is_file())
+
+
+@pytest.fixture(scope="module")
+def study(synth_dataset, tmp_path_factory):
+    """A cut-off study: Full finished, w/o HM stopped at step 1; then the full command again."""
+    out = tmp_path_factory.mktemp("study")
+    logs = {}
+    import contextlib
+    import io
+
+    def run(name, argv):
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            code = cli.main(argv)
+        logs[name] = err.getvalue()
+        assert code == 0, logs[name]
+
+    base = ["--data", str(synth_dataset), "--out", str(out)]
+    run("first", ["ablate", *base, *COMMON, "--rows", "full", "--no-progress"])
+    full = row_dir(out, "full", 0)
+    logs["full_files"] = _mtimes(full)
+    # w/o HM cut off after one of its two steps: its run folder has a step-1 checkpoint only.
+    half = row_dir(out, "wo_hm", 0)
+    run("half", ["train", "--data", str(synth_dataset), "--out", str(half), *COMMON[:-1], "1",
+                 "--ablation", "wo_hm", "--no-progress"])  # fmt: skip
+    run("again", ["ablate", *base, *COMMON, "--rows", "full,wo_hm,wo_dino"])
+    return out, logs
+
+
+@pytest.mark.slow
+def test_a_cut_off_study_continues_with_the_same_command(study):
+    out, logs = study
+    full = row_dir(out, "full", 0)
+    assert _mtimes(full) == logs["full_files"]  # the finished row was not retrained
+    assert "finished earlier" in logs["again"]
+    assert "resuming from" in logs["again"] and "(step 1)" in logs["again"]
+    table = json.loads((out / "table2.json").read_text())
+    labels = [row["label"] for row in table["rows"]]
+    assert labels == ["HAFMat (full)", "w/o HM"]
+    for row in table["rows"]:
+        assert row["seed"] == 0 and row["steps"] == 2 and row["train_wall_s"] > 0
+        assert set(row["difference"]) <= set(row["columns"])
+    assert all(v == 0 for v in table["rows"][0]["difference"].values())
+    hm = table["rows"][1]
+    assert hm["difference"]["Total"] == pytest.approx(
+        hm["columns"]["Total"] - table["rows"][0]["columns"]["Total"]
+    )
+    skipped = {s["name"]: s["reason"] for s in table["skipped"]}
+    assert "needs DinoV2 weights" in skipped["wo_dino"]
+    assert table["machine"]["platform"] == "cpu" and "--rows" in table["command"]
+    # The tiny preset has a (random) DinoV2: warned once per study, not once per row.
+    assert logs["again"].count("DinoV2 runs with random weights") == 1
+    assert logs["again"].count("data: ") == 1
+    # Running it once more trains nothing.
+    assert (out / "table2.csv").is_file()
+
+
+@pytest.mark.slow
+def test_non_terminal_logs_get_plain_progress_lines_and_a_summary(study):
+    _, logs = study
+    log = logs["again"]
+    assert "\r" not in log
+    assert "train: 2/2 steps" in log and "eval test:" in log
+    for part in ("data: ", "model: preset tiny", "trainable parameters", "global batch 2",
+                 "length: 2 steps", "off: VGG term"):  # fmt: skip
+        assert part in log, part
+    # --no-progress: no progress lines, the rows still say what happened.
+    assert "train: " not in logs["first"] and "\r" not in logs["first"]
+
+
+@pytest.mark.slow
+def test_fig5_weights_figure_and_claims_on_the_trained_full_model(study, synth_dataset, tmp_path):
+    out, _ = study
+    result = fig5.run(row_dir(out, "full", 0), synth_dataset, tmp_path, views=2)
+    keys = {f"{d}/{s}" for d in fig5.DECODERS for s in fig5.STAGES}
+    assert set(result["mean_w_g"]) == keys
+    assert all(0.0 <= v <= 1.0 for v in result["mean_w_g"].values())
+    assert set(result["change"]) == set(fig5.COMPONENT_GROUPS)
+    assert [c["claim"] for c in result["claims"]] == [c[0] for c in fig5.PAPER_CLAIMS]
+    assert all(isinstance(c["agrees"], bool) for c in result["claims"])
+    written = json.loads((tmp_path / "fig5.json").read_text())
+    assert written["views"] == 2 and written["step"] == 2
+    from hafmat_jax import io
+
+    sheet = io.read_image(tmp_path / "fig5.png")
+    assert sheet.shape[0] > 2 * 128 and sheet.shape[1] > 8 * 128
+
+
+def test_zeroing_a_component_equals_feeding_zeros_to_the_guidance_branch():
+    import jax
+
+    from hafmat_jax import config, guidance, model
+
+    cfg = config.preset("tiny", with_dino=False)
+    params = model.init_params(jax.random.key(1), cfg)
+    rng = np.random.default_rng(0)
+    inputs = {"image": rng.random((1, 128, 128, 3), np.float32),
+              "mask": np.ones((1, 128, 128, 1), np.float32)}  # fmt: skip
+    for name in guidance.components_for(cfg):
+        if name != "image":
+            channels = guidance.COMPONENTS[name]
+            inputs[name] = rng.random((1, 128, 128, channels), np.float32)
+    zeroed = model.apply(fig5.zero_components(params, cfg, ("pnor",)), inputs, cfg)
+    fed = model.apply(params, {**inputs, "pnor": np.zeros_like(inputs["pnor"])}, cfg)
+    for key in zeroed.fusion_weights:
+        np.testing.assert_allclose(zeroed.fusion_weights[key], fed.fusion_weights[key], atol=1e-6)
+
+
+def test_rows_plan_seeds_and_skips(tmp_path):
+    base = experiments.TrainConfig(data=tmp_path, out=tmp_path, preset="small")
+    plan = experiments.plan_rows(None, (0, 1), base=base)
+    seeds = {}
+    for row in plan:
+        seeds.setdefault(row.name, []).append(row.seed)
+    assert seeds["full"] == [0, 1] and seeds["wo_guid"] == [0, 1] and seeds["wo_hm"] == [0]
+    skips = {row.name: row.skip for row in plan}
+    assert "needs DinoV2 weights" in skips["wo_dino"]
+    assert skips["full"] is None and skips["wo_maffm"] is None
+    # The eq. 8 + residual row runs exactly when the model config defines it.
+    from hafmat_jax import config
+
+    if "eq8_residual" in config.ABLATIONS:
+        assert skips["eq8_residual"] is None
+    else:
+        assert "not in this build" in skips["eq8_residual"]
+    with pytest.raises(experiments.InputError, match="--rows"):
+        experiments.plan_rows(("full", "nope"), (0,), base=base)
+
+
+def test_summarise_study_gives_mean_half_range_and_difference():
+    def result(label, seed, total):
+        return {"label": label, "seed": seed, "columns": {"Total": total, "N": total - 1}}
+
+    study = experiments.summarise_study(
+        [result("HAFMat (full)", 0, 27.0), result("HAFMat (full)", 1, 28.0),
+         result("w/o Guid", 0, 25.0)]  # fmt: skip
+    )
+    assert study["table"]["HAFMat (full)"]["Total"] == 27.5
+    assert study["spread"]["HAFMat (full)"]["Total"] == 0.5 and "w/o Guid" not in study["spread"]
+    assert study["difference"]["w/o Guid"]["Total"] == -2.5
+    assert study["rows"][2]["difference"]["N"] == -2.5
+
+
+def test_convergence_rule(tmp_path):
+    def write(values, key="psnr_material"):
+        lines = [json.dumps({"step": 100 * (i + 1), "eval": {key: v}}) for i, v in enumerate(values)]
+        lines.insert(1, json.dumps({"step": 150, "loss": 1.0}))
+        (tmp_path / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+        return experiments.convergence(tmp_path)
+
+    # 8 evaluations; the last quarter is steps >= 600 plus the one before (500).
+    flat = write([20, 22, 23, 23.5, 24.0, 24.05, 24.1, 24.12])
+    assert flat["converged"] and flat["moved_db"] == pytest.approx(0.12)
+    assert flat["window"] == [500, 800] and flat["key"] == "psnr_material"
+    rising = write([20, 21, 22, 23, 24, 25, 26, 27], key="Total")
+    assert not rising["converged"] and rising["moved_db"] == pytest.approx(3.0)
+    assert rising["key"] == "Total"
+    (tmp_path / "metrics.jsonl").write_text(json.dumps({"step": 1, "loss": 1.0}) + "\n")
+    assert experiments.convergence(tmp_path)["reason"].startswith("no held-out")
