@@ -180,3 +180,72 @@ def test_convergence_rule(tmp_path):
     assert rising["key"] == "Total"
     (tmp_path / "metrics.jsonl").write_text(json.dumps({"step": 1, "loss": 1.0}) + "\n")
     assert experiments.convergence(tmp_path)["reason"].startswith("no held-out")
+
+
+def test_results_page_is_built_from_the_json(tmp_path):
+    from train import evaluate, results
+
+    columns = {c: 20.0 + i for i, c in enumerate(evaluate.COLUMNS)}
+
+    def result(name, label, seed, shift):
+        return {"name": name, "label": label, "seed": seed, "steps": 10, "train_wall_s": 60.0,
+                "eval_wall_s": 5.0, "columns": {c: v + shift for c, v in columns.items()},
+                "convergence": {"converged": True, "moved_db": 0.1, "key": "Total"}}  # fmt: skip
+
+    study = experiments.summarise_study(
+        [result("full", "HAFMat (full)", 0, 0.0), result("full", "HAFMat (full)", 1, 0.2),
+         result("wo_guid", "w/o Guid", 0, -1.0)],
+        [{"name": "wo_dino", "label": "w/o DinoV2", "reason": "needs DinoV2 weights (--dino)"}],
+    )  # fmt: skip
+    study.update(steps=10, preset="tiny", seeds=[0, 1], machine={"platform": "cpu"},
+                 command="hafmat ablate --data D --out S", settings={"lr": 1e-4})  # fmt: skip
+    experiments.write_study(tmp_path / "table2.json", study)
+    evaluate.write_results(tmp_path / "table1.json", {"HM": columns, "HAFMat small": columns})
+    mean = {f"{d}/{s}": 0.5 for d in fig5.DECODERS for s in fig5.STAGES}
+    change = {"P-Nor": {**{k: 0.0 for k in mean}, "normal/shallow": 0.1}}
+    (tmp_path / "fig5.json").write_text(json.dumps({
+        "mean_w_g": mean, "change": change, "claims": fig5.check_claims(mean, change),
+        "views": 2, "split": "test", "step": 10, "figure": "fig5.png"}))  # fmt: skip
+    page = results.build(tmp_path)
+    assert "20.10 ± 0.10" in page  # Full's N: mean of 20.0 and 20.2, half-range 0.1
+    assert "| w/o Guid | -1.10 / -0.80 |" in page  # N: ours 19.0 - 20.1, the paper's 21.7 - 22.5
+    assert "21.70" in page and "27.70" in page  # the paper's rows
+    assert "needs DinoV2 weights" in page and "hafmat ablate --data D --out S" in page
+    assert "HM (paper)" in page and "HAFMat small (paper)" in page
+    assert "P-Nor: the normal decoder weights it more" in page
+    assert "per-component reading agrees" in page
+    out = tmp_path / "results.md"
+    assert results.main(["--results", str(tmp_path), "--out", str(out)]) == 0
+    assert out.read_text() == page + "\n"
+
+
+def test_ablate_builds_every_row_config_before_training(tmp_path, monkeypatch):
+    from train import loop
+
+    configs = []
+
+    def fake_run(config):
+        configs.append(config)
+        config.out.mkdir(parents=True, exist_ok=True)
+        return loop.RunResult(config.out, config.steps, None, {}, {}, 0)
+
+    monkeypatch.setattr(loop, "run", fake_run)
+    monkeypatch.setattr(experiments, "load_model", lambda path: ({}, None, {}))
+    monkeypatch.setattr(experiments, "evaluate_model", lambda *a, **k: {"Total": 1.0})
+    study = experiments.ablate(
+        tmp_path / "data", tmp_path / "out", steps=3, preset="tiny", seeds=(5, 6),
+        names=("wo_hm", "full"), progress=False, relit_lights=4, vgg_lights=2, lr=3e-4,
+    )  # fmt: skip
+    assert [(c.out.parent.name, c.out.name, c.ablation, c.seed) for c in configs] == [
+        ("full", "seed5", None, 5), ("full", "seed6", None, 6), ("wo_hm", "seed5", "wo_hm", 5)]
+    assert all(c.relit_lights == 4 and c.lr == 3e-4 and c.steps == 3 for c in configs)
+    assert study["spread"]["HAFMat (full)"]["Total"] == 0.0
+    # A second run reuses every finished row; a bad option is refused before anything trains.
+    configs.clear()
+    experiments.ablate(tmp_path / "data", tmp_path / "out", steps=3, preset="tiny", seeds=(5, 6),
+                       names=("wo_hm", "full"), progress=False, relit_lights=4, vgg_lights=2,
+                       lr=3e-4)  # fmt: skip
+    assert configs == []
+    with pytest.raises(experiments.InputError, match="--keep"):
+        experiments.ablate(tmp_path / "data", tmp_path / "o2", steps=3, names=("full",), keep=0)
+    assert configs == []

@@ -344,33 +344,3 @@ def test_the_readme_training_example_runs_as_written(synth_dataset, tmp_path, mo
     assert result.checkpoint == pathlib.Path("runs/api/checkpoints/step_00000002")
     assert (tmp_path / result.checkpoint / "params.safetensors").is_file()
     assert str(result.step) in capsys.readouterr().out
-
-
-def test_ablate_trains_every_config_through_train_run(tmp_path, monkeypatch, capsys):
-    from train import experiments
-
-    configs = []
-
-    def fake_run(config):
-        configs.append(config)
-        return loop.RunResult(config.out, config.steps, None, {}, {}, 0)
-
-    monkeypatch.setattr(loop, "run", fake_run)
-    monkeypatch.setattr(experiments, "load_model", lambda path: ({}, None, {}))
-    monkeypatch.setattr(experiments, "evaluate_model", lambda *a, **k: {"psnr": 1.0})
-    names = ("full", "wo_hm")
-    rows = experiments.ablate(
-        tmp_path / "data", tmp_path / "out", steps=3, preset="tiny", seed=5, names=names,
-        progress=False, relit_lights=4,
-    )  # fmt: skip
-    assert list(rows) == ["HAFMat (full)", "w/o HM"]
-    assert [(c.out.name, c.ablation, c.steps, c.seed, c.preset) for c in configs] == [
-        ("full", None, 3, 5, "tiny"),
-        ("wo_hm", "wo_hm", 3, 5, "tiny"),
-    ]
-    assert all(c.relit_lights == 4 and not c.progress and not c.resume for c in configs)
-    # A bad option is refused before the first config trains.
-    configs.clear()
-    with pytest.raises(InputError, match="--keep"):
-        experiments.ablate(tmp_path / "data", tmp_path / "o2", steps=3, names=names, keep=0)
-    assert configs == []

@@ -419,6 +419,9 @@ def _run_row(row: StudyRow, config: TrainConfig, data_dir, progress: bool) -> di
         "train_wall_s": round(timing["train_s"], 1),
         "eval_wall_s": round(time.perf_counter() - start, 1),
         "run": str(config.out), "settings": settings, "columns": columns,
+        "convergence": (
+            convergence(config.out) if (config.out / loop.METRICS_FILE).is_file() else None
+        ),
     }  # fmt: skip
     atomic_write(result_path, json.dumps(result, indent=2) + "\n")
     return result
