@@ -10,9 +10,23 @@ from train import cli, experiments, fig5
 from train.experiments import row_dir
 
 COMMON = [
-    "--preset", "tiny", "--devices", "1", "--batch-per-device", "2", "--relit-lights", "4",
-    "--vgg-lights", "2", "--eval-every", "0", "--log-every", "1", "--steps", "2",
-]  # fmt: skip
+    "--preset",
+    "tiny",
+    "--devices",
+    "1",
+    "--batch-per-device",
+    "2",
+    "--relit-lights",
+    "4",
+    "--vgg-lights",
+    "2",
+    "--eval-every",
+    "0",
+    "--log-every",
+    "1",
+    "--steps",
+    "2",
+]
 
 
 def _ablate(data, out, *extra):
@@ -44,8 +58,21 @@ def study(synth_dataset, tmp_path_factory):
     logs["full_files"] = _mtimes(full)
     # w/o HM cut off after one of its two steps: its run folder has a step-1 checkpoint only.
     half = row_dir(out, "wo_hm", 0)
-    run("half", ["train", "--data", str(synth_dataset), "--out", str(half), *COMMON[:-1], "1",
-                 "--ablation", "wo_hm", "--no-progress"])  # fmt: skip
+    run(
+        "half",
+        [
+            "train",
+            "--data",
+            str(synth_dataset),
+            "--out",
+            str(half),
+            *COMMON[:-1],
+            "1",
+            "--ablation",
+            "wo_hm",
+            "--no-progress",
+        ],
+    )
     run("again", ["ablate", *base, *COMMON, "--rows", "full,wo_hm,wo_dino"])
     return out, logs
 
@@ -84,8 +111,14 @@ def test_non_terminal_logs_get_plain_progress_lines_and_a_summary(study):
     log = logs["again"]
     assert "\r" not in log
     assert "train: 2/2 steps" in log and "eval test:" in log
-    for part in ("data: ", "model: preset tiny", "trainable parameters", "global batch 2",
-                 "length: 2 steps", "off: VGG term"):  # fmt: skip
+    for part in (
+        "data: ",
+        "model: preset tiny",
+        "trainable parameters",
+        "global batch 2",
+        "length: 2 steps",
+        "off: VGG term",
+    ):
         assert part in log, part
     # --no-progress: no progress lines, the rows still say what happened.
     assert "train: " not in logs["first"] and "\r" not in logs["first"]
@@ -117,8 +150,10 @@ def test_zeroing_a_component_equals_feeding_zeros_to_the_guidance_branch():
     cfg = config.preset("tiny", with_dino=False)
     params = model.init_params(jax.random.key(1), cfg)
     rng = np.random.default_rng(0)
-    inputs = {"image": rng.random((1, 128, 128, 3), np.float32),
-              "mask": np.ones((1, 128, 128, 1), np.float32)}  # fmt: skip
+    inputs = {
+        "image": rng.random((1, 128, 128, 3), np.float32),
+        "mask": np.ones((1, 128, 128, 1), np.float32),
+    }
     for name in guidance.components_for(cfg):
         if name != "image":
             channels = guidance.COMPONENTS[name]
@@ -155,8 +190,11 @@ def test_summarise_study_gives_mean_half_range_and_difference():
         return {"label": label, "seed": seed, "columns": {"Total": total, "N": total - 1}}
 
     study = experiments.summarise_study(
-        [result("HAFMat (full)", 0, 27.0), result("HAFMat (full)", 1, 28.0),
-         result("w/o Guid", 0, 25.0)]  # fmt: skip
+        [
+            result("HAFMat (full)", 0, 27.0),
+            result("HAFMat (full)", 1, 28.0),
+            result("w/o Guid", 0, 25.0),
+        ]
     )
     assert study["table"]["HAFMat (full)"]["Total"] == 27.5
     assert study["spread"]["HAFMat (full)"]["Total"] == 0.5 and "w/o Guid" not in study["spread"]
@@ -166,7 +204,9 @@ def test_summarise_study_gives_mean_half_range_and_difference():
 
 def test_convergence_rule(tmp_path):
     def write(values, key="psnr_material"):
-        lines = [json.dumps({"step": 100 * (i + 1), "eval": {key: v}}) for i, v in enumerate(values)]
+        lines = [
+            json.dumps({"step": 100 * (i + 1), "eval": {key: v}}) for i, v in enumerate(values)
+        ]
         lines.insert(1, json.dumps({"step": 150, "loss": 1.0}))
         (tmp_path / "metrics.jsonl").write_text("\n".join(lines) + "\n")
         return experiments.convergence(tmp_path)
@@ -188,24 +228,50 @@ def test_results_page_is_built_from_the_json(tmp_path):
     columns = {c: 20.0 + i for i, c in enumerate(evaluate.COLUMNS)}
 
     def result(name, label, seed, shift):
-        return {"name": name, "label": label, "seed": seed, "steps": 10, "train_wall_s": 60.0,
-                "eval_wall_s": 5.0, "columns": {c: v + shift for c, v in columns.items()},
-                "convergence": {"converged": True, "moved_db": 0.1, "key": "Total"}}  # fmt: skip
+        return {
+            "name": name,
+            "label": label,
+            "seed": seed,
+            "steps": 10,
+            "train_wall_s": 60.0,
+            "eval_wall_s": 5.0,
+            "columns": {c: v + shift for c, v in columns.items()},
+            "convergence": {"converged": True, "moved_db": 0.1, "key": "Total"},
+        }
 
     study = experiments.summarise_study(
-        [result("full", "HAFMat (full)", 0, 0.0), result("full", "HAFMat (full)", 1, 0.2),
-         result("wo_guid", "w/o Guid", 0, -1.0)],
+        [
+            result("full", "HAFMat (full)", 0, 0.0),
+            result("full", "HAFMat (full)", 1, 0.2),
+            result("wo_guid", "w/o Guid", 0, -1.0),
+        ],
         [{"name": "wo_dino", "label": "w/o DinoV2", "reason": "needs DinoV2 weights (--dino)"}],
-    )  # fmt: skip
-    study.update(steps=10, preset="tiny", seeds=[0, 1], machine={"platform": "cpu"},
-                 command="hafmat ablate --data D --out S", settings={"lr": 1e-4})  # fmt: skip
+    )
+    study.update(
+        steps=10,
+        preset="tiny",
+        seeds=[0, 1],
+        machine={"platform": "cpu"},
+        command="hafmat ablate --data D --out S",
+        settings={"lr": 1e-4},
+    )
     experiments.write_study(tmp_path / "table2.json", study)
     evaluate.write_results(tmp_path / "table1.json", {"HM": columns, "HAFMat small": columns})
     mean = {f"{d}/{s}": 0.5 for d in fig5.DECODERS for s in fig5.STAGES}
     change = {"P-Nor": {**{k: 0.0 for k in mean}, "normal/shallow": 0.1}}
-    (tmp_path / "fig5.json").write_text(json.dumps({
-        "mean_w_g": mean, "change": change, "claims": fig5.check_claims(mean, change),
-        "views": 2, "split": "test", "step": 10, "figure": "fig5.png"}))  # fmt: skip
+    (tmp_path / "fig5.json").write_text(
+        json.dumps(
+            {
+                "mean_w_g": mean,
+                "change": change,
+                "claims": fig5.check_claims(mean, change),
+                "views": 2,
+                "split": "test",
+                "step": 10,
+                "figure": "fig5.png",
+            }
+        )
+    )
     page = results.build(tmp_path)
     assert "20.10 ± 0.10" in page  # Full's N: mean of 20.0 and 20.2, half-range 0.1
     assert "| w/o Guid | -1.10 / -0.80 |" in page  # N: ours 19.0 - 20.1, the paper's 21.7 - 22.5
@@ -233,19 +299,48 @@ def test_ablate_builds_every_row_config_before_training(tmp_path, monkeypatch):
     monkeypatch.setattr(experiments, "load_model", lambda path: ({}, None, {}))
     monkeypatch.setattr(experiments, "evaluate_model", lambda *a, **k: {"Total": 1.0})
     study = experiments.ablate(
-        tmp_path / "data", tmp_path / "out", steps=3, preset="tiny", seeds=(5, 6),
-        names=("wo_hm", "full"), progress=False, relit_lights=4, vgg_lights=2, lr=3e-4,
-    )  # fmt: skip
+        tmp_path / "data",
+        tmp_path / "out",
+        steps=3,
+        preset="tiny",
+        seeds=(5, 6),
+        names=("wo_hm", "full"),
+        progress=False,
+        relit_lights=4,
+        vgg_lights=2,
+        lr=3e-4,
+    )
     assert [(c.out.parent.name, c.out.name, c.ablation, c.seed) for c in configs] == [
-        ("full", "seed5", None, 5), ("full", "seed6", None, 6), ("wo_hm", "seed5", "wo_hm", 5)]
+        ("full", "seed5", None, 5),
+        ("full", "seed6", None, 6),
+        ("wo_hm", "seed5", "wo_hm", 5),
+    ]
     assert all(c.relit_lights == 4 and c.lr == 3e-4 and c.steps == 3 for c in configs)
     assert study["spread"]["HAFMat (full)"]["Total"] == 0.0
     # A second run reuses every finished row; a bad option is refused before anything trains.
     configs.clear()
-    experiments.ablate(tmp_path / "data", tmp_path / "out", steps=3, preset="tiny", seeds=(5, 6),
-                       names=("wo_hm", "full"), progress=False, relit_lights=4, vgg_lights=2,
-                       lr=3e-4)  # fmt: skip
+    experiments.ablate(
+        tmp_path / "data",
+        tmp_path / "out",
+        steps=3,
+        preset="tiny",
+        seeds=(5, 6),
+        names=("wo_hm", "full"),
+        progress=False,
+        relit_lights=4,
+        vgg_lights=2,
+        lr=3e-4,
+    )
     assert configs == []
     with pytest.raises(experiments.InputError, match="--keep"):
         experiments.ablate(tmp_path / "data", tmp_path / "o2", steps=3, names=("full",), keep=0)
     assert configs == []
+
+
+def test_predict_knows_when_a_checkpoints_dinov2_is_random():
+    from hafmat_jax import config, predict
+
+    tiny = config.preset("tiny")
+    assert predict.dino_is_random(tiny, {"dino": None, "init": None})
+    assert not predict.dino_is_random(tiny, {"dino": "dinov2.safetensors"})
+    assert not predict.dino_is_random(config.preset("small"), {})

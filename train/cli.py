@@ -295,13 +295,14 @@ def _ablate_args(p: argparse.ArgumentParser) -> None:
 
     _train_args(
         _TrainFlags(
-            p, leave_out=_ABLATE_OWN,
+            p,
+            leave_out=_ABLATE_OWN,
             changes={
                 "out": {"help": "study folder: one run per row and seed (OUT/ROW/seedN)"},
                 "steps": {"default": _ABLATE_STEPS, "help": "training steps per config"},
                 "epochs": {"help": "total epochs per config (instead of --steps)"},
             },
-        )  # fmt: skip
+        )
     )
     p.add_argument(
         "--rows", default=",".join(STUDY_ROWS),

@@ -94,7 +94,9 @@ def evaluate_model(
     with dataset:
         batches = dataset.batches(batch_size, seed=0, drop_last=False, prefetch=2, shard=(0, 1))
         with loop.Progress(len(dataset), f"eval {split}", "sample", progress) as bar:
-            valid_batches = (_valid_only(bar.advance(batch, _valid_count(batch))) for batch in batches)
+            valid_batches = (
+                _valid_only(bar.advance(batch, _valid_count(batch))) for batch in batches
+            )
             summary, _ = evaluate.evaluate(predict, valid_batches, lights)
     return summary
 
@@ -226,7 +228,9 @@ def parse_list(text: str, flag: str, kind=str) -> tuple:
     try:
         return tuple(kind(item) for item in items)
     except ValueError:
-        raise InputError(f"{flag}: expected comma-separated {kind.__name__}s, got {text!r}") from None
+        raise InputError(
+            f"{flag}: expected comma-separated {kind.__name__}s, got {text!r}"
+        ) from None
 
 
 def plan_rows(
@@ -360,10 +364,11 @@ def ablate(
     plan = plan_rows(names, seeds, spread_rows, base=base)
     configs = {
         row: base.replace(
-            out=row_dir(out_dir, row.name, row.seed), seed=row.seed,
+            out=row_dir(out_dir, row.name, row.seed),
+            seed=row.seed,
             ablation=None if row.name == "full" else row.name,
             resume=checkpoint.latest_checkpoint(row_dir(out_dir, row.name, row.seed)) is not None,
-        )  # fmt: skip
+        )
         for row in plan
         if row.skip is None
     }
@@ -512,7 +517,7 @@ def convergence(metrics_path, tolerance_db: float = CONVERGENCE_DB,
     evals = []
     for line in path.read_text().splitlines():
         record = json.loads(line) if line.strip() else {}
-        if "eval" in record and record["eval"]:
+        if record.get("eval"):
             evals.append((int(record["step"]), record["eval"]))
     undecided = {"converged": False, "moved_db": None, "key": None, "window": None,
                  "evaluations": len(evals)}  # fmt: skip
@@ -528,8 +533,14 @@ def convergence(metrics_path, tolerance_db: float = CONVERGENCE_DB,
         return {**undecided, "key": key, "reason": "fewer than 2 evaluations in the last quarter"}
     values = [v for _, v in window]
     moved = float(max(values) - min(values))
-    return {"converged": moved < tolerance_db, "moved_db": moved, "key": key,
-            "window": [window[0][0], window[-1][0]], "evaluations": len(window), "reason": None}
+    return {
+        "converged": moved < tolerance_db,
+        "moved_db": moved,
+        "key": key,
+        "window": [window[0][0], window[-1][0]],
+        "evaluations": len(window),
+        "reason": None,
+    }
 
 
 def print_warning(message: str) -> None:

@@ -40,11 +40,17 @@ COMPONENT_GROUPS = {
 #: The paper's two claims about Fig. 5 (§3, "Guided Material Decoding"), as (decoder, group,
 #: the stage that should weigh more, the other stage).
 PAPER_CLAIMS = (
-    ("P-Nor: the normal decoder weights it more at the shallow stage than at the medium stage",
-     (("normal", "P-Nor", "shallow", "medium"),)),
-    ("image and DensePose: the diffuse and SSR decoders weight them more at the medium stage",
-     tuple((d, g, "medium", "shallow") for g in ("image", "DensePose") for d in ("diffuse", "ssr"))),
-)  # fmt: skip
+    (
+        "P-Nor: the normal decoder weights it more at the shallow stage than at the medium stage",
+        (("normal", "P-Nor", "shallow", "medium"),),
+    ),
+    (
+        "image and DensePose: the diffuse and SSR decoders weight them more at the medium stage",
+        tuple(
+            (d, g, "medium", "shallow") for g in ("image", "DensePose") for d in ("diffuse", "ssr")
+        ),
+    ),
+)
 
 
 def _key(decoder: str, stage: str) -> str:
@@ -69,7 +75,10 @@ def zero_components(params: dict, cfg, names) -> dict:
     if offset != kernel.shape[2]:
         raise InputError(f"guidance encoder takes {kernel.shape[2]} channels, components {offset}")
     encoder = params["guidance_encoder"]
-    block1 = {**encoder["block1"], "conv": {**encoder["block1"]["conv"], "w": kernel * keep[:, None]}}
+    block1 = {
+        **encoder["block1"],
+        "conv": {**encoder["block1"]["conv"], "w": kernel * keep[:, None]},
+    }
     return {**params, "guidance_encoder": {**encoder, "block1": block1}}
 
 
@@ -90,8 +99,9 @@ def body_means(fusion_weights: dict, mask: np.ndarray) -> dict[str, list[float]]
         factor = mask.shape[1] // height
         pooled = mask[..., 0].reshape(batch, height, factor, width, factor).mean(axis=(2, 4))
         body = pooled > 0.5
-        means[key] = [float(w_g[b][body[b]].mean()) if body[b].any() else float("nan")
-                      for b in range(batch)]  # fmt: skip
+        means[key] = [
+            float(w_g[b][body[b]].mean()) if body[b].any() else float("nan") for b in range(batch)
+        ]
     return means
 
 
@@ -124,8 +134,12 @@ def measure(params: dict, cfg, batch: dict) -> dict:
         zeroed = model.apply(zero_components(params, cfg, names), inputs, cfg).fusion_weights
         means = body_means(jax.device_get(zeroed), mask)
         change[group] = {k: mean[k] - float(np.nanmean(v)) for k, v in means.items()}
-    return {"mean_w_g": mean, "per_view": base, "change": change,
-            "claims": check_claims(mean, change)}  # fmt: skip
+    return {
+        "mean_w_g": mean,
+        "per_view": base,
+        "change": change,
+        "claims": check_claims(mean, change),
+    }
 
 
 def check_claims(mean: dict, change: dict) -> list[dict]:
@@ -138,9 +152,14 @@ def check_claims(mean: dict, change: dict) -> list[dict]:
     for text, comparisons in PAPER_CLAIMS:
         checks = []
         for decoder, group, more, less in comparisons:
-            entry = {"decoder": decoder, "component": group, "higher": more, "lower": less,
-                     "raw": [mean[_key(decoder, more)], mean[_key(decoder, less)]],
-                     "raw_agrees": mean[_key(decoder, more)] > mean[_key(decoder, less)]}  # fmt: skip
+            entry = {
+                "decoder": decoder,
+                "component": group,
+                "higher": more,
+                "lower": less,
+                "raw": [mean[_key(decoder, more)], mean[_key(decoder, less)]],
+                "raw_agrees": mean[_key(decoder, more)] > mean[_key(decoder, less)],
+            }
             if group in change:
                 drop = [change[group][_key(decoder, more)], change[group][_key(decoder, less)]]
                 entry.update(change=drop, agrees=drop[0] > drop[1])
@@ -148,16 +167,19 @@ def check_claims(mean: dict, change: dict) -> list[dict]:
                 entry.update(change=None, agrees=None)
             checks.append(entry)
         decided = [c["agrees"] for c in checks if c["agrees"] is not None]
-        claims.append({
-            "claim": text, "checks": checks,
-            "agrees": all(decided) if decided else None,
-            "raw_agrees": all(c["raw_agrees"] for c in checks),
-        })  # fmt: skip
+        claims.append(
+            {
+                "claim": text,
+                "checks": checks,
+                "agrees": all(decided) if decided else None,
+                "raw_agrees": all(c["raw_agrees"] for c in checks),
+            }
+        )
     return claims
 
 
 def _upsample(grid: np.ndarray, size: int) -> np.ndarray:
-    """A [h, w] map blown up to [size, size] by pixel repetition (the map's own cells stay visible)."""
+    """A [h, w] map blown up to [size, size] by pixel repetition (its cells stay visible)."""
     return np.kron(grid, np.ones((size // grid.shape[0], size // grid.shape[1]), grid.dtype))
 
 
@@ -174,9 +196,15 @@ def figure(batch: dict, fusion_weights: dict) -> np.ndarray:
             for stage in STAGES:
                 w_g = np.asarray(fusion_weights[_key(decoder, stage)])[b, ..., 0]
                 row.append(_upsample(w_g, size)[..., None])
-        row.append(np.pad(scale, ((0, 0), (0, size - scale.shape[1])), constant_values=0.12)[..., None])
+        row.append(
+            np.pad(scale, ((0, 0), (0, size - scale.shape[1])), constant_values=0.12)[..., None]
+        )
         rows.append(row)
-    labels = ["INPUT", *(f"{d[:4].upper()} {s[0].upper()}" for d in DECODERS for s in STAGES), "0-1"]
+    labels = [
+        "INPUT",
+        *(f"{d[:4].upper()} {s[0].upper()}" for d in DECODERS for s in STAGES),
+        "0-1",
+    ]
     return contact_sheet(rows, column_labels=labels)
 
 
@@ -198,8 +226,9 @@ def run(checkpoint_path, data_dir, out_dir, *, views: int = 4, split: str = "tes
     if len(dataset) == 0:
         raise InputError(f"{data_dir}/{split}: no samples")
     with dataset:
-        batches = dataset.batches(min(views, len(dataset)), seed=0, drop_last=False, prefetch=0,
-                                  shard=(0, 1))  # fmt: skip
+        batches = dataset.batches(
+            min(views, len(dataset)), seed=0, drop_last=False, prefetch=0, shard=(0, 1)
+        )
         batch = next(iter(batches))
         batches.close()
     result = measure(params, cfg, batch)
@@ -207,14 +236,21 @@ def run(checkpoint_path, data_dir, out_dir, *, views: int = 4, split: str = "tes
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     io.write_png(out / "fig5.png", figure(batch, weights))
-    result.update(checkpoint=str(checkpoint_path), step=meta.get("step"), split=split,
-                  views=int(np.asarray(batch[schema.MASK]).shape[0]), figure="fig5.png")  # fmt: skip
+    result.update(
+        checkpoint=str(checkpoint_path),
+        step=meta.get("step"),
+        split=split,
+        views=int(np.asarray(batch[schema.MASK]).shape[0]),
+        figure="fig5.png",
+    )
     atomic_write(out / "fig5.json", json.dumps(result, indent=2) + "\n")
     return result
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m train.fig5", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m train.fig5", description=__doc__.split("\n")[0]
+    )
     parser.add_argument("--checkpoint", required=True, help="run folder (its latest checkpoint)")
     parser.add_argument("--data", required=True, help="dataset folder")
     parser.add_argument("--out", required=True, help="folder for fig5.png and fig5.json")

@@ -339,7 +339,9 @@ def summary_lines(session: Session, vgg_on: bool, dino_random: bool) -> list[str
     trainable = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(
         session.state.params))  # fmt: skip
     ablation = config.ablation or "none (full model)"
-    dino = "off" if not cfg.use_dino else ("random, frozen" if dino_random else "pretrained, frozen")
+    dino = (
+        "off" if not cfg.use_dino else ("random, frozen" if dino_random else "pretrained, frozen")
+    )
     kind = session.mesh.devices.flat[0].device_kind
     off = [] if vgg_on else ["VGG term (no --vgg)"]
     if dino_random:
