@@ -296,7 +296,7 @@ def _ablate_args(p: argparse.ArgumentParser) -> None:
     _train_args(
         _TrainFlags(
             p,
-            leave_out=_ABLATE_OWN,
+            leave_out=(*_ABLATE_OWN, "init"),  # --init: one params file cannot fit every row
             changes={
                 "out": {"help": "study folder: one run per row and seed (OUT/ROW/seedN)"},
                 "steps": {"default": _ABLATE_STEPS, "help": "training steps per config"},
