@@ -395,10 +395,10 @@ def _predict(args: argparse.Namespace) -> int:
         raise InputError("--refine needs --estimate-light (it refines under the estimated light)")
     predict.check_output_folder(args.out, args.overwrite)  # refuse before the slow work
     params, cfg, meta = experiments.load_model(args.checkpoint)
-    if predict.dino_is_random(cfg, meta):
-        experiments.print_warning(predict.DINO_RANDOM_AT_INFERENCE)
     image, mask = predict.photo_and_mask(args.image, args.mask, warn=experiments.print_warning)
     guidance_maps = predict.load_guidance(args.guidance, cfg, image.shape[:2])
+    if predict.dino_is_random(cfg, meta):  # said once the inputs are known to be good
+        experiments.print_warning(predict.DINO_RANDOM_AT_INFERENCE)
     maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, args.resolution)
     light_fit = None
     if args.estimate_light:
@@ -548,7 +548,7 @@ HELP = {
     "synth": "write a synthetic human dataset (DESIGN §6 layout) from the vendored assets",
     "train": "train HAFMat on a dataset (data parallel over local devices)",
     "eval": "print Table 1 (masked PSNR of maps and relit images) of a checkpoint",
-    "ablate": "train the full config and the six ablations, print Table 2",
+    "ablate": "train Full and the Table 2 ablations (resumable), print Table 2",
     "predict": "estimate the five material maps of a photo",
     "relight": "render material maps under an environment map or the point light",
     "view": "write an interactive relighting viewer (one offline HTML file)",
