@@ -256,6 +256,9 @@ def reading(table2: dict) -> list[str]:
     full_label = next((r["label"] for r in table2["rows"] if r["name"] == "full"), None)
     if full_label is None:
         return []
+    if not table2["spread"]:
+        return ["Reading: one seed per row, so the seed spread is unknown and no difference can be "
+                "told from seed noise (run with --seeds 0,1).", ""]  # fmt: skip
     noise = max(table2["spread"].get(label, {}).get("Total", 0.0) for label in table2["table"])
     lines = [f"Reading (Total column; seed spread up to ±{noise:.2f} dB):", ""]
     for label, diff in table2["difference"].items():
