@@ -51,7 +51,7 @@ class TrainConfig:
         data: the dataset folder (DESIGN §6 layout).
         out: the run folder for checkpoints and metrics.jsonl.
         preset: model preset: "paper", "small" or "tiny".
-        ablation: a Table 2 ablation name (hafmat_jax.config.ABLATIONS), or None for the full model.
+        ablation: a variant name (hafmat_jax.config.VARIANTS), or None for the full model.
         steps: total optimiser steps (exclusive with `epochs`).
         epochs: total epochs (exclusive with `steps`); neither: PAPER_EPOCHS epochs.
         devices: devices per process; None: all local devices.
@@ -155,10 +155,10 @@ class TrainConfig:
                 f"--preset: unknown preset {self.preset!r} (valid: "
                 f"{', '.join(model_config.PRESETS)})"
             )
-        if self.ablation is not None and self.ablation not in model_config.ABLATIONS:
+        if self.ablation is not None and self.ablation not in model_config.VARIANTS:
             raise InputError(
                 f"--ablation: unknown ablation {self.ablation!r} (valid: "
-                f"{', '.join(model_config.ABLATIONS)})"
+                f"{', '.join(model_config.VARIANTS)})"
             )
         if self.vgg_lights > self.relit_lights:
             raise InputError(
