@@ -4,7 +4,7 @@ Everything is a pure function of arrays (jit-able, vmap-able, differentiable, fl
 Depends on jax and numpy only.
 """
 
-from bsdf.disney import disney_bsdf, hafmat_bsdf
+from bsdf.disney import Bsdf, disney_bsdf, hafmat_bsdf
 from bsdf.envmap import (
     envmap_directions,
     envmap_lights,
@@ -23,12 +23,13 @@ from bsdf.maps import (
     materials_from_encoded,
     materials_from_maps,
 )
-from bsdf.render import pixel_positions, render, shade
+from bsdf.render import pixel_positions, render, render_each, render_reduce, shade
 from bsdf.srgb import linear_to_srgb, srgb_to_linear
 
 __all__ = [
     "MAP_CHANNELS",
     "MAP_NAMES",
+    "Bsdf",
     "DirectionalLights",
     "Materials",
     "PointLights",
@@ -47,6 +48,8 @@ __all__ = [
     "materials_from_maps",
     "pixel_positions",
     "render",
+    "render_each",
+    "render_reduce",
     "sh9_irradiance",
     "sh9_project",
     "shade",

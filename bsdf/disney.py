@@ -8,12 +8,15 @@ roughness `(r + 1)/2`. `hafmat_bsdf` is the paper's form (every lobe carries a t
 The term functions take cosines (already clamped to [0, 1]) rather than vectors, so the
 composition computes each dot product once, and they are shape-agnostic: `hafmat_lobes` and
 `disney_lobes` compose them from the three dot products n.wi, n.wo, wi.wo into the two grey weights
-`f = d * diffuse + specular`; the vector BSDFs call them on `[..., 1]` cosines and `render` on whole
-channel planes. Directions below the horizon (n.wi <= 0 or n.wo <= 0)
+`f = d * diffuse + specular`; the vector forms (`hafmat_reflectance`, `disney_reflectance`) call
+them on `[..., 1]` cosines and `render` on whole channel planes. `hafmat_bsdf` and `disney_bsdf`
+are `Bsdf` values that hold both forms. Directions below the horizon (n.wi <= 0 or n.wo <= 0)
 give exactly 0; the masking is a `jnp.where` over finite intermediates, so gradients stay finite.
 """
 
+import dataclasses
 import math
+from collections.abc import Callable
 
 import jax.numpy as jnp
 
@@ -40,6 +43,23 @@ def schlick_weight(cosine):
     one_minus = 1.0 - cosine
     squared = one_minus * one_minus
     return squared * squared * one_minus
+
+
+def schlick_blend(at_normal, at_grazing, cosine):
+    """Schlick's blend `F0 + (F90 - F0)(1 - x)^5`, the one form of eq. 15, 19 and 20.
+
+    The diffuse and subsurface Fresnel factors are `schlick_blend(1, F_90, x)`, the specular
+    Fresnel is `schlick_blend(s, 1, x)`.
+
+    Args:
+        at_normal: F0, the value at x = 1 (an array or a Python float).
+        at_grazing: F90, the value at x = 0 (an array or a Python float).
+        cosine: [..., 1] cosine x in [0, 1].
+
+    Returns:
+        the broadcast blend.
+    """
+    return at_normal + (at_grazing - at_normal) * schlick_weight(cosine)
 
 
 def half_vector_cosines(cos_in_signed, cos_out_signed, cos_in_out):
@@ -76,7 +96,7 @@ def diffuse_fresnel_90(roughness, cos_half_out):
 
 
 def diffuse_fresnel(fresnel_90, cosine):
-    """`F_D(w) = 1 + (F_D90 - 1)(1 - |n.w|)^5` (eq. 15).
+    """`F_D(w) = 1 + (F_D90 - 1)(1 - |n.w|)^5` (eq. 15): `schlick_blend(1, F_D90, |n.w|)`.
 
     Args:
         fresnel_90: [..., 1] F_D90 of eq. 16.
@@ -85,7 +105,7 @@ def diffuse_fresnel(fresnel_90, cosine):
     Returns:
         [..., 1].
     """
-    return 1.0 + (fresnel_90 - 1.0) * schlick_weight(cosine)
+    return schlick_blend(1.0, fresnel_90, cosine)
 
 
 def base_diffuse(fresnel_in, fresnel_out):
@@ -118,7 +138,7 @@ def subsurface_fresnel_90(roughness, cos_half_out):
 
 
 def subsurface_fresnel(fresnel_90, cosine):
-    """`F_SS(w) = 1 + (F_SS90 - 1)(1 - |n.w|)^5` (eq. 19).
+    """`F_SS(w) = 1 + (F_SS90 - 1)(1 - |n.w|)^5` (eq. 19): `schlick_blend(1, F_SS90, |n.w|)`.
 
     Args:
         fresnel_90: [..., 1] F_SS90.
@@ -127,7 +147,7 @@ def subsurface_fresnel(fresnel_90, cosine):
     Returns:
         [..., 1].
     """
-    return 1.0 + (fresnel_90 - 1.0) * schlick_weight(cosine)
+    return schlick_blend(1.0, fresnel_90, cosine)
 
 
 def subsurface(fresnel_in, fresnel_out, cos_in, cos_out):
@@ -151,6 +171,8 @@ def subsurface(fresnel_in, fresnel_out, cos_in, cos_out):
 def specular_fresnel(specular, cos_half_out):
     """Schlick Fresnel `F_m = s + (1 - s)(1 - h.wo)^5` with F0 = specular albedo s (eq. 20).
 
+    `schlick_blend(s, 1, h.wo)`.
+
     Args:
         specular: [..., 1] specular albedo s.
         cos_half_out: [..., 1] `max(h.wo, 0)`.
@@ -158,7 +180,7 @@ def specular_fresnel(specular, cos_half_out):
     Returns:
         [..., 1].
     """
-    return specular + (1.0 - specular) * schlick_weight(cos_half_out)
+    return schlick_blend(specular, 1.0, cos_half_out)
 
 
 def ggx_alpha(roughness):
@@ -280,7 +302,7 @@ def hafmat_lobes(roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in
 
     `diffuse = ((1 - sss) F_baseDiff + sss f_sss) no / d`, `specular = F_m D_m G_m /
     (4 max(ni, 1e-4))`; both exactly 0 where n.wi <= 0 or n.wo <= 0. Shape-agnostic (every
-    argument broadcasts): `hafmat_bsdf` calls it on `[..., 1]` cosines, `render` on whole
+    argument broadcasts): `hafmat_reflectance` calls it on `[..., 1]` cosines, `render` on whole
     `[..., H, W]` channel planes.
 
     Args:
@@ -336,7 +358,7 @@ def _reflectance(lobes, m, wi, wo):
     )
 
 
-def hafmat_bsdf(m, wi, wo):
+def hafmat_reflectance(m, wi, wo):
     """The paper's BSDF `f_r` (eq. 13), in the form of DESIGN §4 (every lobe times `|n.wo|`).
 
     `f_r = ((1 - sss) F_baseDiff + sss f_sss) no + F_m D_m G_m / (4 max(ni, 1e-4))`; zero where
@@ -353,7 +375,7 @@ def hafmat_bsdf(m, wi, wo):
     return _reflectance(hafmat_lobes, m, wi, wo)
 
 
-def disney_bsdf(m, wi, wo):
+def disney_reflectance(m, wi, wo):
     """The standard, reciprocal Disney BRDF with the same terms (DESIGN §4, note 3).
 
     `f = (1 - sss) F_baseDiff + sss f_sss + F_m D_m G_m / (4 max(ni, 1e-4) max(no, 1e-4))`, with
@@ -370,5 +392,35 @@ def disney_bsdf(m, wi, wo):
     return _reflectance(disney_lobes, m, wi, wo)
 
 
-# The grey-weight form of each BSDF, for `render`'s channel-plane evaluation.
-LOBES = {hafmat_bsdf: hafmat_lobes, disney_bsdf: disney_lobes}
+@dataclasses.dataclass(frozen=True, slots=True, weakref_slot=True)
+class Bsdf:
+    """A BSDF in its two forms: a callable `f(m, wi, wo) -> [..., 3]` that also names its planes.
+
+    `render` shades a `Bsdf` on channel planes through `lobes`; any other callable
+    `brdf(m, wi, wo)` takes its (slower) vector path. Hashable, so it can be a static argument.
+
+    Attributes:
+        reflectance: `reflectance(m, wi, wo) -> [..., 3]` on vectors (Materials leaves [..., C]).
+        lobes: the same BSDF as grey weights, `lobes(roughness, specular, sss, n.wi, n.wo, wi.wo)
+            -> (diffuse, specular)` with `f_r = d * diffuse + specular`; shape-agnostic, so
+            `render` calls it on whole `[..., H, W]` planes. Must agree with `reflectance`.
+        name: what `repr` shows.
+    """
+
+    reflectance: Callable
+    lobes: Callable
+    name: str = "Bsdf"
+
+    def __call__(self, m, wi, wo):
+        """`reflectance(m, wi, wo)`: [..., 3] for Materials leaves [..., C] and unit wi, wo."""
+        return self.reflectance(m, wi, wo)
+
+    def __repr__(self):
+        return f"bsdf.{self.name}"
+
+
+hafmat_bsdf = Bsdf(hafmat_reflectance, hafmat_lobes, "hafmat_bsdf")
+"""The paper's BSDF (eq. 13, DESIGN §4): `hafmat_bsdf(m, wi, wo)`, see `hafmat_reflectance`."""
+
+disney_bsdf = Bsdf(disney_reflectance, disney_lobes, "disney_bsdf")
+"""The standard reciprocal Disney BRDF: `disney_bsdf(m, wi, wo)`, see `disney_reflectance`."""

@@ -4,7 +4,11 @@ Conventions (DESIGN §3): orthographic camera, `wo = (0, 0, 1)` at every pixel; 
 H x W image sits at `(2(j + 0.5)/W - 1, 1 - 2(i + 0.5)/H, 0)`. `render` sums lights inside a
 `lax.scan`, each light rematerialised in the backward pass, so neither the forward nor the backward
 pass holds per-light intermediates for more than one chunk of lights, whatever the light count.
+That one loop (`_scan_lights`) serves `render` (the sum over lights), `render_each` (every light's
+image) and `render_reduce` (any per-light function of the images, summed inside the loop).
 """
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -48,7 +52,7 @@ def shade(m, wi, wo, irradiance, brdf=hafmat_bsdf):
         wi: [..., 3] unit direction toward the light.
         wo: [..., 3] unit direction toward the camera.
         irradiance: [..., 3] (or [..., 1]) irradiance E of the light at the shaded point.
-        brdf: `brdf(m, wi, wo) -> [..., 3]`, `hafmat_bsdf` or `disney_bsdf`.
+        brdf: `brdf(m, wi, wo) -> [..., 3]`: `hafmat_bsdf`, `disney_bsdf` or any such callable.
 
     Returns:
         [..., 3] linear radiance.
@@ -78,8 +82,8 @@ def _light_arrays(lights):
     return arrays
 
 
-def _generic_light_radiance(m, is_point, positions, view, brdf):
-    """One light's radiance `shade(...)` for any `brdf(m, wi, wo)`: [..., H, W, 3]."""
+def _vector_light_radiance(m, is_point, positions, view, brdf):
+    """One light's radiance `shade(...)` for any `brdf(m, wi, wo)`: light -> [..., H, W, 3]."""
 
     def light_radiance(light):
         if is_point:
@@ -94,10 +98,10 @@ def _generic_light_radiance(m, is_point, positions, view, brdf):
 def _plane_light_radiance(m, is_point, positions, view, lobes):
     """One light's radiance on channel planes for a BSDF's grey-weight form `lobes`.
 
-    Eq. 12 with `f_r = d * diffuse + specular` (disney.hafmat_lobes / disney_lobes): every
-    quantity is a whole [..., H, W] plane, so the forward and backward passes of one light are
-    elementwise and XLA fuses them into a few kernels (the vector form's narrow minor axes split
-    its backward pass into hundreds). Returns a function of one light -> a plane per channel.
+    Eq. 12 with `f_r = d * diffuse + specular` (`disney.Bsdf.lobes`): every quantity is a whole
+    [..., H, W] plane, so the forward and backward passes of one light are elementwise and XLA
+    fuses them into a few kernels (the vector form's narrow minor axes split its backward pass
+    into hundreds). Returns a function of one light -> a tuple of planes, one per channel.
     """
     normal = vec.planes(m.normal)
     albedo = vec.planes(m.diffuse)
@@ -128,24 +132,168 @@ def _plane_light_radiance(m, is_point, positions, view, lobes):
     return light_radiance
 
 
+def _as_image(radiance):
+    """A light's radiance as an [..., H, W, 3] image (the plane path keeps channel planes)."""
+    return jnp.stack(radiance, axis=-1) if isinstance(radiance, tuple) else radiance
+
+
+class _LightLoop(NamedTuple):
+    """The checked inputs of a loop over lights: the light arrays and one shader per scene."""
+
+    lights: tuple  # ([K, 3], [K, 3]): positions and intensities, or directions and radiances
+    radiance: tuple  # per scene: light -> that scene's radiance (planes or [..., H, W, 3])
+    single: bool  # one Materials (radiance arrives bare) or a tuple of them
+
+
+def _light_loop(m, lights, positions, brdf, chunk):
+    """Checks the arguments of `render*` and builds each scene's one-light shader."""
+    _check_positive_int(chunk, "chunk")
+    first, second = _light_arrays(lights)
+    single = hasattr(m, "normal")
+    scenes = (m,) if single else tuple(m)
+    if not scenes or not all(hasattr(scene, "normal") for scene in scenes):
+        raise ValueError("m must be Materials or a non-empty tuple of Materials")
+    image_size = None
+    for scene in scenes:
+        normal = jnp.asarray(scene.normal)
+        if normal.ndim < 3 or normal.shape[-1] != 3:
+            raise ValueError(f"m.normal must have shape [..., H, W, 3], got {normal.shape}")
+        if image_size not in (None, normal.shape[-3:-1]):
+            raise ValueError(
+                f"every Materials of m must have the same H x W, got {image_size} and "
+                f"{normal.shape[-3:-1]}"
+            )
+        image_size = normal.shape[-3:-1]
+    is_point = isinstance(lights, lights_lib.PointLights)
+    shaders = []
+    for scene in scenes:
+        dtype = jnp.result_type(*jax.tree_util.tree_leaves(scene))
+        points = positions
+        if is_point and points is None:
+            points = pixel_positions(*image_size).astype(dtype)
+        if isinstance(brdf, disney.Bsdf):
+            shader = _plane_light_radiance(scene, is_point, points, VIEW_DIRECTION, brdf.lobes)
+        else:
+            view = jnp.asarray(VIEW_DIRECTION, dtype=dtype)
+            shader = _vector_light_radiance(scene, is_point, points, view, brdf)
+        shaders.append(shader)
+    return _LightLoop((first, second), tuple(shaders), single)
+
+
+def _scan_lights(loop, per_light, chunk, collect):
+    """The one loop over lights: `per_light(k, radiances)` for each light k, summed or stacked.
+
+    A `lax.scan` whose body is rematerialised in the backward pass (`jax.checkpoint`), so the
+    only per-light residual is the light itself and memory does not grow with K (unless
+    `collect` asks for every light's output). The body evaluates one light; `chunk` unrolls it.
+
+    Args:
+        loop: a _LightLoop.
+        per_light: `(k [] int32, radiances) -> pytree`; radiances holds one entry per scene,
+            channel planes or [..., H, W, 3] (see `_as_image`).
+        chunk: the scan's unroll.
+        collect: stack the per-light outputs along a new leading axis [K, ...] instead of
+            summing them.
+
+    Returns:
+        the sum (or the stack) of `per_light` over the lights.
+    """
+    first, second = loop.lights
+
+    def one(index, light):
+        return per_light(index, tuple(shader(light) for shader in loop.radiance))
+
+    def body(total, xs):
+        out = one(*xs)
+        if collect:
+            return total, out
+        return jax.tree_util.tree_map(jnp.add, total, out), None
+
+    body = jax.checkpoint(body)
+    if collect:
+        total = ()
+    else:
+        index_shape = jax.ShapeDtypeStruct((), jnp.int32)
+        light_shape = tuple(jax.ShapeDtypeStruct(a.shape[1:], a.dtype) for a in (first, second))
+        output = jax.eval_shape(one, index_shape, light_shape)
+        total = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), output)
+    indices = jnp.arange(first.shape[0], dtype=jnp.int32)
+    total, stacked = lax.scan(body, total, (indices, (first, second)), unroll=chunk)
+    return stacked if collect else total
+
+
+def render_reduce(m, lights, reduce_fn, positions=None, brdf=hafmat_bsdf, chunk=1):
+    """`sum_k reduce_fn(k, radiance_k)`: fold a per-light function of the renders over the lights.
+
+    The loop of `render` (eq. 12 per light, one light per scan step, rematerialised in the
+    backward pass), with `reduce_fn` applied to each light's image inside the loop, so e.g. a
+    per-pixel loss over K lights needs memory for one light, not K images. Several scenes (a
+    tuple of Materials) are shaded under the same light in the same step.
+
+    Args:
+        m: Materials with leaves [..., H, W, C], or a tuple of them (same H x W).
+        lights: PointLights or DirectionalLights with K lights.
+        reduce_fn: `reduce_fn(k, radiance) -> pytree` of arrays: k is the light's index ([] int32,
+            traced) and radiance its [..., H, W, 3] linear image (a tuple of them, one per scene,
+            when m is a tuple). The outputs are summed over the lights.
+        positions: [..., H, W, 3] camera-space points, only used by PointLights; defaults to
+            `pixel_positions(H, W)`.
+        brdf: a `Bsdf` (`hafmat_bsdf`, the default, or `disney_bsdf`: shaded on channel planes)
+            or any function `brdf(m, wi, wo) -> [..., 3]` (shaded on vectors, slower).
+        chunk: lights per scan step (the scan's unroll), as in `render`.
+
+    Returns:
+        the pytree of `reduce_fn`, summed over the K lights.
+    """
+    loop = _light_loop(m, lights, positions, brdf, chunk)
+
+    def per_light(index, radiances):
+        images = tuple(_as_image(r) for r in radiances)
+        return reduce_fn(index, images[0] if loop.single else images)
+
+    return _scan_lights(loop, per_light, chunk, collect=False)
+
+
+def render_each(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
+    """Each light's image on its own: the K terms that `render` sums.
+
+    Args:
+        m: Materials with leaves [..., H, W, C], or a tuple of them (same H x W).
+        lights: PointLights or DirectionalLights with K lights.
+        positions: as in `render`.
+        brdf: as in `render_reduce`.
+        chunk: lights per scan step, as in `render`.
+
+    Returns:
+        [K, ..., H, W, 3] linear radiance per light (a tuple of them when m is a tuple).
+    """
+    loop = _light_loop(m, lights, positions, brdf, chunk)
+
+    def per_light(index, radiances):
+        images = tuple(_as_image(r) for r in radiances)
+        return images[0] if loop.single else images
+
+    return _scan_lights(loop, per_light, chunk, collect=True)
+
+
 def render(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
     """Linear radiance of the materials under a set of lights, seen by the orthographic camera.
 
-    Sums eq. 12 over the K lights in a `lax.scan` whose body evaluates `chunk` lights (the scan is
-    unrolled `chunk` times; K need not be a multiple of it), so memory does not grow with K. Each
-    light is evaluated on its own, not broadcast along a light axis: that keeps the backward pass
-    free of reductions over lights, and it is rematerialised, so no per-light intermediate is kept.
-    For `hafmat_bsdf` and `disney_bsdf` the shading runs on channel planes (`[..., H, W]` arrays,
-    one per channel) through their grey-weight forms `disney.hafmat_lobes`/`disney_lobes`, which
-    makes forward + backward several times faster on CPU; any other `brdf` is called on vectors.
+    Sums eq. 12 over the K lights in the loop of `render_reduce` (a `lax.scan` whose body
+    evaluates `chunk` lights; K need not be a multiple of it), so memory does not grow with K.
+    Each light is evaluated on its own, not broadcast along a light axis: that keeps the backward
+    pass free of reductions over lights, and it is rematerialised, so no per-light intermediate is
+    kept. A `Bsdf` (`hafmat_bsdf`, `disney_bsdf`) is shaded on channel planes (`[..., H, W]`
+    arrays, one per channel) through its grey-weight form `Bsdf.lobes`, which makes forward +
+    backward several times faster on CPU; any other `brdf` callable is called on vectors.
 
     Args:
         m: Materials with leaves [..., H, W, C].
         lights: PointLights or DirectionalLights with K lights.
         positions: [..., H, W, 3] camera-space points, only used by PointLights; defaults to
             `pixel_positions(H, W)`.
-        brdf: `brdf(m, wi, wo) -> [..., 3]`, `hafmat_bsdf` (default) or `disney_bsdf`, or any
-            function of that signature.
+        brdf: a `Bsdf` (`hafmat_bsdf`, the default, or `disney_bsdf`) or any function
+            `brdf(m, wi, wo) -> [..., 3]`.
         chunk: number of lights per scan iteration (a positive int): the scan's unroll. On CPU,
             1 is fastest for forward + backward (unrolled lights fuse into larger kernels that
             recompute more in the backward pass); 2 is ~13% faster for the forward pass alone
@@ -154,35 +302,12 @@ def render(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
     Returns:
         [..., H, W, 3] linear radiance (the broadcast batch shape of the material maps).
     """
-    _check_positive_int(chunk, "chunk")
-    first, second = _light_arrays(lights)
-    normal = jnp.asarray(m.normal)
-    if normal.ndim < 3 or normal.shape[-1] != 3:
-        raise ValueError(f"m.normal must have shape [..., H, W, 3], got {normal.shape}")
-    dtype = jnp.result_type(*jax.tree_util.tree_leaves(m))
-    is_point = isinstance(lights, lights_lib.PointLights)
-    if is_point and positions is None:
-        positions = pixel_positions(normal.shape[-3], normal.shape[-2]).astype(dtype)
-    # By identity: `brdf` may be any callable, hashable or not.
-    lobes = next((form for known, form in disney.LOBES.items() if known is brdf), None)
-    if lobes is None:
-        view = jnp.asarray(VIEW_DIRECTION, dtype=dtype)
-        light_radiance = _generic_light_radiance(m, is_point, positions, view, brdf)
-    else:
-        light_radiance = _plane_light_radiance(m, is_point, positions, VIEW_DIRECTION, lobes)
-
-    # Rematerialised in the backward pass, so the only per-light residual is the light itself.
-    light_radiance = jax.checkpoint(light_radiance)
-    one_light = tuple(jax.ShapeDtypeStruct(a.shape[1:], a.dtype) for a in (first, second))
-    output = jax.eval_shape(light_radiance, one_light)
-    zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), output)
-    total, _ = lax.scan(
-        lambda acc, light: (jax.tree_util.tree_map(jnp.add, acc, light_radiance(light)), None),
-        zeros,
-        (first, second),
-        unroll=chunk,
-    )
-    return total if lobes is None else jnp.stack(total, axis=-1)
+    if not hasattr(m, "normal"):
+        raise ValueError(f"m must be Materials, got {type(m).__name__} (see render_reduce)")
+    loop = _light_loop(m, lights, positions, brdf, chunk)
+    # Summed as channel planes (plane path) and stacked once at the end.
+    total = _scan_lights(loop, lambda index, radiances: radiances[0], chunk, collect=False)
+    return _as_image(total)
 
 
-__all__ = ["pixel_positions", "render", "shade"]
+__all__ = ["pixel_positions", "render", "render_each", "render_reduce", "shade"]
