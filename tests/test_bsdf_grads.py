@@ -38,6 +38,7 @@ def _away_from_clamps(count, seed):
 # Second order, both modes, for every term of eq. 13-24 on its own (small graphs, eager).
 TERMS = [
     (disney.schlick_weight, (0.3,)),
+    (disney.schlick_blend, (0.2, 0.9, 0.3)),
     (disney.half_vector_cosines, (0.6, 0.7, 0.2)),
     (disney.diffuse_fresnel_90, (0.4, 0.8)),
     (disney.diffuse_fresnel, (1.1, 0.6)),

@@ -1,6 +1,7 @@
 """Losses (eq. 9-11) and the VGG16 features: closed forms, brute force, torch and gradients."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
@@ -9,7 +10,7 @@ import bsdf
 from hafmat_jax.errors import InputError
 from train import losses, vgg
 
-CHANNELS = {"normal": 3, "diffuse": 3, "roughness": 1, "specular": 1, "sss": 1}
+CHANNELS = bsdf.MAP_CHANNELS
 
 
 def _maps(rng, shape=(2, 8, 8), dtype=np.float32):
@@ -60,25 +61,81 @@ def _srgb(linear):
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
+def _fractional_mask(rng, shape=(2, 8, 8)):
+    mask = rng.uniform(0.2, 1.0, (*shape, 1))
+    mask[rng.uniform(size=shape) < 0.3] = 0.0
+    return mask
+
+
 def test_relit_l1_matches_a_per_light_brute_force(x64):
+    # Fractional mask weights: R = srgb(render) * mask (eq. 11), then a masked L1 weighted by
+    # the mask again, light by light with numpy's sRGB.
     rng = np.random.default_rng(2)
-    pred, gt, mask = _maps(rng, dtype=np.float64), _maps(rng, dtype=np.float64), _mask(rng)
-    mask = mask.astype(np.float64)
+    pred, gt = _maps(rng, dtype=np.float64), _maps(rng, dtype=np.float64)
+    mask = _fractional_mask(rng)
     rig = bsdf.hemisphere_rig(5, 3.0)
     config = losses.LossConfig(num_lights=5, vgg_lights=0)
     relit_loss = jax.jit(losses.relit_loss, static_argnums=4)
-    got, terms = relit_loss(pred, gt, mask, jax.random.key(0), config)
-    inside = mask[..., 0] > 0
+    got, terms = relit_loss(bsdf.materials_from_maps(pred), gt, mask, jax.random.key(0), config)
     per_light = []
     for k in range(5):
         light = bsdf.PointLights(rig.position[k : k + 1], rig.intensity[k : k + 1])
         images = [
-            _srgb(np.asarray(bsdf.render(losses.materials(maps), light))) for maps in (pred, gt)
+            _srgb(np.asarray(bsdf.render(bsdf.materials_from_maps(maps), light))) * mask
+            for maps in (pred, gt)
         ]
-        per_light.append(np.abs(images[0] - images[1])[inside].mean())
-    np.testing.assert_allclose(terms["relit_l1"], np.mean(per_light), rtol=1e-9)
-    np.testing.assert_allclose(got, np.mean(per_light), rtol=1e-9)
+        per_light.append(np.sum(np.abs(images[0] - images[1]) * mask) / (3 * np.sum(mask)))
+    np.testing.assert_allclose(terms["relit_l1"], np.mean(per_light), rtol=1e-12)
+    np.testing.assert_allclose(got, np.mean(per_light), rtol=1e-12)
     assert float(terms["relit_vgg"]) == 0.0
+
+
+def _straightforward_relit_l1(predicted, target, mask, rig):
+    """Eq. 11's L1 light by light, each render its own eq. 12 `shade` on vectors (no scan)."""
+    points = bsdf.pixel_positions(*mask.shape[-3:-1])
+    view = jnp.asarray([0.0, 0.0, 1.0])
+    terms = []
+    for position, intensity in zip(rig.position, rig.intensity):
+        offset = position - points
+        distance_squared = jnp.sum(offset * offset, axis=-1, keepdims=True)
+        wi, irradiance = offset / jnp.sqrt(distance_squared), intensity / distance_squared
+        images = [
+            bsdf.linear_to_srgb(bsdf.shade(m, wi, view, irradiance, bsdf.hafmat_bsdf)) * mask
+            for m in (predicted, target)
+        ]
+        terms.append(losses.masked_l1(images[0], images[1], mask))
+    return sum(terms) / len(terms)
+
+
+def test_fused_relit_l1_values_and_gradients_match_the_straightforward_form(x64):
+    rng = np.random.default_rng(12)
+    pred, gt = _maps(rng, (2, 6, 5), np.float64), _maps(rng, (2, 6, 5), np.float64)
+    mask = _fractional_mask(rng, (2, 6, 5))
+    rig = bsdf.hemisphere_rig(4, 3.0)
+    target = bsdf.materials_from_maps(gt)
+
+    def fused(m):
+        return losses.relit_l1(m, target, mask, rig)
+
+    def reference(m):
+        return _straightforward_relit_l1(m, target, mask, rig)
+
+    predicted = bsdf.materials_from_maps(pred)
+    got, got_grad = jax.jit(jax.value_and_grad(fused))(predicted)
+    expected, expected_grad = jax.jit(jax.value_and_grad(reference))(predicted)
+    np.testing.assert_allclose(got, expected, rtol=1e-12)
+    for name, g, e in zip(bsdf.MAP_NAMES, got_grad, expected_grad):
+        assert np.abs(np.asarray(e)).max() > 0, name
+        np.testing.assert_allclose(g, e, rtol=1e-9, atol=1e-12 * np.abs(e).max(), err_msg=name)
+    # No gradient reaches the ground truth.
+    target_grad = jax.grad(lambda t: losses.relit_l1(predicted, t, mask, rig))(target)
+    assert all(float(np.abs(g).max()) == 0.0 for g in target_grad)
+
+
+def _total_loss(maps, batch, key, config, vgg_params=None):
+    """total_loss of predicted maps, their Materials decoded as the model does."""
+    materials = bsdf.materials_from_maps(maps)
+    return losses.total_loss(maps, materials, batch, key, config, vgg_params)
 
 
 def test_total_loss_is_material_plus_relit():
@@ -86,12 +143,10 @@ def test_total_loss_is_material_plus_relit():
     pred, gt, mask = _maps(rng), _maps(rng), _mask(rng)
     config = losses.LossConfig(num_lights=4)
     batch = {**gt, "mask": mask}
-    total, metrics = jax.jit(losses.total_loss, static_argnums=3)(
-        pred, batch, jax.random.key(0), config
-    )
+    total, metrics = jax.jit(_total_loss, static_argnums=3)(pred, batch, jax.random.key(0), config)
     material, _ = losses.material_loss(pred, gt, mask)
     relit, _ = jax.jit(losses.relit_loss, static_argnums=4)(
-        pred, gt, mask, jax.random.key(0), config
+        bsdf.materials_from_maps(pred), gt, mask, jax.random.key(0), config
     )
     np.testing.assert_allclose(total, material + relit, rtol=1e-6)
     np.testing.assert_allclose(metrics["loss"], total)
@@ -107,16 +162,31 @@ def test_loss_gradients_match_finite_differences(x64):
 
     @jax.jit
     def loss(maps):
-        return losses.total_loss(maps, {**gt, "mask": mask}, jax.random.key(0), config)[0]
+        return _total_loss(maps, {**gt, "mask": mask}, jax.random.key(0), config)[0]
 
     check_grads(loss, (pred,), order=1, modes=("rev",), eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
 def test_loss_config_rejects_bad_values():
-    with pytest.raises(ValueError, match="vgg_lights"):
+    with pytest.raises(
+        ValueError, match=r"vgg_lights must be an integer from 0 to num_lights \(4\)"
+    ):
         losses.LossConfig(num_lights=4, vgg_lights=5)
+    with pytest.raises(ValueError, match="vgg_lights"):
+        losses.LossConfig(vgg_lights=-1)
+    with pytest.raises(ValueError, match="vgg_lights"):
+        losses.LossConfig(vgg_lights=2.0)
     with pytest.raises(ValueError, match="num_lights"):
         losses.LossConfig(num_lights=0)
+    with pytest.raises(ValueError, match="num_lights"):
+        losses.LossConfig(num_lights=True)
+
+
+def test_loss_config_default_vgg_lights_follow_the_rig():
+    assert losses.LossConfig().vgg_lights == losses.DEFAULT_VGG_LIGHTS == 4
+    assert losses.LossConfig(num_lights=1).vgg_lights == 1  # e.g. bench.step --lights 1
+    assert losses.LossConfig(num_lights=2) == losses.LossConfig(num_lights=2, vgg_lights=2)
+    assert losses.LossConfig(num_lights=1, vgg_lights=0).vgg_lights == 0
 
 
 # --- VGG16 ---------------------------------------------------------------------------------------
@@ -220,7 +290,7 @@ def test_vgg_term_uses_the_configured_number_of_distinct_lights():
     pred, gt, mask = _maps(rng, (1, 16, 16)), _maps(rng, (1, 16, 16)), _mask(rng, (1, 16, 16))
     params = _random_vgg_params(rng)
     rig = bsdf.hemisphere_rig(6, 3.0)
-    pred_m, gt_m = losses.materials(pred), losses.materials(gt)
+    pred_m, gt_m = bsdf.materials_from_maps(pred), bsdf.materials_from_maps(gt)
 
     relit_vgg = jax.jit(losses.relit_vgg, static_argnums=6)
 
@@ -235,6 +305,6 @@ def test_vgg_term_uses_the_configured_number_of_distinct_lights():
     assert float(same) == 0.0
     config = losses.LossConfig(num_lights=6, vgg_lights=2, vgg_weight=0.5)
     relit_loss = jax.jit(losses.relit_loss, static_argnums=4)
-    total, terms = relit_loss(pred, gt, mask, jax.random.key(3), config, params)
+    total, terms = relit_loss(pred_m, gt, mask, jax.random.key(3), config, params)
     np.testing.assert_allclose(total, terms["relit_l1"] + 0.5 * terms["relit_vgg"], rtol=1e-6)
     assert float(terms["relit_vgg"]) > 0.0

@@ -6,9 +6,12 @@ pixels (mask > 0, weighted by the mask) and channels of the whole batch, so a gl
 same loss however it is split across devices.
 
 L_relit renders ground truth and prediction under the M = 37 point lights of the hemisphere rig with
-`bsdf` and compares the sRGB images with an L1 and a VGG16 perceptual term. The VGG term on 37
-full-resolution renders would dominate the step, so it uses `LossConfig.vgg_lights` lights drawn at
-random each step (default 4; the L1 always uses all 37). Without VGG weights the VGG term is off.
+`bsdf` and compares the sRGB images with an L1 and a VGG16 perceptual term. The prediction arrives
+as the model's shader-ready `Output.materials` (eq. 10 still compares the stored encodings
+`Output.maps`); only the ground truth is decoded here. The L1 accumulates per pixel inside one pass
+over the lights (`bsdf.render_reduce`). The VGG term on 37 full-resolution renders would dominate
+the step, so it uses `LossConfig.vgg_lights` lights drawn at random each step (default 4; the L1
+always uses all 37), rendered with `bsdf.render_each`. Without VGG weights the VGG term is off.
 """
 
 from __future__ import annotations
@@ -21,10 +24,11 @@ from jax import lax
 
 import bsdf
 from bsdf import vec
+from hafmat_jax.schema import MAP_NAMES
 from train import vgg
 
-MAP_NAMES: tuple[str, ...] = ("normal", "diffuse", "roughness", "specular", "sss")
-"""The five material maps, in eq. 10 order (L_n, L_d, L_r, L_s, L_sss)."""
+DEFAULT_VGG_LIGHTS = 4
+"""Rig lights the VGG term renders per step unless LossConfig says otherwise (at most M)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,22 +36,34 @@ class LossConfig:
     """Settings of eq. 9-11 (hashable: it is static under jit).
 
     Attributes:
-        num_lights: M of eq. 11, the point lights of the hemisphere rig.
+        num_lights: M of eq. 11, the point lights of the hemisphere rig (>= 1).
         light_radius: the rig radius R (DESIGN §4).
-        vgg_lights: how many of the M lights, drawn at random per step, the VGG term renders.
+        vgg_lights: how many of the M lights, drawn at random per step, the VGG term renders
+            (0 <= vgg_lights <= num_lights); None (the default) means
+            min(DEFAULT_VGG_LIGHTS, num_lights).
         vgg_weight: weight of the VGG term inside the per-light loss of eq. 11 (L1 + w * VGG).
     """
 
     num_lights: int = 37
     light_radius: float = 3.0
-    vgg_lights: int = 4
+    vgg_lights: int | None = None
     vgg_weight: float = 1.0
 
     def __post_init__(self):
-        if self.num_lights < 1:
-            raise ValueError(f"num_lights must be >= 1, got {self.num_lights}")
-        if not 0 <= self.vgg_lights <= self.num_lights:
-            raise ValueError(f"vgg_lights must be in [0, {self.num_lights}], got {self.vgg_lights}")
+        if _not_int(self.num_lights) or self.num_lights < 1:
+            raise ValueError(f"num_lights must be an integer >= 1, got {self.num_lights!r}")
+        if self.vgg_lights is None:
+            # Frozen: the resolved value is stored, so equal configs hash alike.
+            object.__setattr__(self, "vgg_lights", min(DEFAULT_VGG_LIGHTS, self.num_lights))
+        if _not_int(self.vgg_lights) or not 0 <= self.vgg_lights <= self.num_lights:
+            raise ValueError(
+                f"vgg_lights must be an integer from 0 to num_lights ({self.num_lights}), "
+                f"got {self.vgg_lights!r}"
+            )
+
+
+def _not_int(value) -> bool:
+    return isinstance(value, bool) or not isinstance(value, int)
 
 
 def masked_l1(prediction: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
@@ -87,20 +103,8 @@ def material_loss(
     return sum(terms.values()), terms
 
 
-def materials(maps: dict[str, jax.Array]) -> bsdf.Materials:
-    """Shader-ready materials from maps in stored encodings (unit normals, linear albedo).
-
-    Args:
-        maps: the five maps as in `material_loss`.
-
-    Returns:
-        bsdf.Materials with leaves [B, H, W, C].
-    """
-    return bsdf.materials_from_encoded(*(maps[name] for name in MAP_NAMES))
-
-
 def relit_image(m: bsdf.Materials, lights: bsdf.PointLights, mask: jax.Array) -> jax.Array:
-    """R(materials, light) of eq. 11: the masked sRGB render under the given lights.
+    """R(materials, light) of eq. 11: the masked sRGB render under the given lights (summed).
 
     Args:
         m: bsdf.Materials, leaves [B, H, W, C].
@@ -118,34 +122,39 @@ def relit_l1(
 ) -> jax.Array:
     """The L1 part of eq. 11: (1/M) sum_i masked L1(R(gt, light_i), R(pred, light_i)).
 
-    The lights are visited one at a time with `lax.scan`. `bsdf.render` rematerialises the BSDF in
-    the backward pass, so what is kept per light is a few [B, H, W, 3] images, not the shader's
-    intermediates; the ground-truth renders (no gradient) are made once up front.
+    With `R = srgb(render) * mask` and `masked_l1` weighting by the mask again, each light's term
+    is `sum_p mask_p^2 sum_c |srgb(pred) - srgb(gt)|_pc / (3 sum_p mask_p)` (mask >= 0). Its
+    numerator is a sum over lights and pixels, so one `bsdf.render_reduce` pass accumulates the
+    per-pixel `sum_c |srgb(pred) - srgb(gt)|` over the lights, shading prediction and ground
+    truth under the same light in the same (rematerialised) step: memory for one light, no
+    per-light image kept. The ground truth gets no gradient.
 
     Args:
         predicted: bsdf.Materials of the prediction, leaves [B, H, W, C].
         target: bsdf.Materials of the ground truth.
-        mask: [B, H, W, 1].
+        mask: [B, H, W, 1] foreground weights in [0, 1].
         rig: the M point lights, [M, 3] leaves.
 
     Returns:
         [] scalar.
     """
+    target = lax.stop_gradient(target)
 
-    def single(light) -> bsdf.PointLights:
-        return bsdf.PointLights(light[0][None], light[1][None])
+    def pixel_l1(index, images):
+        del index  # every light weighs the same
+        # Channel planes first: slicing the render's stacked planes gives the planes back, so
+        # the rest stays elementwise on [B, H, W] arrays.
+        predicted_planes, target_planes = (vec.planes(x) for x in images)
+        return sum(
+            jnp.abs(bsdf.linear_to_srgb(p) - bsdf.linear_to_srgb(t))
+            for p, t in zip(predicted_planes, target_planes)
+        )  # [B, H, W]
 
-    lights = (rig.position, rig.intensity)
-    target_images = lax.map(lambda light: relit_image(target, single(light), mask), lights)
-    target_images = lax.stop_gradient(target_images)
-
-    def add_light(total, light_and_target):
-        light, target_image = light_and_target
-        l1 = masked_l1(relit_image(predicted, single(light), mask), target_image, mask)
-        return total + l1, None
-
-    total, _ = lax.scan(add_light, jnp.zeros((), mask.dtype), (lights, target_images))
-    return total / rig.position.shape[0]
+    per_pixel = bsdf.render_reduce((predicted, target), rig, pixel_l1)
+    weight = mask[..., 0]
+    total = jnp.sum(per_pixel * (weight * weight))
+    channels = 3
+    return vec.safe_div(total, jnp.sum(weight) * channels) / rig.position.shape[0]
 
 
 def perceptual_loss(vgg_params: dict, predicted: jax.Array, target: jax.Array) -> jax.Array:
@@ -190,12 +199,10 @@ def relit_vgg(
         the mean over all M).
     """
     chosen = jax.random.choice(key, rig.position.shape[0], (num,), replace=False)
-
-    def render_one(position, intensity):
-        one = bsdf.PointLights(position[None], intensity[None])
-        return relit_image(predicted, one, mask), relit_image(target, one, mask)
-
-    pred_images, target_images = jax.vmap(render_one)(rig.position[chosen], rig.intensity[chosen])
+    lights = bsdf.PointLights(rig.position[chosen], rig.intensity[chosen])
+    # [num, B, H, W, 3] each: both sets shaded in one pass over the chosen lights.
+    images = bsdf.render_each((predicted, target), lights)
+    pred_images, target_images = (bsdf.linear_to_srgb(x) * mask for x in images)
     size = pred_images.shape[-3:]
     # [num, B, H, W, 3] -> [num * B, H, W, 3]: one VGG pass over every (light, image) pair.
     return perceptual_loss(
@@ -204,7 +211,7 @@ def relit_vgg(
 
 
 def relit_loss(
-    predicted: dict[str, jax.Array],
+    predicted: bsdf.Materials,
     target: dict[str, jax.Array],
     mask: jax.Array,
     key: jax.Array,
@@ -214,8 +221,9 @@ def relit_loss(
     """L_relit = (1/M) sum_i l(R(gt, light_i), R(pred, light_i)), l = L1 + w VGG (eq. 11).
 
     Args:
-        predicted: the five predicted maps in stored encodings ([B, H, W, C] each).
-        target: the five ground-truth maps.
+        predicted: the prediction's shader-ready bsdf.Materials (the model's `Output.materials`),
+            leaves [B, H, W, C].
+        target: the five ground-truth maps in stored encodings ([B, H, W, C] each), decoded here.
         mask: [B, H, W, 1].
         key: PRNG key for the VGG lights.
         config: LossConfig.
@@ -226,10 +234,10 @@ def relit_loss(
     """
     rig = bsdf.hemisphere_rig(config.num_lights, config.light_radius)
     rig = jax.tree_util.tree_map(lambda x: jnp.asarray(x, mask.dtype), rig)
-    pred_m = materials({k: v.astype(mask.dtype) for k, v in predicted.items()})
+    pred_m = jax.tree_util.tree_map(lambda x: x.astype(mask.dtype), predicted)
     # Ground truth is data: no gradient flows into it (and none is needed).
-    target_m = jax.lax.stop_gradient(
-        materials({k: target[k].astype(mask.dtype) for k in MAP_NAMES})
+    target_m = lax.stop_gradient(
+        bsdf.materials_from_maps({k: target[k].astype(mask.dtype) for k in MAP_NAMES})
     )
     l1 = relit_l1(pred_m, target_m, mask, rig)
     if vgg_params is None or config.vgg_lights == 0 or config.vgg_weight == 0:
@@ -240,7 +248,8 @@ def relit_loss(
 
 
 def total_loss(
-    predicted: dict[str, jax.Array],
+    maps: dict[str, jax.Array],
+    materials: bsdf.Materials,
     batch: dict[str, jax.Array],
     key: jax.Array,
     config: LossConfig,
@@ -249,7 +258,10 @@ def total_loss(
     """L_total = L_material + L_relit (eq. 9).
 
     Args:
-        predicted: the five predicted maps in stored encodings.
+        maps: the five predicted maps in stored encodings (the model's `Output.maps`), compared
+            with the ground truth by eq. 10.
+        materials: the same prediction as shader-ready bsdf.Materials (`Output.materials`),
+            rendered by eq. 11.
         batch: holds "mask" [B, H, W, 1] and the five ground-truth maps under the same names.
         key: PRNG key (the VGG lights).
         config: LossConfig.
@@ -260,8 +272,8 @@ def total_loss(
         and one "material_NAME" per map.
     """
     mask = batch["mask"]
-    material, per_map = material_loss(predicted, batch, mask)
-    relit, relit_terms = relit_loss(predicted, batch, mask, key, config, vgg_params)
+    material, per_map = material_loss(maps, batch, mask)
+    relit, relit_terms = relit_loss(materials, batch, mask, key, config, vgg_params)
     loss = material + relit
     metrics = {"loss": loss, "material": material, "relit": relit, **relit_terms}
     metrics.update({f"material_{name}": value for name, value in per_map.items()})

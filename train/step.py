@@ -210,7 +210,8 @@ def shard_batch(local_batch: dict, mesh: Mesh, model_config) -> dict:
 def loss_and_metrics(
     trainable: dict, frozen: dict, batch: dict, key: jax.Array, config: StepConfig
 ) -> tuple[jax.Array, dict]:
-    """Eq. 9 for one batch: run the model and score its maps.
+    """Eq. 9 for one batch: run the model and score its maps (`Output.maps`, eq. 10) and
+    materials (`Output.materials`, rendered by eq. 11).
 
     Args:
         trainable: the trainable params.
@@ -226,7 +227,9 @@ def loss_and_metrics(
         name: batch[name] for name in batch_keys(config.model) if name not in losses.MAP_NAMES
     }
     output = model.apply(model_params(trainable, frozen), inputs, config.model)
-    return losses.total_loss(output.maps, batch, key, config.loss, frozen.get(VGG_KEY))
+    return losses.total_loss(
+        output.maps, output.materials, batch, key, config.loss, frozen.get(VGG_KEY)
+    )
 
 
 def _train_step(state: TrainState, batch: dict, config: StepConfig) -> tuple[TrainState, dict]:
@@ -235,8 +238,7 @@ def _train_step(state: TrainState, batch: dict, config: StepConfig) -> tuple[Tra
     grads, metrics = grad_fn(state.params, state.frozen, batch, key, config)
     updates, opt_state = optimizer(config).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    grad_norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree_util.tree_leaves(grads)))
-    metrics = {**metrics, "grad_norm": grad_norm}
+    metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
     new_state = TrainState(state.step + 1, params, state.frozen, opt_state, rng)
     return new_state, metrics
 
