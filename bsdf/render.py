@@ -235,7 +235,10 @@ def render_reduce(m, lights, reduce_fn, positions=None, brdf=hafmat_bsdf, chunk=
         lights: PointLights or DirectionalLights with K lights.
         reduce_fn: `reduce_fn(k, radiance) -> pytree` of arrays: k is the light's index ([] int32,
             traced) and radiance its [..., H, W, 3] linear image (a tuple of them, one per scene,
-            when m is a tuple). The outputs are summed over the lights.
+            when m is a tuple). The outputs are summed over the lights. For speed, split the
+            image into channel planes first (`vec.planes(radiance)` hands back the shader's own
+            planes) and keep the per-pixel work elementwise on them: XLA:CPU runs work on an
+            [..., 3] minor axis several times slower.
         positions: [..., H, W, 3] camera-space points, only used by PointLights; defaults to
             `pixel_positions(H, W)`.
         brdf: a `Bsdf` (`hafmat_bsdf`, the default, or `disney_bsdf`: shaded on channel planes)

@@ -1,4 +1,5 @@
-"""bsdf lights, pixel positions, render(): conventions, chunked sums, memory, jit/vmap, float64."""
+"""bsdf lights, pixel positions, render(), render_each(), render_reduce(): conventions, chunked
+sums, memory, jit/vmap, float64."""
 
 import math
 
@@ -137,12 +138,68 @@ def _backward_memory(height, width, num_lights):
     return compiled.memory_analysis().temp_size_in_bytes, str(jax.make_jaxpr(loss)(m))
 
 
+def _reduce_backward_memory(height, width, num_lights):
+    m = _scene(height, width)
+    m = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), m)
+    target = jax.tree_util.tree_map(lambda x: x[::-1], m)
+    lights = bsdf.hemisphere_rig(num=num_lights)
+
+    def loss(m):
+        def pixel_l1(index, images):
+            return jnp.sum(jnp.abs(images[0] - images[1]), axis=-1)
+
+        return jnp.sum(bsdf.render_reduce((m, target), lights, pixel_l1))
+
+    compiled = jax.jit(jax.grad(loss)).lower(m).compile()
+    return compiled.memory_analysis().temp_size_in_bytes
+
+
 def test_memory_does_not_grow_with_the_number_of_lights():
     small, _ = _backward_memory(32, 32, 8)
     large, jaxpr = _backward_memory(32, 32, 512)
     assert "scan" in jaxpr
     # One [32, 32, 3] float32 image is 12 KiB; 512 lights' worth of intermediates would be > 6 MiB.
     assert large <= small + 64 * 1024
+    # The same for a per-pixel reduction of two scenes' renders (the relit L1's form).
+    assert _reduce_backward_memory(32, 32, 512) <= _reduce_backward_memory(32, 32, 8) + 64 * 1024
+
+
+def test_render_each_and_render_reduce_are_the_terms_of_render(x64):
+    m = _scene(4, 5, seed=7, batch=(2,))
+    other = _scene(4, 5, seed=8)  # unbatched: scenes of one call may differ in batch shape
+    lights = bsdf.hemisphere_rig(num=5, radius=2.5)
+    each = bsdf.render_each(m, lights, chunk=2)
+    assert each.shape == (5, 2, 4, 5, 3)
+    for k in range(5):
+        one = bsdf.PointLights(lights.position[k : k + 1], lights.intensity[k : k + 1])
+        np.testing.assert_allclose(each[k], bsdf.render(m, one), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(each.sum(0), bsdf.render(m, lights), rtol=1e-12, atol=1e-14)
+    both = bsdf.render_each((m, other), lights)
+    np.testing.assert_allclose(both[0], each, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(both[1], bsdf.render_each(other, lights), rtol=1e-13, atol=1e-15)
+
+    # A fold over lights that uses the light's index and both scenes' images.
+    weights = jnp.arange(1.0, 6.0)
+
+    def weighted(index, images):
+        return {"a": weights[index] * images[0], "b": jnp.sum(images[1], axis=-1)}
+
+    folded = bsdf.render_reduce((m, other), lights, weighted)
+    expected = np.einsum("k,k...->...", weights, each)
+    np.testing.assert_allclose(folded["a"], expected, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(folded["b"], both[1].sum((0, -1)), rtol=1e-12, atol=1e-14)
+    single = bsdf.render_reduce(m, lights, lambda index, image: image)
+    np.testing.assert_allclose(single, bsdf.render(m, lights), rtol=1e-13, atol=1e-15)
+
+
+def test_render_reduce_input_errors():
+    m = _scene(2, 2)
+    with pytest.raises(ValueError, match="same H x W"):
+        bsdf.render_reduce((m, _scene(3, 2)), bsdf.eval_point_light(), lambda k, r: r[0])
+    with pytest.raises(ValueError, match="tuple of Materials"):
+        bsdf.render_each((), bsdf.eval_point_light())
+    with pytest.raises(ValueError, match="render_reduce"):
+        bsdf.render((m, m), bsdf.eval_point_light())
 
 
 def test_render_batch_jit_vmap_and_float32():
@@ -231,8 +288,30 @@ def test_render_values_and_gradients_are_finite_at_the_edges():
             assert np.all(np.isfinite(np.asarray(leaf)))
 
 
+def test_render_takes_the_plane_form_from_the_bsdf(x64):
+    # The plane path uses `Bsdf.lobes`, whatever the vector form says: here disney's lobes
+    # behind hafmat's reflectance render exactly like disney_bsdf.
+    m = _scene(3, 3, seed=6)
+    lights = bsdf.hemisphere_rig(num=4)
+    mixed = bsdf.Bsdf(bsdf.hafmat_bsdf.reflectance, bsdf.disney_bsdf.lobes, "mixed")
+    np.testing.assert_array_equal(
+        bsdf.render(m, lights, brdf=mixed), bsdf.render(m, lights, brdf=bsdf.disney_bsdf)
+    )
+    # Both forms of the known BSDFs, called as DESIGN §9 says; hashable (a static argument).
+    wi = jnp.asarray([[0.0, 0.6, 0.8]])
+    wo = jnp.asarray([[0.0, 0.0, 1.0]])
+    one = jax.tree_util.tree_map(lambda x: x[0, :1], m)
+    np.testing.assert_array_equal(bsdf.hafmat_bsdf(one, wi, wo), mixed(one, wi, wo))
+    assert bsdf.hafmat_bsdf == bsdf.Bsdf(
+        bsdf.hafmat_bsdf.reflectance, bsdf.hafmat_bsdf.lobes, "hafmat_bsdf"
+    )
+    assert len({bsdf.hafmat_bsdf, bsdf.disney_bsdf, mixed}) == 3
+    assert repr(bsdf.disney_bsdf) == "bsdf.disney_bsdf"
+
+
 def test_render_accepts_any_brdf_callable(x64):
-    # An unhashable callable object takes the vector path and matches the known BSDF.
+    # A callable that is not a Bsdf (here an unhashable object) takes the vector path and
+    # matches the known BSDF.
     class Unhashable:
         __hash__ = None
 

@@ -107,7 +107,7 @@ def test_render_second_derivatives_per_map(x64):
 
 
 def _vector_form(brdf):
-    # Any function other than the two known BSDFs takes render's vector (generic) path.
+    # Any callable that is not a bsdf.Bsdf takes render's vector (generic) path.
     def wrapped(m, wi, wo):
         return brdf(m, wi, wo)
 

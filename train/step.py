@@ -238,7 +238,7 @@ def _train_step(state: TrainState, batch: dict, config: StepConfig) -> tuple[Tra
     grads, metrics = grad_fn(state.params, state.frozen, batch, key, config)
     updates, opt_state = optimizer(config).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
+    metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}  # (optax.global_norm: deprecated)
     new_state = TrainState(state.step + 1, params, state.frozen, opt_state, rng)
     return new_state, metrics
 
