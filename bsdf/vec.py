@@ -137,9 +137,7 @@ def safe_pow(x, exponent):
         array of the broadcast shape; 0 where x <= 0.
     """
     positive = x > 0.0
-    # exp(e log x), not jnp.power: XLA:CPU calls scalar libm powf (and a second one for the
-    # derivative) where exp and log are vectorised: ~3x faster, within ~5 float32 ulp.
-    return jnp.where(positive, jnp.exp(exponent * jnp.log(jnp.where(positive, x, 1.0))), 0.0)
+    return jnp.where(positive, jnp.power(jnp.where(positive, x, 1.0), exponent), 0.0)
 
 
 def broadcast_channels(x, channels):

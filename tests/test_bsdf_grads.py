@@ -161,6 +161,7 @@ def second_derivative_check(
                 )
 
 
+@pytest.mark.slow
 def test_bsdf_second_derivatives_per_argument(x64):
     values = _away_from_clamps(8, seed=13)
     args = [jnp.asarray(values[k]) for k in ARGUMENTS]

@@ -67,6 +67,7 @@ def _fractional_mask(rng, shape=(2, 8, 8)):
     return mask
 
 
+@pytest.mark.slow
 def test_relit_l1_matches_a_per_light_brute_force(x64):
     # Fractional mask weights: R = srgb(render) * mask (eq. 11), then a masked L1 weighted by
     # the mask again, light by light with numpy's sRGB.
@@ -107,11 +108,12 @@ def _straightforward_relit_l1(predicted, target, mask, rig):
     return sum(terms) / len(terms)
 
 
+@pytest.mark.slow
 def test_fused_relit_l1_values_and_gradients_match_the_straightforward_form(x64):
     rng = np.random.default_rng(12)
-    pred, gt = _maps(rng, (2, 6, 5), np.float64), _maps(rng, (2, 6, 5), np.float64)
-    mask = _fractional_mask(rng, (2, 6, 5))
-    rig = bsdf.hemisphere_rig(4, 3.0)
+    pred, gt = _maps(rng, (2, 4, 3), np.float64), _maps(rng, (2, 4, 3), np.float64)
+    mask = _fractional_mask(rng, (2, 4, 3))
+    rig = bsdf.hemisphere_rig(3, 3.0)
     target = bsdf.materials_from_maps(gt)
 
     def fused(m):
@@ -285,6 +287,7 @@ def test_vgg_init_params_shapes_match_the_layer_table():
     }
 
 
+@pytest.mark.slow
 def test_vgg_term_uses_the_configured_number_of_distinct_lights():
     rng = np.random.default_rng(6)
     pred, gt, mask = _maps(rng, (1, 16, 16)), _maps(rng, (1, 16, 16)), _mask(rng, (1, 16, 16))

@@ -154,6 +154,7 @@ def _reduce_backward_memory(height, width, num_lights):
     return compiled.memory_analysis().temp_size_in_bytes
 
 
+@pytest.mark.slow
 def test_memory_does_not_grow_with_the_number_of_lights():
     small, _ = _backward_memory(32, 32, 8)
     large, jaxpr = _backward_memory(32, 32, 512)

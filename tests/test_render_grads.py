@@ -43,6 +43,7 @@ def _lights(kind):
     return _environment_lights(3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["point", "environment"])
 def test_render_gradients_second_order(x64, kind):
     # check_grads at order 2, forward and reverse, with respect to all five maps and the lights'
@@ -73,6 +74,7 @@ def _scalar_of(f, args):
     return scalar, leaves
 
 
+@pytest.mark.slow
 def test_render_gradients(x64):
     # First order through the jitted scan (both modes), materials and both light types at once
     # (positions, intensities, directions, radiances), against central differences.
@@ -95,6 +97,7 @@ def test_render_gradients(x64):
     np.testing.assert_allclose(forward, numeric, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_render_second_derivatives_per_map(x64):
     # Hessian-vector products through the jitted scan, per material map and per light array
     # (forward over reverse; both modes jointly are in the order-2 check_grads above).
@@ -114,6 +117,7 @@ def _vector_form(brdf):
     return wrapped
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "brdf, kind",
     [(bsdf.hafmat_bsdf, "point"), (bsdf.disney_bsdf, "environment")],

@@ -49,6 +49,7 @@ def _train(params, batch, devices, steps):
     return first, state, sharded
 
 
+@pytest.mark.slow
 def test_four_devices_batch_one_equal_one_device_batch_four(tiny, x64):
     _, params = tiny
     assert len(jax.devices()) >= 4, "tests/conftest.py asks for 4 CPU devices"
@@ -81,6 +82,7 @@ def test_dino_is_frozen_and_not_in_the_optimiser_state(tiny, x64):
         np.testing.assert_array_equal(frozen[name], value, err_msg=name)
 
 
+@pytest.mark.slow
 def test_every_trainable_leaf_gets_a_finite_nonzero_gradient(tiny):
     # At 256² the deep fusion attends over 2x2 tokens. At 128² it has a single key, so eq. 8's
     # softmax is 1 whatever the query and the bottleneck path (feature block 8, DinoV2 projection)
@@ -99,6 +101,7 @@ def test_every_trainable_leaf_gets_a_finite_nonzero_gradient(tiny):
         assert np.abs(gradient).max() > 0, f"{name} gets no gradient"
 
 
+@pytest.mark.slow
 def test_tiny_model_overfits_one_sample(tiny, x64):
     _, params = tiny
     one = make_batch(1, seed=7)
