@@ -177,10 +177,7 @@ def test_rows_plan_seeds_and_skips(tmp_path):
     # The eq. 8 + residual row runs exactly when the model config defines it.
     from hafmat_jax import config
 
-    if "eq8_residual" in config.ABLATIONS:
-        assert skips["eq8_residual"] is None
-    else:
-        assert "not in this build" in skips["eq8_residual"]
+    assert "eq8_residual" in config.VARIANTS and skips["eq8_residual"] is None
     with pytest.raises(experiments.InputError, match="--rows"):
         experiments.plan_rows(("full", "nope"), (0,), base=base)
 

@@ -290,6 +290,7 @@ def test_predict_passes_light_steps_to_the_solver(sphere_fit, tmp_path, monkeypa
     photo = tmp_path / "photo.png"
     io.write_png(photo, np.concatenate([np.asarray(sphere_photo), np.asarray(mask)], -1))
     monkeypatch.setattr(experiments, "load_model", lambda path: ({}, None, {}))
+    monkeypatch.setattr(predict, "dino_is_random", lambda cfg, meta: False)
     monkeypatch.setattr(predict, "load_guidance", lambda *args: {})
     monkeypatch.setattr(predict, "predict_photo", lambda *args: maps)
     steps_asked = []

@@ -220,7 +220,7 @@ def test_a_truncated_checkpoint_falls_back_to_the_previous_one(
     damaged.write_bytes(damaged.read_bytes()[: damaged.stat().st_size // 2])
     assert cli.main(_flags(synth_dataset, out, "--steps", str(STEPS), "--resume")) == 0
     err = capsys.readouterr().err
-    warnings = [line for line in err.splitlines() if line.startswith("warning:")]
+    warnings = [line for line in err.splitlines() if line.startswith("warning: skipping")]
     assert len(warnings) == 1 and str(damaged) in warnings[0], err
     assert "resuming from" in err and checkpoint.checkpoint_name(STEPS - 1) in err
     # The step redone from the intact checkpoint gives the uninterrupted run's params again.
