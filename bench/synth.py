@@ -29,9 +29,21 @@ import numpy as np  # noqa: E402
 
 from bench import _common  # noqa: E402
 from hafmat_jax import relight  # noqa: E402
-from hafmat_jax.schema import MAP_NAMES  # noqa: E402
+from hafmat_jax.schema import ENVMAP_NAMES, IMAGE, MAP_NAMES  # noqa: E402
 from train import synth  # noqa: E402
-from train.synth import body, envmaps, guidance, maps, raster, render, subjects, writer  # noqa: E402
+from train.synth import (  # noqa: E402
+    body,
+    envmaps,
+    guidance,
+    maps,
+    priors,
+    raster,
+    render,
+    shadows,
+    subjects,
+    view,
+    writer,
+)
 
 
 def stage_times(size, repeats):
@@ -55,6 +67,14 @@ def stage_times(size, repeats):
         photo_lights = render.photo_lights(environment[1], envmaps.ENV_SAMPLES, _key(), 0.0)
         background = envmaps.background(environment[2], 1.0, 0.0, size)
 
+        classes = maps.material_maps(assets, built.fields, built.look, fragments, normals)[1]
+        environments = [photo_lights] + [lights[name] for name in ENVMAP_NAMES]
+        visibility = view.view_visibility(
+            built, camera, fragments, mask, environments, lights["point"]
+        )
+        photo = files[IMAGE]
+        vertex_normals = body.vertex_normals(built.posed, assets.triangles)
+
         stages = {
             "skin + normals (a view does 2)": lambda: body.vertex_normals(
                 subjects.posed_body(subject.shape, subject.pose)[2], assets.triangles
@@ -65,13 +85,18 @@ def stage_times(size, repeats):
             "GT maps": lambda: maps.material_maps(
                 assets, built.fields, built.look, fragments, normals
             ),
-            "DensePose + HM + AFHR": lambda: (
-                guidance.densepose_map(fragments),
-                guidance.hm_prior(gt, mask, rng),
-                guidance.afhr_prior(gt, mask, rng),
+            "shadow visibility (once per subject)": lambda: shadows.subject_visibility(
+                built.posed, vertex_normals, assets.triangles
             ),
-            "render photo + 6 relit": lambda: render.render_view(
-                gt, mask, photo_lights, lights, background
+            "visibility of the view's lights": lambda: view.view_visibility(
+                built, camera, fragments, mask, environments, lights["point"]
+            ),
+            "DensePose + HM + AFHR priors": lambda: (
+                guidance.densepose_map(fragments),
+                priors.priors(gt, classes, photo, mask, photo_lights, rng),
+            ),
+            "render photo + 6 relit (shadowed)": lambda: render.render_view(
+                gt, mask, photo_lights, lights, background, visibility
             ),
             "write 24 PNGs": lambda: writer.write_maps(root / "bench_view", files),
         }

@@ -52,7 +52,6 @@ DIRS_RIDGE = 1e-7
 # Photo pixels this close to 1 in any channel are clipped highlights: their linear value is
 # unknown, so they are left out of the light fit (they still count in the PSNR).
 SATURATED = 0.999
-_VIEW = (0.0, 0.0, 1.0)
 
 
 class Estimate(NamedTuple):
@@ -89,12 +88,9 @@ class Estimate(NamedTuple):
 # The light models
 
 
-def _transport(materials, direction, brdf):
-    """[H, W, 3] radiance the materials reflect toward the camera from one unit white light."""
-    dtype = jnp.result_type(*jax.tree_util.tree_leaves(materials))
-    view = jnp.asarray(_VIEW, dtype)
-    ones = jnp.ones((3,), dtype)
-    return bsdf.shade(materials, direction.astype(dtype), view, ones, brdf)
+def _unit_lights(directions):
+    """Unit white directional lights toward `directions` ([K, 3])."""
+    return bsdf.DirectionalLights(direction=directions, radiance=jnp.ones_like(directions))
 
 
 def sh9_basis_renders(materials, num_samples=DEFAULT_NUM_SAMPLES, brdf=bsdf.hafmat_bsdf):
@@ -102,7 +98,7 @@ def sh9_basis_renders(materials, num_samples=DEFAULT_NUM_SAMPLES, brdf=bsdf.hafm
 
     `B_k = sum_s T(w_s) Y_k(w_s) 4 pi / num_samples`, the eq. 12 integral of the basis radiance
     `Y_k` by a fixed quadrature over Fibonacci directions `w_s` (T: the radiance reflected from
-    a unit light at w_s). Summed in a rematerialised scan, so memory is [9, H, W, 3].
+    a unit light at w_s), folded over the lights by `bsdf.render_reduce` (memory [9, H, W, 3]).
 
     Args:
         materials: Materials with [H, W, C] leaves.
@@ -115,15 +111,12 @@ def sh9_basis_renders(materials, num_samples=DEFAULT_NUM_SAMPLES, brdf=bsdf.hafm
     dtype = jnp.result_type(*jax.tree_util.tree_leaves(materials))
     directions = jnp.asarray(fibonacci_sphere(num_samples), dtype)
     weights = envmap_lib.sh9_basis(directions) * (4.0 * math.pi / num_samples)  # [S, 9]
-
-    @jax.checkpoint
-    def add_sample(total, sample):
-        direction, weight = sample
-        return total + weight[:, None, None, None] * _transport(materials, direction, brdf), None
-
-    shape = (9, *materials.normal.shape[:-1], 3)
-    total, _ = jax.lax.scan(add_sample, jnp.zeros(shape, dtype), (directions, weights))
-    return total
+    return bsdf.render_reduce(
+        materials,
+        _unit_lights(directions),
+        lambda k, radiance: weights[k][:, None, None, None] * radiance,
+        brdf=brdf,
+    )
 
 
 def dirs_renders(materials, directions, brdf=bsdf.hafmat_bsdf):
@@ -137,7 +130,8 @@ def dirs_renders(materials, directions, brdf=bsdf.hafmat_bsdf):
     Returns:
         [K, H, W, 3] linear radiance per light.
     """
-    return jax.lax.map(lambda direction: _transport(materials, direction, brdf), directions)
+    dtype = jnp.result_type(*jax.tree_util.tree_leaves(materials))
+    return bsdf.render_each(materials, _unit_lights(jnp.asarray(directions, dtype)), brdf=brdf)
 
 
 def render_sh9(materials, coeffs, num_samples=DEFAULT_NUM_SAMPLES, brdf=bsdf.hafmat_bsdf):

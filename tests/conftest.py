@@ -2,9 +2,23 @@
 
 Four simulated CPU devices are requested before JAX starts so the data-parallel tests can run on a
 CPU-only machine; everything else runs on device 0 as usual.
+
+Many tests train the same tiny step (in this process and in `hafmat` subprocesses), so one
+persistent XLA compilation cache is shared by the whole test run: both xdist workers and their
+subprocesses (through the environment). A cached executable is the same program XLA would
+compile again, so results do not change; only compile time is saved.
 """
 
-import jax
+import os
+import tempfile
+
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), f"hafmat-jax-cache-{_RUN}")
+)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_num_cpu_devices", 4)
 

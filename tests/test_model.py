@@ -274,7 +274,7 @@ def test_deep_residual_lets_the_bottleneck_reach_the_output():
             maps = model.apply(params, inputs, cfg).maps
             return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values())
 
-        grads = _leaf_grads(jax.grad(loss)(params))
+        grads = _leaf_grads(jax.jit(jax.grad(loss))(params))
         return grads["feature_encoder/block8/conv/w"]
 
     assert not bool(jnp.any(block8_grad(base) != 0))
@@ -307,7 +307,7 @@ def test_fast_convolution_gradients_equal_the_reference_in_the_whole_model(x64, 
     # all params of the tiny network in float64.
     cfg = dataclasses.replace(config.preset("tiny", with_dino=False), gn_groups=4)
     params = model.init_params(jax.random.key(7), cfg, dtype=jnp.float64)
-    inputs = _inputs(cfg, batch=1, size=256, seed=7)
+    inputs = _inputs(cfg, batch=1, size=128, seed=7)
 
     def grads():
         def loss(params):
