@@ -40,7 +40,7 @@ from bench import _common  # noqa: E402
 from hafmat_jax import io  # noqa: E402
 
 REPO = _BENCH_DIR.parent
-MAP_NAMES = ("normal", "diffuse", "roughness", "specular", "sss")
+MAP_NAMES = bsdf.MAP_NAMES
 DEFAULT_ENVMAP = REPO / "assets" / "hdri" / "blender" / "courtyard.exr"
 
 # FLOPs of one pixel-light evaluation of DESIGN §4 + eq. 12, counted by hand. Each +, -, *, /, max,
