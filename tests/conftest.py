@@ -50,3 +50,22 @@ def synth_dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth") / "data"
     synth.generate(root, subjects=3, views=2, resolution=128, seed=3, progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def untrained_run(tmp_path_factory):
+    """A run folder with one checkpoint of the tiny image-guided model (untrained weights)."""
+    import numpy as np
+
+    from hafmat_jax import config, model
+    from train import checkpoint
+
+    run = tmp_path_factory.mktemp("run")
+    cfg = config.ablation(config.preset("tiny"), "wo_pguid")
+    params = model.init_params(jax.random.key(0), cfg)
+    meta = {
+        "format": checkpoint.CHECKPOINT_FORMAT, "step": 0, "preset": "tiny",
+        "ablation": "wo_pguid", "config": config.to_dict(cfg),
+    }  # fmt: skip
+    checkpoint.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
+    return run

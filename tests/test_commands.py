@@ -10,7 +10,6 @@ from skimage.transform import resize
 from hafmat_jax import config, io, model
 from hafmat_jax.relight import lights_from_meta
 from hafmat_jax.schema import MAP_CHANNELS
-from train import checkpoint as checkpoint_lib
 from train import cli, data, evaluate
 from train.experiments import load_model
 
@@ -18,17 +17,8 @@ PHOTO_SIZE = (96, 80)
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    """A run folder with one checkpoint of the tiny image-guided model (untrained weights)."""
-    run = tmp_path_factory.mktemp("run")
-    cfg = config.ablation(config.preset("tiny"), "wo_pguid")
-    params = model.init_params(jax.random.key(0), cfg)
-    meta = {
-        "format": checkpoint_lib.CHECKPOINT_FORMAT, "step": 0, "preset": "tiny",
-        "ablation": "wo_pguid", "config": config.to_dict(cfg),
-    }  # fmt: skip
-    checkpoint_lib.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
-    return run
+def checkpoint(untrained_run):
+    return untrained_run
 
 
 @pytest.fixture(scope="module")

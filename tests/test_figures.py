@@ -4,12 +4,10 @@
 import csv
 
 import imageio.v3
-import jax
 import numpy as np
 import pytest
 
-from hafmat_jax import config, figures, io, model, predict, relight, schema
-from train import checkpoint as checkpoint_lib
+from hafmat_jax import figures, io, predict, relight, schema
 from train import cli, demo, synth
 
 SIZE = (32, 24)
@@ -131,17 +129,8 @@ def test_turntable_writes_frames_a_strip_and_a_gif(tmp_path, capsys):
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A run folder with one checkpoint of the tiny image-guided model (untrained weights)."""
-    run = tmp_path_factory.mktemp("run")
-    cfg = config.ablation(config.preset("tiny"), "wo_pguid")
-    params = model.init_params(jax.random.key(0), cfg)
-    meta = {
-        "format": checkpoint_lib.CHECKPOINT_FORMAT, "step": 0, "preset": "tiny",
-        "ablation": "wo_pguid", "config": config.to_dict(cfg),
-    }  # fmt: skip
-    checkpoint_lib.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
-    return run
+def tiny_run(untrained_run):
+    return untrained_run
 
 
 @pytest.mark.slow

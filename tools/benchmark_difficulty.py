@@ -68,7 +68,7 @@ def combination(batch: dict, b: int) -> dict[str, np.ndarray]:
 def measure(root: pathlib.Path, split: str) -> dict:
     """Every row of the report, plus the split's size."""
     rows = experiments.evaluate_priors(root, split, progress=True)
-    components = tuple(c for c in schema.GUIDANCE_COMPONENTS if c.startswith(("hm_", "afhr_")))
+    components = (*schema.HM_COMPONENTS, *schema.AFHR_COMPONENTS)
     dataset = data.Dataset(root, split, components=components, with_relit=True)
     lights = lights_from_meta(root, dataset.meta)
     combined, ceiling = [], []

@@ -118,7 +118,7 @@ def evaluate_priors(
     Returns:
         {"HM": row, "AFHR": row}.
     """
-    components = tuple(c for c in schema.GUIDANCE_COMPONENTS if c.startswith(("hm_", "afhr_")))
+    components = (*schema.HM_COMPONENTS, *schema.AFHR_COMPONENTS)
     dataset = data.Dataset(data_dir, split, components=components, with_relit=True)
     if len(dataset) == 0:
         raise InputError(f"{data_dir}/{split}: no samples")
