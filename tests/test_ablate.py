@@ -341,3 +341,53 @@ def test_predict_knows_when_a_checkpoints_dinov2_is_random():
     assert predict.dino_is_random(tiny, {"dino": None, "init": None})
     assert not predict.dino_is_random(tiny, {"dino": "dinov2.safetensors"})
     assert not predict.dino_is_random(config.preset("small"), {})
+
+
+def test_claim_row_is_exclusive_and_takes_over_a_dead_claim(tmp_path):
+    """Two ablate processes share a study: a row held by a live process is left to it; a claim
+    whose process is gone (killed) is taken over."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    run_dir = tmp_path / "full" / "seed0"
+    with experiments.claim_row(run_dir) as first:
+        assert first
+        lock = run_dir / experiments.LOCK_FILE
+        assert lock.read_text() == f"{socket.gethostname()} {os.getpid()}"
+        with experiments.claim_row(run_dir) as second:
+            assert not second  # this process is alive, so its claim holds
+    assert not lock.exists()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    lock.write_text(f"{socket.gethostname()} {dead.stdout.strip()}")
+    with experiments.claim_row(run_dir) as taken:
+        assert taken
+    lock.write_text(f"some-other-host {os.getpid()}")
+    with experiments.claim_row(run_dir) as other_host:
+        assert not other_host  # cannot tell whether it runs: respected
+    assert lock.exists()
+
+
+def test_ablate_leaves_a_held_row_to_its_process_and_waits_for_it(tmp_path, monkeypatch):
+    """A row another process holds is skipped while it trains and its result is used once there."""
+    calls, looks = [], []
+    held = {"wo_hm"}
+
+    def fake_run_row(row, config, data_dir, progress):
+        looks.append(row.name)
+        if row.name in held:
+            held.clear()  # the other process finishes it before the next look
+            return None
+        calls.append(row.name)
+        return {"name": row.name, "label": row.label, "seed": row.seed, "columns": {"Total": 1.0}}
+
+    monkeypatch.setattr(experiments, "_run_row", fake_run_row)
+    monkeypatch.setattr(experiments, "WAIT_S", 0.0)
+    study = experiments.ablate(
+        tmp_path / "data", tmp_path / "out", steps=2, preset="tiny", names=("full", "wo_hm"),
+        progress=False,
+    )  # fmt: skip
+    assert looks == ["full", "wo_hm", "wo_hm"]
+    assert [r["name"] for r in study["rows"]] == ["full", "wo_hm"]

@@ -7,10 +7,13 @@ These glue the layers below (data, loop, evaluate, hafmat_jax.predict); the comm
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
+import os
 import pathlib
+import socket
 import sys
 import time
 from collections.abc import Sequence
@@ -367,19 +370,37 @@ def ablate(
             out=row_dir(out_dir, row.name, row.seed),
             seed=row.seed,
             ablation=None if row.name == "full" else row.name,
-            resume=checkpoint.latest_checkpoint(row_dir(out_dir, row.name, row.seed)) is not None,
         )
         for row in plan
         if row.skip is None
     }
     _print_plan(plan, base)
-    results, skipped = [], []
+    skipped = [
+        {"name": row.name, "label": row.label, "reason": row.skip}
+        for row in plan
+        if row.skip is not None
+    ]
+    finished: dict[StudyRow, dict] = {}
     with loop.notes_once():
-        for row in plan:
-            if row.skip is not None:
-                skipped.append({"name": row.name, "label": row.label, "reason": row.skip})
-                continue
-            results.append(_run_row(row, configs[row], data_dir, progress))
+        pending = [row for row in plan if row.skip is None]
+        while pending:
+            held = []
+            for row in pending:
+                result = _run_row(row, configs[row], data_dir, progress)
+                if result is None:
+                    held.append(row)
+                else:
+                    finished[row] = result
+            if held:
+                print(
+                    f"[ablate] waiting for {len(held)} row(s) another ablate process is training: "
+                    + ", ".join(str(configs[row].out) for row in held)
+                    + f" (checking every {WAIT_S:.0f} s)",
+                    file=sys.stderr,
+                )
+                time.sleep(WAIT_S)
+            pending = held
+    results = [finished[row] for row in plan if row in finished]
     study = summarise_study(results, skipped)
     study.update(
         steps=steps, preset=preset, seeds=list(seeds), machine=machine(), command=command,
@@ -396,16 +417,39 @@ def _print_plan(plan: Sequence[StudyRow], base: TrainConfig) -> None:
         print(f"[ablate]   {row.label:<18} seed {row.seed}  {state}", file=sys.stderr)
 
 
-def _run_row(row: StudyRow, config: TrainConfig, data_dir, progress: bool) -> dict:
-    """Train (or resume) one row and score it on the test split; reuse a finished result."""
+def _finished_result(config: TrainConfig) -> dict | None:
+    """A row's saved result when it was trained with these settings, else None."""
     result_path = config.out / ROW_FILE
-    settings = _settings(config)
     if result_path.is_file():
         done = json.loads(result_path.read_text())
-        if done.get("settings") == settings:
-            print(f"[ablate] {row.label} seed {row.seed}: finished earlier ({result_path})",
-                  file=sys.stderr)  # fmt: skip
+        if done.get("settings") == _settings(config):
             return done
+    return None
+
+
+def _run_row(row: StudyRow, config: TrainConfig, data_dir, progress: bool) -> dict | None:
+    """Train (or resume) one row and score it on the test split; reuse a finished result.
+
+    Returns None, without training, while another live `ablate` process holds the row
+    (`claim_row`): several processes started with the same command share a study's rows.
+    """
+    done = _finished_result(config)
+    if done is not None:
+        print(f"[ablate] {row.label} seed {row.seed}: finished earlier ({config.out / ROW_FILE})",
+              file=sys.stderr)  # fmt: skip
+        return done
+    with claim_row(config.out) as claimed:
+        if not claimed:
+            return None
+        done = _finished_result(config)  # finished by another process since the first look
+        if done is not None:
+            return done
+        # Resume whatever is there now: a process cut off part-way may have left checkpoints.
+        config = config.replace(resume=checkpoint.latest_checkpoint(config.out) is not None)
+        return _train_and_score(row, config, data_dir, progress)
+
+
+def _train_and_score(row: StudyRow, config: TrainConfig, data_dir, progress: bool) -> dict:
     print(f"[ablate] training {row.label} seed {row.seed} -> {config.out}", file=sys.stderr)
     timing_path = config.out / "ablate_timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"train_s": 0.0}
@@ -423,13 +467,69 @@ def _run_row(row: StudyRow, config: TrainConfig, data_dir, progress: bool) -> di
         "name": row.name, "label": row.label, "seed": row.seed, "steps": run.step,
         "train_wall_s": round(timing["train_s"], 1),
         "eval_wall_s": round(time.perf_counter() - start, 1),
-        "run": str(config.out), "settings": settings, "columns": columns,
+        "run": str(config.out), "settings": _settings(config), "columns": columns,
         "convergence": (
             convergence(config.out) if (config.out / loop.METRICS_FILE).is_file() else None
         ),
     }  # fmt: skip
-    atomic_write(result_path, json.dumps(result, indent=2) + "\n")
+    atomic_write(config.out / ROW_FILE, json.dumps(result, indent=2) + "\n")
     return result
+
+
+WAIT_S = 30.0
+"""Seconds between looks at rows another `ablate` process is training."""
+LOCK_FILE = "ablate.lock"
+"""Inside a run folder while an `ablate` process trains it: "HOST PID"."""
+
+
+@contextlib.contextmanager
+def claim_row(run_dir):
+    """Hold a study row for this process; yields False when another live process holds it.
+
+    The claim is a file created exclusively (`LOCK_FILE`). A claim left by a process that no
+    longer runs on this host (killed, machine restarted) is taken over; one from another host
+    is respected until its file is deleted.
+    """
+    run_dir = pathlib.Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = run_dir / LOCK_FILE
+    me = f"{socket.gethostname()} {os.getpid()}"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            if not _stale(lock):
+                yield False
+                return
+            print(f"[ablate] taking over {lock} (its process no longer runs)", file=sys.stderr)
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(me)
+        try:
+            yield True
+        finally:
+            lock.unlink(missing_ok=True)
+        return
+    yield False
+
+
+def _stale(lock: pathlib.Path) -> bool:
+    """Whether a claim file names a process of this host that no longer runs."""
+    try:
+        host, pid = lock.read_text().split()
+        pid = int(pid)
+    except (OSError, ValueError):
+        return True  # unreadable or half-written: its writer died before finishing the line
+    if host != socket.gethostname():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
 
 
 def summarise_study(results: Sequence[dict], skipped: Sequence[dict] = ()) -> dict:
