@@ -137,7 +137,10 @@ def safe_pow(x, exponent):
         array of the broadcast shape; 0 where x <= 0.
     """
     positive = x > 0.0
-    return jnp.where(positive, jnp.power(jnp.where(positive, x, 1.0), exponent), 0.0)
+    # exp(e log x) rather than jnp.power: XLA:CPU lowers a float power to a scalar libm call per
+    # element, while exp and log are vectorised polynomials; the results agree to a few float32
+    # ulps (bench/README.md `## step`: the sRGB curves made L_relit 0.6x as fast).
+    return jnp.where(positive, jnp.exp(exponent * jnp.log(jnp.where(positive, x, 1.0))), 0.0)
 
 
 def broadcast_channels(x, channels):
