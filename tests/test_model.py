@@ -269,20 +269,22 @@ def test_deep_residual_lets_the_bottleneck_reach_the_output():
     params = model.init_params(jax.random.key(5), base)
     inputs = _inputs(base, batch=1, seed=4)
 
-    def block8_grad(cfg):
+    def block8_grad_and_normal(cfg):
+        """One compiled program per config: block 8's weight gradient and the normal map."""
+
         def loss(params):
             maps = model.apply(params, inputs, cfg).maps
-            return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values())
+            return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values()), maps["normal"]
 
-        grads = _leaf_grads(jax.jit(jax.grad(loss))(params))
-        return grads["feature_encoder/block8/conv/w"]
+        grads, normal = jax.jit(jax.grad(loss, has_aux=True))(params)
+        return _leaf_grads(grads)["feature_encoder/block8/conv/w"], normal
 
-    assert not bool(jnp.any(block8_grad(base) != 0))
-    assert bool(jnp.all(jnp.isfinite(block8_grad(residual))))
-    assert bool(jnp.any(block8_grad(residual) != 0))
+    printed, first = block8_grad_and_normal(base)
+    with_residual, second = block8_grad_and_normal(residual)
+    assert not bool(jnp.any(printed != 0))
+    assert bool(jnp.all(jnp.isfinite(with_residual)))
+    assert bool(jnp.any(with_residual != 0))
     # Same params, different outputs.
-    first = model.apply(params, inputs, base).maps["normal"]
-    second = model.apply(params, inputs, residual).maps["normal"]
     assert not np.allclose(first, second)
 
 
