@@ -1,6 +1,6 @@
 """The tiny training set-up shared by the step tests, and one process of a jax.distributed run.
 
-As a script (launched twice by tests/test_distributed.py):
+As a script (launched twice by tests/test_step.py):
 
     python tests/_distributed_worker.py --process-id I --num-processes 2 --port P \
         --params INIT.safetensors --out RESULT.safetensors

@@ -142,6 +142,7 @@ def test_fig5_weights_figure_and_claims_on_the_trained_full_model(study, synth_d
     assert sheet.shape[0] > 2 * 128 and sheet.shape[1] > 8 * 128
 
 
+@pytest.mark.slow
 def test_zeroing_a_component_equals_feeding_zeros_to_the_guidance_branch():
     import jax
 

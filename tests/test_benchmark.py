@@ -44,6 +44,7 @@ def _linear(srgb):
     return np.asarray(bsdf.srgb_to_linear(np.asarray(srgb, np.float32)), np.float64)
 
 
+@pytest.mark.slow
 def test_priors_change_when_only_the_photo_lighting_changes(monkeypatch, subject, relit_lights):
     first = _view_under(monkeypatch, subject, relit_lights, 0)
     second = _view_under(monkeypatch, subject, relit_lights, 1)

@@ -56,6 +56,7 @@ TERMS = [
 
 
 @pytest.mark.parametrize("term, point", TERMS, ids=[t.__name__ for t, _ in TERMS])
+@pytest.mark.slow
 def test_term_gradients_second_order(x64, term, point):
     rng = np.random.default_rng(5)
     args = tuple(jnp.asarray(x + rng.uniform(-0.02, 0.02, size=(4, 1))) for x in point)
@@ -110,6 +111,7 @@ BSDFS = [bsdf.hafmat_bsdf, bsdf.disney_bsdf]
 
 
 @pytest.mark.parametrize("brdf", BSDFS, ids=["hafmat", "disney"])
+@pytest.mark.slow
 def test_bsdf_gradients_second_order(x64, brdf):
     # check_grads at order 2, forward and reverse, with respect to every material channel, n, wi
     # and wo at once (random tangents over all seven arguments), at 4 points away from clamps.

@@ -36,6 +36,7 @@ def one_error_line(capsys) -> str:
     return err[0]
 
 
+@pytest.mark.slow
 def test_checkpoint_round_trip(checkpoint):
     params, cfg, meta = load_model(checkpoint)
     assert cfg == config.ablation(config.preset("tiny"), "wo_pguid")
@@ -45,6 +46,7 @@ def test_checkpoint_round_trip(checkpoint):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_ground_truth_as_prediction_scores_the_maximum(synth_dataset):
     dataset = data.Dataset(synth_dataset, "test", with_relit=True)
     lights = lights_from_meta(synth_dataset, dataset.meta)
@@ -183,6 +185,7 @@ def test_every_bad_input_is_exit_2_and_one_error_line(tmp_path, checkpoint, phot
         assert needle in line, (label, line)
 
 
+@pytest.mark.slow
 def test_corrupt_envmap_is_named(tmp_path, checkpoint, photo, capsys):
     out = tmp_path / "pred"
     assert (

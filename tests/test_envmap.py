@@ -361,6 +361,7 @@ def _padded(lights, num):
 
 
 @pytest.mark.parametrize("name", ["blender/courtyard.exr", "pmndrs/park.exr"])
+@pytest.mark.slow
 def test_sampled_rendering_of_a_real_hdri_converges_to_the_brute_force_sum(x64, name):
     env = jnp.asarray(_hdri(name, 32))
     normal, inside = _sphere_of_normals(16)
@@ -461,6 +462,7 @@ def test_sh_irradiance_of_a_real_hdri_matches_brute_force_convolution(x64, name,
 # Gradients
 
 
+@pytest.mark.slow
 def test_sh_irradiance_gradients(x64):
     rng = np.random.default_rng(1)
     coeffs = jnp.asarray(rng.normal(size=(9, 3)))
@@ -479,6 +481,7 @@ def _small_scene():
     return env, m
 
 
+@pytest.mark.slow
 def test_rendering_gradient_with_respect_to_the_map_is_exact_without_detaching(x64):
     env, m = _small_scene()
     key = jax.random.key(5)

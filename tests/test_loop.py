@@ -111,6 +111,7 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(dataset, init_file, tmp
     assert all(np.isfinite(v) for v in evals[0].values())
 
 
+@pytest.mark.slow
 def test_existing_run_needs_resume_and_bad_flags_exit_2(dataset, init_file, tmp_path, capsys):
     out = tmp_path / "run"
     (out / "checkpoints" / "step_00000001").mkdir(parents=True)
@@ -177,6 +178,7 @@ def _patch_batches(monkeypatch, at_call, action):
     monkeypatch.setattr(step_lib, "shard_batch", patched)
 
 
+@pytest.mark.slow
 def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(
     dataset, init_file, tmp_path, monkeypatch, capsys
 ):

@@ -140,6 +140,7 @@ def _total_loss(maps, batch, key, config, vgg_params=None):
     return losses.total_loss(maps, materials, batch, key, config, vgg_params)
 
 
+@pytest.mark.slow
 def test_total_loss_is_material_plus_relit():
     rng = np.random.default_rng(3)
     pred, gt, mask = _maps(rng), _maps(rng), _mask(rng)
@@ -155,6 +156,7 @@ def test_total_loss_is_material_plus_relit():
     assert set(metrics) >= {"material", "relit", "relit_l1", "relit_vgg", "material_sss"}
 
 
+@pytest.mark.slow
 def test_loss_gradients_match_finite_differences(x64):
     rng = np.random.default_rng(4)
     pred, gt = _maps(rng, (1, 4, 4), np.float64), _maps(rng, (1, 4, 4), np.float64)

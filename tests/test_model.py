@@ -236,6 +236,7 @@ def test_param_count_is_reasonable():
     assert counts["tiny"][0] < 1e6
 
 
+@pytest.mark.slow
 def test_remat_block_has_the_same_value_and_gradient():
     params = model.conv_block_init(jax.random.key(4), 3, 8)
     x = jnp.asarray(np.random.default_rng(3).standard_normal((1, 8, 8, 3)), jnp.float32)

@@ -325,6 +325,7 @@ def test_bilinear_resize_closed_forms():
 # Transformations, initialisation, errors.
 
 
+@pytest.mark.slow
 def test_jit_vmap_grad_and_numerical_gradients(x64):
     rng = np.random.default_rng(8)
     conv = {"w": jnp.asarray(rng.standard_normal((3, 3, 3, 4))), "b": jnp.zeros(4)}
@@ -430,6 +431,7 @@ CONV_GRAD_CASES = [
 
 
 @pytest.mark.parametrize(("kernel", "cin", "cout", "stride", "padding", "h", "w"), CONV_GRAD_CASES)
+@pytest.mark.slow
 def test_conv2d_matmul_weight_gradient_equals_autodiff_of_xla_conv(
     x64, kernel, cin, cout, stride, padding, h, w
 ):
@@ -490,6 +492,7 @@ def _gather_bilinear(x, height, width):
 
 
 @pytest.mark.parametrize("size", [(2, 3), (4, 4), (3, 2), (16, 5)])
+@pytest.mark.slow
 def test_bilinear_doubling_equals_the_gather(size):
     x = jnp.asarray(np.random.default_rng(sum(size)).standard_normal((2, *size, 3)), jnp.float32)
     height, width = 2 * size[0], 2 * size[1]

@@ -92,6 +92,7 @@ def light_fit():
     return predict.fit_light(maps, image, mask, fit_size=16, refine_steps=1)
 
 
+@pytest.mark.slow
 def test_maps_are_zero_outside_the_mask_and_the_mask_is_written(tmp_path):
     image, mask, maps = _prediction()
     out = tmp_path / "pred"

@@ -3,8 +3,9 @@
 The blocks run in one subprocess, each in a fresh namespace (so a block that uses a name it does
 not define fails), with the working directory laid out like the repository root after
 `hafmat demo` and the README's `hafmat synth data/syn ...`: `assets/` (the vendored files),
-`data/syn` (the session's synthetic set, made by that same command) and a tiny `demo_out/`
-(2 training steps of the tiny preset, w/o P-Guid as the demo trains it, and one predicted photo).
+`data/syn` (the session's synthetic set, made by that same command) and a tiny `demo_out/` (a
+checkpoint of the tiny preset, w/o P-Guid as the demo trains it, untrained: the session's
+`untrained_run`; and one photo predicted with it).
 The paths the blocks use are the README's own; nothing else points them anywhere.
 """
 
@@ -43,9 +44,8 @@ def python_blocks() -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def demo_root(tmp_path_factory, synth_dataset):
+def demo_root(tmp_path_factory, synth_dataset, untrained_run):
     """A folder laid out like the repository root after `hafmat demo` (tiny stand-ins)."""
-    import train
     from train import experiments
 
     root = tmp_path_factory.mktemp("readme_root")
@@ -55,12 +55,7 @@ def demo_root(tmp_path_factory, synth_dataset):
     demo = root / "demo_out"
     demo.mkdir()
     (demo / "data").symlink_to(synth_dataset)
-    config = train.TrainConfig(
-        data=synth_dataset, out=demo / "run", preset="tiny", ablation="wo_pguid", steps=2,
-        devices=1, batch_per_device=1, relit_lights=4, eval_every=0, progress=False,
-    )  # fmt: skip
-    result = train.run(config)
-    assert result.exit_code == 0
+    (demo / "run").symlink_to(untrained_run)
     photo = demo / "astronaut.png"
     io.write_png(photo, resize(skimage_data.astronaut() / 255.0, (96, 80), anti_aliasing=True))
     params, cfg, _ = experiments.load_model(demo / "run")
@@ -97,7 +92,7 @@ def test_every_python_block_of_the_readme_runs_as_written(demo_root):
     # Library: the relit astronaut, and the network applied to the photo.
     relit = io.read_image(demo_root / "demo_out" / "astronaut_sunset.png")
     assert relit.shape == (96, 80, 3) and relit.max() > 0.0
-    assert "tiny+wo_pguid step 2 guidance: ('image',)" in out
+    assert "tiny+wo_pguid step 0 guidance: ('image',)" in out  # the untrained stand-in
     assert "'normal': (1, 128, 128, 3)" in out
 
 

@@ -84,6 +84,7 @@ def _reference_render(m, position, intensity, brdf):
 
 
 @pytest.mark.parametrize("brdf", [bsdf.hafmat_bsdf, bsdf.disney_bsdf], ids=["hafmat", "disney"])
+@pytest.mark.slow
 def test_chunked_render_equals_unchunked_reference(x64, brdf):
     m = _scene(5, 6, seed=1)
     lights = bsdf.hemisphere_rig(num=7, radius=2.5)  # K = 7: not a multiple of 3 or 4
@@ -165,6 +166,7 @@ def test_memory_does_not_grow_with_the_number_of_lights():
     assert _reduce_backward_memory(32, 32, 512) <= _reduce_backward_memory(32, 32, 8) + 64 * 1024
 
 
+@pytest.mark.slow
 def test_render_each_and_render_reduce_are_the_terms_of_render(x64):
     m = _scene(4, 5, seed=7, batch=(2,))
     other = _scene(4, 5, seed=8)  # unbatched: scenes of one call may differ in batch shape
@@ -203,6 +205,7 @@ def test_render_reduce_input_errors():
         bsdf.render((m, m), bsdf.eval_point_light())
 
 
+@pytest.mark.slow
 def test_render_batch_jit_vmap_and_float32():
     m = _scene(4, 5, seed=4, batch=(2,))
     m32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), m)
@@ -242,6 +245,7 @@ def test_render_input_errors():
         bsdf.render(m, bsdf.PointLights(jnp.zeros((2, 3)), jnp.zeros((1, 3))))
 
 
+@pytest.mark.slow
 def test_render_values_and_gradients_are_finite_at_the_edges():
     # float32, both BSDFs, point and directional lights, over maps that hit every edge: zero and
     # back-facing normals, grazing normals, roughness/specular/sss 0 and 1, a shaded point exactly

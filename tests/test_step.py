@@ -1,8 +1,20 @@
-"""The jitted train step: data parallelism, frozen DinoV2, a gradient for every leaf, overfitting.
+"""The jitted train step: data parallelism (one process and two), frozen DinoV2, a gradient for
+every leaf, overfitting.
 
 Every test shares one tiny model, one StepConfig and (through make_train_step's cache) the compiled
-steps, so the whole file compiles the step twice: on 1 device and on 4 simulated CPU devices.
+steps, so the whole file compiles the step twice: on 1 device and on 4 simulated CPU devices. The
+4-device run is the reference of both data-parallel tests, so it runs once.
+
+Two processes joined by jax.distributed on loopback must train exactly like one: each worker
+(tests/_distributed_worker.py) has 2 CPU devices, so the global mesh has 4 devices in 2 processes,
+each feeding half of the global batch; the reference is this process on its 4 simulated CPU devices
+with the whole batch (same params, same batch, same steps).
 """
+
+import pathlib
+import socket
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -49,25 +61,84 @@ def _train(params, batch, devices, steps):
     return first, state, sharded
 
 
-@pytest.mark.slow
-def test_four_devices_batch_one_equal_one_device_batch_four(tiny, x64):
+@pytest.fixture(scope="module")
+def four_devices(tiny):
+    """STEPS steps of the whole batch on the 4-device mesh, float64: (trainable params on the
+    host, the sharded image's shard shapes). The reference of both data-parallel tests."""
     _, params = tiny
     assert len(jax.devices()) >= 4, "tests/conftest.py asks for 4 CPU devices"
-    batch = make_batch()
-    _, single, _ = _train(params, batch, jax.devices()[:1], STEPS)
-    _, parallel, sharded = _train(params, batch, jax.devices()[:4], STEPS)
-    assert len(sharded["image"].addressable_shards) == 4
-    assert sharded["image"].addressable_shards[0].data.shape[0] == BATCH // 4
-    single, parallel = _host(single.params), _host(parallel.params)
-    assert single.keys() == parallel.keys()
+    with jax.enable_x64(True):
+        _, state, sharded = _train(params, make_batch(), jax.devices()[:4], STEPS)
+        shards = [shard.data.shape for shard in sharded["image"].addressable_shards]
+        return _host(state.params), shards
+
+
+def _assert_params_close(result: dict, reference: dict) -> None:
+    """Every trainable leaf within 1e-5 of the reference, relative to the leaf's largest value."""
+    assert result.keys() == reference.keys()
     errors = {}
-    for name in single:
-        scale = max(float(np.abs(single[name]).max()), 1e-12)
-        errors[name] = float(np.abs(single[name] - parallel[name]).max()) / scale
+    for name in reference:
+        scale = max(float(np.abs(reference[name]).max()), 1e-12)
+        errors[name] = float(np.abs(result[name] - reference[name]).max()) / scale
     worst = max(errors, key=errors.get)
     assert errors[worst] <= 1e-5, (worst, errors[worst])
 
 
+@pytest.mark.slow
+def test_four_devices_batch_one_equal_one_device_batch_four(tiny, four_devices, x64):
+    _, params = tiny
+    parallel, shards = four_devices
+    assert len(shards) == 4 and shards[0][0] == BATCH // 4
+    _, single, _ = _train(params, make_batch(), jax.devices()[:1], STEPS)
+    _assert_params_close(_host(single.params), parallel)
+
+
+WORKER = pathlib.Path(__file__).with_name("_distributed_worker.py")
+WORKER_TIMEOUT_S = 420
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_process_run_matches_single_process(tiny, four_devices, tmp_path):
+    try:
+        socket.create_server(("127.0.0.1", 0)).close()
+    except OSError as e:
+        pytest.skip(f"cannot listen on loopback 127.0.0.1: {e}")
+    _, params = tiny
+    weights.save_params(tmp_path / "init.safetensors", params)
+    out = tmp_path / "result.safetensors"
+    flags = ["--num-processes", "2", "--port", str(_free_port()),
+             "--params", str(tmp_path / "init.safetensors"), "--out", str(out)]  # fmt: skip
+    workers = [
+        subprocess.Popen(
+            [sys.executable, str(WORKER), "--process-id", str(i), *flags],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    logs = []
+    try:
+        for worker in workers:
+            output, _ = worker.communicate(timeout=WORKER_TIMEOUT_S)
+            logs.append(output)
+    finally:
+        for worker in workers:
+            if worker.poll() is None:
+                worker.kill()
+    for i, worker in enumerate(workers):
+        assert worker.returncode == 0, f"worker {i} failed:\n{logs[i][-3000:]}"
+    reference, _ = four_devices
+    _assert_params_close(weights.flatten_params(weights.load_params(out)), reference)
+
+
+@pytest.mark.slow
 def test_dino_is_frozen_and_not_in_the_optimiser_state(tiny, x64):
     cfg, params = tiny
     assert "dino" in params

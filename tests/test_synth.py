@@ -314,6 +314,7 @@ def test_a_failed_run_in_a_new_folder_leaves_nothing(tmp_path, monkeypatch):
     assert not (tmp_path / "new").exists()
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_the_dataset(dataset, tmp_path):
     target = tmp_path / "data"
     shutil.copytree(dataset, target)
@@ -340,6 +341,7 @@ def test_split_subjects(count, fraction, test_count):
     assert splits == synth.split_subjects(names, 0, fraction)  # the seed decides
 
 
+@pytest.mark.slow
 def test_test_fraction_is_honoured_and_the_split_reported(tmp_path, capsys):
     root = synth.generate(
         tmp_path / "d", subjects=4, views=1, resolution=RESOLUTION, seed=1, test_fraction=0.75
@@ -364,6 +366,7 @@ def test_command_line_flags():
     assert args.test_fraction == 0.5 and args.overwrite is True
 
 
+@pytest.mark.slow
 def test_command_line_overwrite_test_fraction_and_preview(dataset, tmp_path, capsys):
     target = tmp_path / "data"
     shutil.copytree(dataset, target)
