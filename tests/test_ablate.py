@@ -275,7 +275,7 @@ def test_results_page_is_built_from_the_json(tmp_path):
     assert "| w/o Guid | -1.10 / -0.80 |" in page  # N: ours 19.0 - 20.1, the paper's 21.7 - 22.5
     assert "21.70" in page and "27.70" in page  # the paper's rows
     assert "needs DinoV2 weights" in page and "hafmat ablate --data D --out S" in page
-    assert "HM (paper)" in page and "HAFMat small (paper)" in page
+    assert "HM (paper)" in page and "HAFMat (paper)" in page
     assert "P-Nor: the normal decoder weights it more" in page
     assert "per-component reading agrees" in page
     out = tmp_path / "results.md"

@@ -150,12 +150,12 @@ PAPER_TABLE2 = {
 #: The study of issue 14, step by step (N: the step count the convergence rule accepts for Full).
 STUDY_COMMANDS = (
     "hafmat synth data/bench256 --subjects 64 --views 2 --resolution 256 --seed 0",
-    "hafmat ablate --data data/bench256 --out study --preset small --relit-lights 37 "
-    "--rows full --steps N --eval-every 500 --eval-samples 16",
+    "# one ablate process per core (or GPU), the same command: they share the rows",
+    "taskset -c 0 hafmat ablate --data data/bench256 --out study --preset small --relit-lights 37 "
+    "--steps N --eval-every 250 --eval-samples 16 --checkpoint-every 250 --seeds 0,1 "
+    "--json docs/results/table2.json &",
+    "taskset -c 1 hafmat ablate ... (the same flags) &",
     "python -c \"from train.experiments import convergence; print(convergence('study/full/seed0'))\"",  # noqa: E501
-    "hafmat ablate --data data/bench256 --out study --preset small --relit-lights 37 --steps N "
-    "--eval-every 500 --eval-samples 16 --seeds 0,1 --seed-rows full,wo_guid "
-    "--json docs/results/table2.json",
     "hafmat eval --priors --checkpoint study/full/seed0 --data data/bench256 "
     "--json docs/results/table1.json",
     "python -m train.fig5 --checkpoint study/full/seed0 --data data/bench256 --out docs/results",
@@ -197,7 +197,10 @@ def table1_section(table1: dict | None, table2: dict | None) -> list[str]:
         if paper is None and label.startswith("HAFMat"):
             paper = PAPER_TABLE2["full"]
         if paper is not None:
-            rows.append([f"{label} (paper)", *(_number(paper.get(c)) for c in COLUMNS)])
+            # The paper's HAFMat row is its own model (paper preset, 512², its data), whatever
+            # preset our row was trained with.
+            theirs = "HAFMat" if label.startswith("HAFMat") else label
+            rows.append([f"{theirs} (paper)", *(_number(paper.get(c)) for c in COLUMNS)])
     lines += _table(["Method", *COLUMNS], rows)
     return [*lines, "", "PSNR in dB; `/`: a map the method does not predict (AFHR has no SSS).", ""]
 
@@ -389,8 +392,8 @@ def reproduce_section(table2: dict | None) -> list[str]:
             "",
         ]
     lines += [
-        "The whole study, in order (a larger --steps extends every row from its checkpoint, so "
-        "the first Full run doubles as the convergence check; N is the step count it accepts):",
+        "The whole study, in order (N: the steps per row; a larger N run later extends every "
+        "row from its checkpoint, and the convergence line says whether Full met the rule):",
         "",
         "```",
         *STUDY_COMMANDS,
@@ -411,9 +414,10 @@ def build(folder) -> str:
     if table2 is not None:
         lines += [
             f"Preset `{table2['preset']}`, {table2['steps']} steps per row, seeds "
-            f"{table2['seeds']}. Steps are chosen by the convergence rule: the held-out "
-            "Total (or material mean) PSNR of Full moves by less than 0.2 dB over the last "
-            "quarter of training (`train.experiments.convergence`).",
+            f"{table2['seeds']}. The convergence rule: the held-out Total (or material "
+            "mean) PSNR of a run moves by less than 0.2 dB over the last quarter of its "
+            "training (`train.experiments.convergence`); the Runs table says which runs met it "
+            "and the Notes how the step count was chosen.",
             "",
         ]
     notes = folder / "notes.md"
