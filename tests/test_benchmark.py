@@ -59,6 +59,7 @@ def test_priors_change_when_only_the_photo_lighting_changes(monkeypatch, subject
             assert np.abs(first[key] - second[key])[mask].mean() > least, key
 
 
+@pytest.mark.slow
 def test_the_diffuse_priors_error_follows_the_photos_shading(monkeypatch, subject, relit_lights):
     files = _view_under(monkeypatch, subject, relit_lights, 0)
     mask = files["mask"][..., 0] > 0.5
@@ -70,6 +71,7 @@ def test_the_diffuse_priors_error_follows_the_photos_shading(monkeypatch, subjec
         assert np.corrcoef(error, shading)[0, 1] > 0.3, prefix
 
 
+@pytest.mark.slow
 def test_relit_point_is_darker_where_the_body_shadows_itself(subject, relit_lights):
     _, built = subject
     rng = np.random.default_rng([3, 1, 0, 0])

@@ -196,6 +196,7 @@ def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(
     assert all(np.isfinite(v).all() for v in params.values())
 
 
+@pytest.mark.slow
 def test_ctrl_c_saves_and_exits(dataset, init_file, tmp_path, monkeypatch, capsys):
     def interrupt(batch):
         os.kill(os.getpid(), signal.SIGINT)

@@ -420,6 +420,19 @@ def build(folder) -> str:
             "and the Notes how the step count was chosen.",
             "",
         ]
+        unconverged = [
+            f"{row['label']} seed {row['seed']}"
+            for row in table2["rows"]
+            if not (row.get("convergence") or {}).get("converged", False)
+        ]
+        if unconverged:
+            lines += [
+                f"**Partial: {len(unconverged)} of {len(table2['rows'])} runs did not meet the "
+                f"convergence rule** ({', '.join(unconverged)}); read every number as a reading "
+                "at this training length. The same `ablate` command with a larger `--steps` "
+                "extends every row from its checkpoint.",
+                "",
+            ]
     notes = folder / "notes.md"
     lines += table1_section(table1, table2) + table2_section(table2) + fig5_section(fig5)
     lines += runs_section(table2)
