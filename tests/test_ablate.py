@@ -392,3 +392,38 @@ def test_ablate_leaves_a_held_row_to_its_process_and_waits_for_it(tmp_path, monk
     )  # fmt: skip
     assert looks == ["full", "wo_hm", "wo_hm"]
     assert [r["name"] for r in study["rows"]] == ["full", "wo_hm"]
+
+
+def test_results_curves_are_collected_from_each_rows_metrics(tmp_path):
+    """`python -m train.results --curves STUDY` reads STUDY/ROW/seedN/metrics.jsonl of every row."""
+    from train import results
+
+    study, folder = tmp_path / "study", tmp_path / "results"
+    folder.mkdir()
+    from train import evaluate
+
+    def row(name, label, seed):
+        return {"name": name, "label": label, "seed": seed, "steps": 10, "run": "elsewhere",
+                "train_wall_s": 1.0, "eval_wall_s": 1.0, "convergence": None,
+                "columns": dict.fromkeys(evaluate.COLUMNS, 20.0)}  # fmt: skip
+
+    table2 = experiments.summarise_study(
+        [row("full", "HAFMat (full)", 0), row("wo_guid", "w/o Guid", 1)]
+    )
+    table2.update(steps=10, preset="tiny", seeds=[0, 1], machine={}, command="c", settings={})
+    for row, offset in zip(table2["rows"], (0.0, -1.0), strict=True):
+        run = row_dir(study, row["name"], row["seed"])
+        run.mkdir(parents=True)
+        lines = [{"step": 5, "loss": 1.0}, {"step": 5, "eval": {"psnr_material": 20.0 + offset}},
+                 {"step": 10, "eval": {"psnr_material": 21.0 + offset}}]  # fmt: skip
+        (run / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    (folder / "table2.json").write_text(json.dumps(table2))
+    out = tmp_path / "results.md"
+    assert results.main(["--results", str(folder), "--out", str(out), "--curves", str(study)]) == 0
+    curves = json.loads((folder / "curves.json").read_text())
+    assert [(r["label"], r["steps"], r["psnr"]) for r in curves["rows"]] == [
+        ("HAFMat (full)", [5, 10], [20.0, 21.0]), ("w/o Guid", [5, 10], [19.0, 20.0])]  # fmt: skip
+    assert (folder / "curves.png").stat().st_size > 0
+    assert "results/curves.png" in out.read_text()
+    assert results.main(["--results", str(folder), "--out", str(out),
+                         "--curves", str(tmp_path / "none")]) == 2  # fmt: skip

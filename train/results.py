@@ -22,6 +22,7 @@ import math
 import pathlib
 import sys
 
+from hafmat_jax.errors import InputError
 from hafmat_jax.weights import atomic_write
 from train import evaluate
 
@@ -405,6 +406,67 @@ def reproduce_section(table2: dict | None) -> list[str]:
     return lines
 
 
+def collect_curves(study_dir, table2: dict) -> dict:
+    """Each study row's held-out material-mean PSNR at every evaluation, from its metrics.jsonl.
+
+    Returns:
+        {"key": "psnr_material", "rows": [{"label", "seed", "steps": [...], "psnr": [...]}]}.
+
+    Raises:
+        InputError: a row's run folder (STUDY/ROW/seedN) has no metrics file.
+    """
+    from train import plot
+    from train.experiments import row_dir
+
+    rows = []
+    for row in table2["rows"]:
+        run = row_dir(study_dir, row["name"], row["seed"])
+        records, _ = plot.read_metrics(run / plot.METRICS_FILE)
+        evals = [(r["step"], r["eval"]["psnr_material"]) for r in records
+                 if "psnr_material" in r.get("eval", {})]  # fmt: skip
+        rows.append({"label": row["label"], "seed": row["seed"],
+                     "steps": [s for s, _ in evals], "psnr": [v for _, v in evals]})  # fmt: skip
+    return {"key": "psnr_material", "rows": rows}
+
+
+def draw_curves(curves: dict, out) -> None:
+    """One panel: held-out material-mean PSNR against step, a line per row and seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=120)
+    colours = {}
+    for row in curves["rows"]:
+        colour = colours.setdefault(row["label"], f"C{len(colours)}")
+        style = "-" if row["seed"] == 0 else "--"
+        ax.plot(row["steps"], row["psnr"], style, color=colour, marker="o", markersize=3,
+                label=f"{row['label']} (seed {row['seed']})")  # fmt: skip
+    ax.set_xlabel("training step")
+    ax.set_ylabel("held-out PSNR, mean of the 5 maps (dB)")
+    ax.set_title("Study runs: held-out material PSNR during training")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def curves_section(curves: dict | None) -> list[str]:
+    if curves is None:
+        return []
+    return [
+        "## Training curves",
+        "",
+        "![held-out material PSNR of every run against step](results/curves.png)",
+        "",
+        "Held-out PSNR (mean of the five maps, 16 test views) at every evaluation of every run "
+        "(`python -m train.results --curves STUDY` collects them into docs/results/curves.json).",
+        "",
+    ]
+
+
 def build(folder) -> str:
     """docs/results.md's text from the JSON in `folder`."""
     folder = pathlib.Path(folder)
@@ -435,7 +497,7 @@ def build(folder) -> str:
             ]
     notes = folder / "notes.md"
     lines += table1_section(table1, table2) + table2_section(table2) + fig5_section(fig5)
-    lines += runs_section(table2)
+    lines += runs_section(table2) + curves_section(_load(folder, "curves.json"))
     if notes.is_file():
         lines += ["## Notes", "", notes.read_text().strip(), ""]
     lines += reproduce_section(table2)
@@ -448,7 +510,26 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--results", default="docs/results", help="folder of the study JSON")
     parser.add_argument("--out", default="docs/results.md", help="the Markdown page to write")
+    parser.add_argument(
+        "--curves", default=None, metavar="STUDY",
+        help="first collect every row's held-out PSNR series from this study folder (the one "
+        "table2.json was trained in) into RESULTS/curves.json and draw RESULTS/curves.png",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    folder = pathlib.Path(args.results)
+    if args.curves is not None:
+        table2 = _load(folder, "table2.json")
+        if table2 is None:
+            print(f"error: --curves needs {folder / 'table2.json'}", file=sys.stderr)
+            return 2
+        try:
+            curves = collect_curves(args.curves, table2)
+        except InputError as e:
+            print(f"error: --curves {args.curves}: {e}", file=sys.stderr)
+            return 2
+        atomic_write(folder / "curves.json", json.dumps(curves, indent=1) + "\n")
+        draw_curves(curves, folder / "curves.png")
+        print(f"wrote {folder / 'curves.json'}, {folder / 'curves.png'}")
     atomic_write(args.out, build(args.results) + "\n")
     print(f"wrote {args.out}")
     return 0
