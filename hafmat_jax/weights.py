@@ -119,6 +119,16 @@ def save_params(path, params, config: dict | None = None) -> None:
     atomic_write(path, safetensors.numpy.save(tensors, metadata=metadata))
 
 
+def _read_umask() -> int:
+    mask = os.umask(0o022)  # the only portable way to read it: set, then put it back
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()
+"""The process's umask, read once at import (before any threads write files)."""
+
+
 def atomic_write(path, data: bytes | str) -> None:
     """Writes a file so that readers see the old file or the whole new one, never a part.
 
@@ -141,6 +151,8 @@ def atomic_write(path, data: bytes | str) -> None:
         raise InputError(f"{path}: folder {folder} does not exist")
     handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     try:
+        # mkstemp makes the file 0600; give it the mode a plain open() would (0666 & ~umask).
+        os.fchmod(handle, 0o666 & ~_UMASK)
         with os.fdopen(handle, "wb") as file:
             file.write(payload)
             file.flush()

@@ -132,6 +132,14 @@ def test_atomic_write_leaves_no_temporary_file(tmp_path):
     np.testing.assert_array_equal(weights.load_params(path)["a"], np.zeros(2, np.float32))
 
 
+def test_atomic_write_gives_the_mode_of_a_plain_open(tmp_path):
+    """Not mkstemp's 0600: result files are as readable as any other the user writes."""
+    plain, atomic = tmp_path / "plain.txt", tmp_path / "atomic.txt"
+    plain.write_text("x")
+    weights.atomic_write(atomic, "x")
+    assert (atomic.stat().st_mode & 0o777) == (plain.stat().st_mode & 0o777)
+
+
 def test_failed_write_keeps_old_file_and_no_temporary(tmp_path):
     path = tmp_path / "p.safetensors"
     weights.save_params(path, {"a": np.ones(2, np.float32)})

@@ -11,7 +11,11 @@ Inputs (each optional; a missing one is reported as not run yet, with the comman
 - ``notes.md``: the hand-written reading (why something does or does not reproduce), included
   as is; every number in the tables comes from the JSON.
 
-Command: ``python -m train.results [--results docs/results] [--out docs/results.md]``.
+- ``curves.json`` / ``curves.png``: every row's held-out PSNR series, collected by
+  ``--curves STUDY`` from STUDY/ROW/seedN/metrics.jsonl.
+
+Command: ``python -m train.results [--results docs/results] [--out docs/results.md]
+[--curves STUDY]``.
 """
 
 from __future__ import annotations
@@ -160,7 +164,7 @@ STUDY_COMMANDS = (
     "hafmat eval --priors --checkpoint study/full/seed0 --data data/bench256 "
     "--json docs/results/table1.json",
     "python -m train.fig5 --checkpoint study/full/seed0 --data data/bench256 --out docs/results",
-    "python -m train.results",
+    "python -m train.results --curves study",
 )
 
 HEADER = (
