@@ -271,14 +271,18 @@ def test_deep_residual_lets_the_bottleneck_reach_the_output():
     inputs = _inputs(base, batch=1, seed=4)
 
     def block8_grad_and_normal(cfg):
-        """One compiled program per config: block 8's weight gradient and the normal map."""
+        """One compiled program per config: block 8's weight gradient and the normal map (the
+        gradient of that one leaf only, so XLA compiles no other weight gradient)."""
 
-        def loss(params):
-            maps = model.apply(params, inputs, cfg).maps
+        def loss(block8_w):
+            block8 = {**params["feature_encoder"]["block8"]}
+            block8["conv"] = {**block8["conv"], "w": block8_w}
+            encoder = {**params["feature_encoder"], "block8": block8}
+            maps = model.apply({**params, "feature_encoder": encoder}, inputs, cfg).maps
             return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values()), maps["normal"]
 
-        grads, normal = jax.jit(jax.grad(loss, has_aux=True))(params)
-        return _leaf_grads(grads)["feature_encoder/block8/conv/w"], normal
+        block8_w = params["feature_encoder"]["block8"]["conv"]["w"]
+        return jax.jit(jax.grad(loss, has_aux=True))(block8_w)
 
     printed, first = block8_grad_and_normal(base)
     with_residual, second = block8_grad_and_normal(residual)
