@@ -32,16 +32,12 @@ if __package__ in (None, ""):  # run as a file: import the checkout in the worki
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 import bsdf
 from hafmat_jax import config as config_lib
 from hafmat_jax import model
 from train import losses, step
-
-
-def _materials(out, maps_to_materials):
-    found = getattr(out, "materials", None)
-    return found if found is not None else maps_to_materials(out.maps)
 
 
 def _maps_to_materials():
@@ -97,7 +93,7 @@ def profile(preset: str, size: int, batch: int, lights: int, repeats: int, seed:
     @jax.jit
     def update(grads, state, p):
         updates, state = optimizer.update(grads, state, p)
-        return jax.tree_util.tree_map(lambda a, b: a + b, p, updates), state
+        return optax.apply_updates(p, updates), state
 
     mesh = step.make_mesh(jax.devices()[:1])
     train_step = step.make_train_step(step_cfg, mesh)

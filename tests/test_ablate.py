@@ -296,18 +296,12 @@ def test_ablate_builds_every_row_config_before_training(tmp_path, monkeypatch):
     monkeypatch.setattr(loop, "run", fake_run)
     monkeypatch.setattr(experiments, "load_model", lambda path: ({}, None, {}))
     monkeypatch.setattr(experiments, "evaluate_model", lambda *a, **k: {"Total": 1.0})
-    study = experiments.ablate(
-        tmp_path / "data",
-        tmp_path / "out",
-        steps=3,
-        preset="tiny",
-        seeds=(5, 6),
-        names=("wo_hm", "full"),
-        progress=False,
-        relit_lights=4,
-        vgg_lights=2,
+    options = dict(
+        data_dir=tmp_path / "data", out_dir=tmp_path / "out", steps=3, preset="tiny",
+        seeds=(5, 6), names=("wo_hm", "full"), progress=False, relit_lights=4, vgg_lights=2,
         lr=3e-4,
-    )
+    )  # fmt: skip
+    study = experiments.ablate(**options)
     assert [(c.out.parent.name, c.out.name, c.ablation, c.seed) for c in configs] == [
         ("full", "seed5", None, 5),
         ("full", "seed6", None, 6),
@@ -317,18 +311,7 @@ def test_ablate_builds_every_row_config_before_training(tmp_path, monkeypatch):
     assert study["spread"]["HAFMat (full)"]["Total"] == 0.0
     # A second run reuses every finished row; a bad option is refused before anything trains.
     configs.clear()
-    experiments.ablate(
-        tmp_path / "data",
-        tmp_path / "out",
-        steps=3,
-        preset="tiny",
-        seeds=(5, 6),
-        names=("wo_hm", "full"),
-        progress=False,
-        relit_lights=4,
-        vgg_lights=2,
-        lr=3e-4,
-    )
+    experiments.ablate(**options)
     assert configs == []
     with pytest.raises(experiments.InputError, match="--keep"):
         experiments.ablate(tmp_path / "data", tmp_path / "o2", steps=3, names=("full",), keep=0)
