@@ -1,12 +1,17 @@
 """Shared test set-up.
 
 Four simulated CPU devices are requested before JAX starts so the data-parallel tests can run on a
-CPU-only machine; everything else runs on device 0 as usual.
+CPU-only machine; everything else runs on device 0 as usual. The request is an environment variable
+(`JAX_NUM_CPU_DEVICES`), so the `hafmat` subprocesses the tests start see the same four devices:
+XLA keys a compiled program on the devices of the process, so only then can a subprocess reuse a
+program this process compiled (and the other way round).
 
 Many tests train the same tiny step (in this process and in `hafmat` subprocesses), so one
 persistent XLA compilation cache is shared by the whole test run: both xdist workers and their
-subprocesses (through the environment). A cached executable is the same program XLA would
-compile again, so results do not change; only compile time is saved.
+subprocesses (through the environment). Every program goes in, however quickly it compiled: XLA:CPU
+takes about 50 ms even for one elementwise op, and every new process would compile the same few
+hundred small ones again (initialising a model alone is about 60). A cached executable is the same
+program XLA would compile again, so results do not change; only compile time is saved.
 """
 
 import os
@@ -16,11 +21,16 @@ _RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"
 os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), f"hafmat-jax-cache-{_RUN}")
 )
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# JAX would also point XLA's GPU autotune cache into that folder (a compile option, so part of the
+# cache key). No GPU here: leave XLA's own caches off.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES", "none")
+SIMULATED_DEVICES = 4
+os.environ["JAX_NUM_CPU_DEVICES"] = str(SIMULATED_DEVICES)
 
 import jax  # noqa: E402
 
-jax.config.update("jax_num_cpu_devices", 4)
+jax.config.update("jax_num_cpu_devices", SIMULATED_DEVICES)  # in case jax was imported earlier
 
 import pathlib  # noqa: E402
 
@@ -28,6 +38,21 @@ import pytest  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / "tests" / "fixtures"
+
+TINY_RUN = {"preset": "tiny", "devices": 1, "batch_per_device": 1, "relit_lights": 4}
+"""The training set-up of every test that runs `hafmat train` / `train.run` on `synth_dataset` (the
+README's API example spells the same one). Together with the default learning rate and VGG term
+off it is one XLA program, compiled once per test run and reused from the persistent cache by every
+such test, in this process and in subprocesses. Compiling it takes about 20 s, so a test that needs
+another set-up should say why."""
+
+
+def tiny_run_flags() -> list[str]:
+    """`TINY_RUN` as `hafmat train` flags."""
+    flags = []
+    for name, value in TINY_RUN.items():
+        flags += [f"--{name.replace('_', '-')}", str(value)]
+    return flags
 
 
 @pytest.fixture

@@ -5,19 +5,13 @@ import json
 
 import numpy as np
 import pytest
+from conftest import tiny_run_flags
 
 from train import cli, experiments, fig5
 from train.experiments import row_dir
 
 COMMON = [
-    "--preset",
-    "tiny",
-    "--devices",
-    "1",
-    "--batch-per-device",
-    "2",
-    "--relit-lights",
-    "4",
+    *tiny_run_flags(),
     "--vgg-lights",
     "2",
     "--eval-every",
@@ -115,7 +109,7 @@ def test_non_terminal_logs_get_plain_progress_lines_and_a_summary(study):
         "data: ",
         "model: preset tiny",
         "trainable parameters",
-        "global batch 2",
+        "global batch 1",
         "length: 2 steps",
         "off: VGG term",
     ):

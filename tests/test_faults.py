@@ -3,8 +3,9 @@
 Training tests share one uninterrupted 4-step run (tiny preset, 128², batch 1, 4 rig lights, a
 checkpoint after every step) and compare against it; they resume from copies of its checkpoints
 so each trains only a step or two. The kill -9 and SIGTERM tests run `hafmat train` as
-subprocesses (the kill -9 one compares subprocess runs only: this process's 4 host devices change
-XLA's rounding). The bad-input sweep goes through `train.cli.main` in-process.
+subprocesses; they see this process's 4 simulated devices and compile cache (tests/conftest.py), so
+they run the very executable `straight` ran and the kill -9 test can ask for bit-identical
+checkpoints. The bad-input sweep goes through `train.cli.main` in-process.
 
 The sweep (`BAD_INPUTS`), one row per case: every one exits 2 with exactly one `error:` line that
 names the file or flag, no traceback, and nothing written outside `--out`:
@@ -62,6 +63,7 @@ import jax
 import numpy as np
 import OpenEXR
 import pytest
+from conftest import tiny_run_flags
 
 from hafmat_jax import config, io, model, weights
 from train import checkpoint, cli, loop
@@ -70,13 +72,11 @@ from train.config import TrainConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 STEPS = 4
-LR = 3e-3
 
 
 def _flags(data, out, *extra):
     return [
-        "train", "--data", str(data), "--out", str(out), "--preset", "tiny", "--devices", "1",
-        "--batch-per-device", "1", "--relit-lights", "4", "--lr", str(LR), "--no-progress",
+        "train", "--data", str(data), "--out", str(out), *tiny_run_flags(), "--no-progress",
         "--log-every", "1", "--eval-every", "0", "--checkpoint-every", "1", "--keep", "10",
         *extra,
     ]  # fmt: skip
@@ -122,13 +122,11 @@ def straight(synth_dataset, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def subprocess_env(tmp_path_factory):
-    """The environment of `hafmat train` subprocesses: this checkout, one shared compile cache."""
-    cache = tmp_path_factory.mktemp("jax_cache")
-    return dict(
-        os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(cache),
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-    )  # fmt: skip
+def subprocess_env():
+    """The environment of `hafmat train` subprocesses: this checkout, and the test run's compile
+    cache and simulated devices (tests/conftest.py), so they run the executable this process
+    compiled for `straight`."""
+    return dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
 
 
 def _wait_for_step(run, step, process, timeout=300):
@@ -155,17 +153,14 @@ def _train_process(flags, env, cwd):
 
 @pytest.mark.slow
 def test_kill_9_at_a_random_point_then_resume_matches_the_uninterrupted_run(
-    synth_dataset, subprocess_env, tmp_path
+    synth_dataset, straight, subprocess_env, tmp_path
 ):
-    # All three runs are subprocesses with one compile cache, so they run the same executable
-    # (the in-process runs of this file see 4 host devices, which changes XLA's rounding).
-    uninterrupted, out = tmp_path / "uninterrupted", tmp_path / "killed"
-    flags = lambda run, *extra: _flags(synth_dataset, run, "--steps", str(STEPS), *extra)  # noqa: E731
-    process = _train_process(flags(uninterrupted), subprocess_env, tmp_path)
-    assert process.wait(timeout=400) == 0, process.communicate()
+    out = tmp_path / "killed"
     rng = random.Random(15)
     kill_after, delay = rng.choice([1, 2]), rng.uniform(0.0, 0.5)
-    process = _train_process(flags(out), subprocess_env, tmp_path)
+    process = _train_process(
+        _flags(synth_dataset, out, "--steps", str(STEPS)), subprocess_env, tmp_path
+    )
     _wait_for_step(out, kill_after, process)
     time.sleep(delay)  # anywhere in the next step or save
     process.kill()
@@ -173,9 +168,10 @@ def test_kill_9_at_a_random_point_then_resume_matches_the_uninterrupted_run(
     assert process.returncode == -signal.SIGKILL
     # Whatever the kill interrupted, the latest checkpoint is whole and the run resumes from it.
     assert checkpoint.verify_checkpoint(checkpoint.latest_checkpoint(out))
-    process = _train_process(flags(out, "--resume"), subprocess_env, tmp_path)
+    flags = _flags(synth_dataset, out, "--steps", str(STEPS), "--resume")
+    process = _train_process(flags, subprocess_env, tmp_path)
     assert process.wait(timeout=400) == 0, process.communicate()
-    _assert_same_checkpoint(checkpoint.latest_checkpoint(out), _step_folder(uninterrupted, STEPS))
+    _assert_same_checkpoint(checkpoint.latest_checkpoint(out), _step_folder(straight, STEPS))
 
 
 @pytest.mark.slow

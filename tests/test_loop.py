@@ -1,7 +1,7 @@
 """The training loop: checkpoints, bit-exact resume, crash-safe saves, NaN stop, Ctrl-C, the API.
 
-The runs use the tiny preset on a small synthetic dataset at 128², 4 rig lights and the step tests'
-StepConfig, so the step compiled for test_step.py is reused when both files run together.
+The runs use the test run's one training set-up (`conftest.TINY_RUN` on `synth_dataset`), so they
+reuse the step other files compile.
 """
 
 import dataclasses
@@ -12,26 +12,22 @@ import signal
 import jax
 import numpy as np
 import pytest
-from _distributed_worker import BATCH, SEED, step_config
+from conftest import TINY_RUN, tiny_run_flags
 
 import train
 from hafmat_jax import config, model, weights
 from hafmat_jax.errors import InputError
-from train import checkpoint, cli, devices, loop, synth
+from train import checkpoint, cli, devices, loop
 from train import step as step_lib
 from train.config import TrainConfig
 
-LR = step_config(config.preset("tiny")).learning_rate
+SEED = 0
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data") / "synthetic"
-    # 5 subjects x 2 views, 1 subject held out: 8 training samples = 2 steps per epoch at batch 4.
-    synth.generate(
-        root, subjects=5, views=2, resolution=128, seed=0, test_fraction=0.2, progress=False
-    )
-    return root
+def dataset(synth_dataset):
+    """The session's set: 4 training samples (2 subjects x 2 views), 4 steps an epoch at batch 1."""
+    return synth_dataset
 
 
 @pytest.fixture(scope="module")
@@ -43,10 +39,8 @@ def init_file(tmp_path_factory):
 
 def _args(dataset, out, init_file, *extra):
     return [
-        "train", "--data", str(dataset), "--out", str(out), "--preset", "tiny",
-        "--devices", "1", "--batch-per-device", str(BATCH), "--relit-lights", "4",
-        "--lr", str(LR), "--init", str(init_file), "--no-progress", "--log-every", "1",
-        "--eval-every", "0", *extra,
+        "train", "--data", str(dataset), "--out", str(out), *tiny_run_flags(),
+        "--init", str(init_file), "--no-progress", "--log-every", "1", "--eval-every", "0", *extra,
     ]  # fmt: skip
 
 
@@ -65,8 +59,8 @@ def _assert_same_checkpoint(a, b):
 def _config(dataset, out, init_file, **changes):
     """The TrainConfig that `_args` spells as flags."""
     values = dict(
-        data=dataset, out=out, preset="tiny", devices=1, batch_per_device=BATCH, relit_lights=4,
-        lr=LR, init=init_file, progress=False, log_every=1, eval_every=0,
+        data=dataset, out=out, **TINY_RUN, init=init_file, progress=False, log_every=1,
+        eval_every=0,
     )  # fmt: skip
     return TrainConfig(**{**values, **changes})
 
@@ -80,9 +74,10 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(dataset, init_file, tmp
     assert result.checkpoint == straight / "checkpoints" / "step_00000005"
     assert np.isfinite(result.metrics["loss"]) and set(result.evaluation) >= {"psnr_material"}
     assert cli.main(_args(dataset, resumed, init_file, "--steps", "3")) == 0
-    # Step 3 is the middle of epoch 1: the data order position must be restored too.
+    # Step 3 is the middle of epoch 0: the data order position must be restored too (and the
+    # resumed run then crosses into epoch 1).
     meta = checkpoint.read_meta(checkpoint.latest_checkpoint(resumed))
-    assert (meta["step"], meta["data"]["epoch"], meta["data"]["position"]) == (3, 1, 1)
+    assert (meta["step"], meta["data"]["epoch"], meta["data"]["position"]) == (3, 0, 3)
     assert cli.main(_args(dataset, resumed, init_file, "--steps", "5", "--resume")) == 0
 
     final = checkpoint.latest_checkpoint(straight)
@@ -91,8 +86,8 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(dataset, init_file, tmp
     _assert_same_checkpoint(final, checkpoint.latest_checkpoint(resumed))
     meta = checkpoint.read_meta(final)
     assert meta["seed"] == 0 and meta["config"] == config.to_dict(config.preset("tiny"))
-    assert meta["data"] == {"epoch": 2, "position": 1, "steps_per_epoch": 2, "global_batch": 4,
-                            "samples_seen": 20}  # fmt: skip
+    assert meta["data"] == {"epoch": 1, "position": 1, "steps_per_epoch": 4, "global_batch": 1,
+                            "samples_seen": 5}  # fmt: skip
     # The checkpoint's params are the full model params, DinoV2 included, and load as such.
     template = jax.eval_shape(
         lambda key: model.init_params(key, config.preset("tiny")), jax.random.key(0)
@@ -221,7 +216,9 @@ def test_devices_flag_asks_xla_for_host_devices_before_jax_starts():
     import sys
 
     code = "from train import devices; devices.start_jax(3); import jax; print(len(jax.devices()))"
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    # A bare process: without the test run's request for simulated devices (tests/conftest.py).
+    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
+    env["JAX_PLATFORMS"] = "cpu"
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
     )
