@@ -168,7 +168,7 @@ def test_gradients_are_finite_nonzero_and_zero_for_dino():
         maps = model.apply(params, inputs, cfg).maps
         return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values())
 
-    grads = jax.grad(loss)(params)
+    grads = jax.jit(jax.grad(loss))(params)  # one program (eager grad compiles two and runs slower)
     flat = {
         "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path): leaf
         for path, leaf in jax.tree_util.tree_flatten_with_path(grads)[0]

@@ -496,15 +496,17 @@ def _gather_bilinear(x, height, width):
 def test_bilinear_doubling_equals_the_gather(size):
     x = jnp.asarray(np.random.default_rng(sum(size)).standard_normal((2, *size, 3)), jnp.float32)
     height, width = 2 * size[0], 2 * size[1]
-    np.testing.assert_array_equal(
+    np.testing.assert_array_equal(  # op by op: the same float32 operations, so bit-equal
         nn.resize_bilinear(x, height, width), _gather_bilinear(x, height, width)
     )
+    # The gradients jitted: op by op XLA:CPU would compile each of their many small ops alone.
+    resizes = [jax.jit(f, static_argnums=(1, 2)) for f in (nn.resize_bilinear, _gather_bilinear)]
     with jax.enable_x64(True):
         x64_input = jnp.asarray(x, jnp.float64)
         cotangent = jnp.asarray(np.random.default_rng(5).standard_normal((2, height, width, 3)))
         grads = [
-            jax.vjp(lambda image, f=f: f(image, height, width), x64_input)[1](cotangent)[0]
-            for f in (nn.resize_bilinear, _gather_bilinear)
+            jax.jit(jax.vjp(lambda image, f=f: f(image, height, width), x64_input)[1])(cotangent)[0]
+            for f in resizes
         ]
         np.testing.assert_allclose(grads[0], grads[1], rtol=1e-13, atol=1e-13)
 
