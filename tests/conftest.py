@@ -41,10 +41,11 @@ FIXTURES = ROOT / "tests" / "fixtures"
 
 TINY_RUN = {"preset": "tiny", "devices": 1, "batch_per_device": 1, "relit_lights": 4}
 """The training set-up of every test that runs `hafmat train` / `train.run` on `synth_dataset` (the
-README's API example spells the same one). Together with the default learning rate and VGG term
-off it is one XLA program, compiled once per test run and reused from the persistent cache by every
-such test, in this process and in subprocesses. Compiling it takes about 20 s, so a test that needs
-another set-up should say why."""
+README's API example spells the same one, test_readme checks). Together with the default learning
+rate and VGG term off it is one XLA program, compiled once per test run and reused from the
+persistent cache by every such test, in this process and in subprocesses. Compiling it takes about
+20 s on an idle 2-core box (30-45 s under the test run's load), so a test that needs another set-up
+should say why."""
 
 
 def tiny_run_flags() -> list[str]:

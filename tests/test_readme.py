@@ -18,7 +18,7 @@ import sys
 import tomllib
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, TINY_RUN
 from skimage import data as skimage_data
 from skimage.transform import resize
 
@@ -71,6 +71,10 @@ def test_readme_has_the_blocks_this_test_expects():
     joined = "\n".join(blocks)
     for needed in ("train.run(", "demo_out/astronaut", "demo_out/run", "exposure"):
         assert needed in joined, needed
+    # The API example trains with the tests' one set-up, so it reuses their compiled step.
+    for name, value in TINY_RUN.items():
+        spelled = f'{name}="{value}"' if isinstance(value, str) else f"{name}={value}"
+        assert spelled in joined, spelled
 
 
 @pytest.mark.slow
