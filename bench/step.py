@@ -162,6 +162,20 @@ def step_config(cfg, lights: int) -> step.StepConfig:
     return step.StepConfig(model=cfg, loss=losses.LossConfig(num_lights=lights, vgg_lights=0))
 
 
+def placed_shapes(state_shapes, shapes: dict, mesh, cfg) -> tuple:
+    """The step's arguments as shapes with the shardings `hafmat train` gives them (replicated
+    state, batch split over the mesh): lowered so, the step is the training loop's program, which
+    XLA's compilation cache can then share."""
+
+    def placed(shape, sharding):
+        return jax.ShapeDtypeStruct(shape.shape, shape.dtype, sharding=sharding)
+
+    replicated, split = step.replicated(mesh), step.batch_sharded(mesh)
+    state = jax.tree_util.tree_map(lambda s: placed(s, replicated), state_shapes)
+    batch = {name: placed(shapes[name], split) for name in step.batch_keys(cfg)}
+    return state, batch
+
+
 def jax_case(cfg, batch_arrays: dict, shapes: dict, args, keep_first: bool):
     """Compile and (if it fits) time the JAX step.
 
@@ -179,7 +193,7 @@ def jax_case(cfg, batch_arrays: dict, shapes: dict, args, keep_first: bool):
     trainable = sum(x.size for x in jax.tree_util.tree_leaves(state_shapes.params))
     row = {"impl": "jax", "trainable_M": trainable / 1e6}
     start = time.perf_counter()
-    compiled = train_step.lower(state_shapes, shapes).compile()
+    compiled = train_step.lower(*placed_shapes(state_shapes, shapes, mesh, cfg)).compile()
     row["compile_s"] = time.perf_counter() - start
     row.update(memory(compiled))
     gflop = flops(compiled)

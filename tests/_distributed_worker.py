@@ -6,8 +6,8 @@ As a script (launched twice by tests/test_step.py):
         --params INIT.safetensors --out RESULT.safetensors
 
 each process asks for 2 CPU devices, joins the loopback coordinator 127.0.0.1:P, feeds its half of
-the global batch of `BATCH` samples, takes `STEPS` steps on the 4-device mesh, and process 0 writes
-the resulting params.
+the global batch of `BATCH` samples (a quarter on each of its devices, which it checks), takes
+`STEPS` steps on the 4-device mesh, and process 0 writes the resulting params.
 """
 
 from __future__ import annotations
@@ -119,6 +119,9 @@ def run_steps(params: dict, batch: dict, mesh, steps: int = STEPS) -> dict:
     state = step.replicate(step.init_state(params, cfg, jax.random.key(SEED)), mesh)
     train_step = step.make_train_step(cfg, mesh)
     sharded = step.shard_batch(batch, mesh, cfg.model)
+    rows = [shard.data.shape[0] for shard in sharded["image"].addressable_shards]
+    per_device = len(batch["image"]) // jax.local_device_count()
+    assert rows == [per_device] * jax.local_device_count(), rows  # each device its own share
     for _ in range(steps):
         state, _ = train_step(state, sharded)
     host = jax.tree_util.tree_map(lambda x: np.asarray(x.addressable_data(0)), state.params)

@@ -33,7 +33,13 @@ def _mtimes(run):
 
 @pytest.fixture(scope="module")
 def study(synth_dataset, tmp_path_factory):
-    """A cut-off study: Full finished, w/o HM stopped at step 1; then the full command again."""
+    """A cut-off study: Full seed 0 finished, Full seed 1 stopped at step 1; then the full command
+    again with both seeds.
+
+    Both rows are TINY_RUN's one XLA program (from the test run's cache); a row of another variant
+    would compile its own model for the same plumbing. That each row gets its variant's config is
+    test_ablate_builds_every_row_config_before_training's.
+    """
     out = tmp_path_factory.mktemp("study")
     logs = {}
     import contextlib
@@ -50,24 +56,11 @@ def study(synth_dataset, tmp_path_factory):
     run("first", ["ablate", *base, *COMMON, "--rows", "full", "--no-progress"])
     full = row_dir(out, "full", 0)
     logs["full_files"] = _mtimes(full)
-    # w/o HM cut off after one of its two steps: its run folder has a step-1 checkpoint only.
-    half = row_dir(out, "wo_hm", 0)
-    run(
-        "half",
-        [
-            "train",
-            "--data",
-            str(synth_dataset),
-            "--out",
-            str(half),
-            *COMMON[:-1],
-            "1",
-            "--ablation",
-            "wo_hm",
-            "--no-progress",
-        ],
-    )
-    run("again", ["ablate", *base, *COMMON, "--rows", "full,wo_hm,wo_dino"])
+    # Seed 1 cut off after one of its two steps: its run folder has a step-1 checkpoint only.
+    half = row_dir(out, "full", 1)
+    train = ["train", "--data", str(synth_dataset), "--out", str(half), *COMMON[:-1], "1"]
+    run("half", [*train, "--seed", "1", "--no-progress"])
+    run("again", ["ablate", *base, *COMMON, "--rows", "full,wo_dino", "--seeds", "0,1"])
     return out, logs
 
 
@@ -79,23 +72,26 @@ def test_a_cut_off_study_continues_with_the_same_command(study):
     assert "finished earlier" in logs["again"]
     assert "resuming from" in logs["again"] and "(step 1)" in logs["again"]
     table = json.loads((out / "table2.json").read_text())
-    labels = [row["label"] for row in table["rows"]]
-    assert labels == ["HAFMat (full)", "w/o HM"]
+    assert [(row["label"], row["seed"]) for row in table["rows"]] == [
+        ("HAFMat (full)", 0),
+        ("HAFMat (full)", 1),
+    ]
     for row in table["rows"]:
-        assert row["seed"] == 0 and row["steps"] == 2 and row["train_wall_s"] > 0
+        assert row["steps"] == 2 and row["train_wall_s"] > 0
         assert set(row["difference"]) <= set(row["columns"])
-    assert all(v == 0 for v in table["rows"][0]["difference"].values())
-    hm = table["rows"][1]
-    assert hm["difference"]["Total"] == pytest.approx(
-        hm["columns"]["Total"] - table["rows"][0]["columns"]["Total"]
-    )
+    first, second = (row["columns"]["Total"] for row in table["rows"])
+    assert first != second  # two seeds, two models
+    mean = table["table"]["HAFMat (full)"]["Total"]
+    assert mean == pytest.approx((first + second) / 2)
+    assert table["spread"]["HAFMat (full)"]["Total"] == pytest.approx(abs(first - second) / 2)
+    assert table["rows"][1]["difference"]["Total"] == pytest.approx(second - mean)
+    assert all(v == 0 for v in table["difference"]["HAFMat (full)"].values())
     skipped = {s["name"]: s["reason"] for s in table["skipped"]}
     assert "needs DinoV2 weights" in skipped["wo_dino"]
     assert table["machine"]["platform"] == "cpu" and "--rows" in table["command"]
     # The tiny preset has a (random) DinoV2: warned once per study, not once per row.
     assert logs["again"].count("DinoV2 runs with random weights") == 1
     assert logs["again"].count("data: ") == 1
-    # Running it once more trains nothing.
     assert (out / "table2.csv").is_file()
 
 

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, TINY_RUN
 
 ROW_KEYS = {"impl", "preset", "size", "batch", "lights", "step_ms", "images_per_s"}
 
@@ -52,10 +52,14 @@ def test_torch_peer_matches_the_jax_step():
 
 @pytest.mark.slow
 def test_json_rows_and_the_reader(tmp_path, synth_dataset):
-    """--json writes {machine, rows}; --lights 1 works (VGG off); --data adds the reader's row."""
+    """--json writes {machine, rows}; --data adds the reader's row.
+
+    tiny:128:1 with TINY_RUN's lights is the program `hafmat train` compiles for TINY_RUN (the
+    bench lowers the step with the loop's shardings), so it comes from the test run's cache."""
     out = tmp_path / "step.json"
+    lights = str(TINY_RUN["relit_lights"])
     result = run_bench(
-        "--cases", "tiny:128:1", "--remat", "off", "--repeats", "1", "--lights", "1",
+        "--cases", "tiny:128:1", "--remat", "off", "--repeats", "1", "--lights", lights,
         "--data", str(synth_dataset), "--json", str(out),
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -70,7 +74,7 @@ def test_json_rows_and_the_reader(tmp_path, synth_dataset):
     assert reader["size"] == 128
     assert jax_row["data"] == "data"  # the dataset is 128², so the step ran on its first sample
     assert (jax_row["preset"], jax_row["size"], jax_row["batch"], jax_row["lights"]) == (
-        "tiny", 128, 1, 1,
+        "tiny", 128, 1, TINY_RUN["relit_lights"],
     )  # fmt: skip
     assert jax_row["compile_s"] > 0 and jax_row["peak_gb"] > 0
 

@@ -1,6 +1,6 @@
 """The network: promised vs. made shapes (stax-style), ranges, determinism, gradients, errors.
 
-Only the tiny preset runs for real (128², and 256² for the gradient test); small and paper are
+Only the tiny preset runs for real (128²); small and paper are
 checked through `jax.eval_shape`, which traces without compiling or computing.
 """
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bsdf.srgb import srgb_to_linear
-from hafmat_jax import config, guidance, model
+from hafmat_jax import config, guidance, model, nn
 from hafmat_jax.errors import InputError
 
 
@@ -155,34 +155,26 @@ def test_outputs_depend_on_the_inputs(tiny):
     assert not np.allclose(other.maps["normal"], output.maps["normal"])
 
 
-@pytest.mark.slow
-def test_gradients_are_finite_nonzero_and_zero_for_dino():
-    # 256² so the bottleneck has 2x2 tokens: with a single token eq. 8's attention weights are
-    # identically 1 and the decoder's own deep features (and everything feeding only them) get no
-    # gradient. Two channels per GroupNorm group so the conv biases before GN are not cancelled.
-    cfg = dataclasses.replace(config.preset("tiny"), gn_groups=4)
-    params = model.init_params(jax.random.key(2), cfg)
-    inputs = _inputs(cfg, batch=1, size=256, seed=1)
+def test_dino_gets_no_gradient_through_the_model(tiny):
+    # The model freezes DinoV2 itself (a user's own loss on model.apply cannot move it), not only
+    # the training step. Every other leaf's gradient is checked through the training loss, at
+    # 256² (tests/test_step.py).
+    cfg, params, _, _ = tiny
+    dino = params["dino"]
+    foreground = jnp.asarray(np.random.default_rng(1).random((1, 128, 128, 3)), jnp.float32)
 
-    def loss(params):
-        maps = model.apply(params, inputs, cfg).maps
-        return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values())
+    def through_model(dino):
+        return jnp.sum(model._dino_features({"dino": dino}, foreground, (1, 1), cfg) ** 2)
 
-    grads = jax.jit(jax.grad(loss))(params)  # one program (eager grad compiles two and runs slower)
-    flat = {
-        "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path): leaf
-        for path, leaf in jax.tree_util.tree_flatten_with_path(grads)[0]
-    }
-    for name, grad in flat.items():
-        assert bool(jnp.all(jnp.isfinite(grad))), name
-        if name.startswith("dino/"):
-            assert not bool(jnp.any(grad != 0)), name
-        elif name.endswith("deep_fusion/k/b"):
-            # q.(k + b) shifts every score of a query equally: softmax cancels it exactly.
-            continue
-        else:
-            assert bool(jnp.any(grad != 0)), name
-    assert any(name.startswith("dino/") for name in flat)
+    def bare_vit(dino):  # the same ViT without the model's freeze
+        side = cfg.dino_resolution
+        return jnp.sum(model.dinov2.patch_grid(dino, foreground[:, :side, :side], cfg.dino) ** 2)
+
+    frozen = jax.tree_util.tree_leaves(jax.jit(jax.grad(through_model))(dino))
+    free = jax.tree_util.tree_leaves(jax.jit(jax.grad(bare_vit))(dino))
+    assert len(frozen) == len(free) > 0
+    assert not any(np.any(np.asarray(g)) for g in frozen)
+    assert all(np.all(np.isfinite(g)) for g in free) and any(np.any(np.asarray(g)) for g in free)
 
 
 def test_missing_component_is_named(tiny):
@@ -309,26 +301,44 @@ def test_every_dino_token_reaches_the_bottleneck(monkeypatch):
 
 
 @pytest.mark.slow
-def test_fast_convolution_gradients_equal_the_reference_in_the_whole_model(x64, monkeypatch):
-    # Every conv's weight gradient through `nn.conv2d_weight_grad` against XLA's autodiff, for
-    # all params of the tiny network in float64.
+def test_fast_convolution_gradients_equal_the_reference_for_every_conv_of_the_model(
+    x64, monkeypatch
+):
+    # Every convolution the tiny network runs (input shape, kernel, stride, padding; harvested from
+    # one trace of the whole model): `nn.conv2d`'s weight gradient (`nn.conv2d_weight_grad`)
+    # against XLA's autodiff, float64, all in one program. test_nn checks the pieces on their own.
     cfg = dataclasses.replace(config.preset("tiny", with_dino=False), gn_groups=4)
-    params = model.init_params(jax.random.key(7), cfg, dtype=jnp.float64)
-    inputs = _inputs(cfg, batch=1, size=128, seed=7)
+    params = jax.eval_shape(functools.partial(model.init_params, cfg=cfg), jax.random.key(7))
+    convs = {}
+    conv2d = nn.conv2d
 
-    def grads():
-        def loss(params):
-            maps = model.apply.__wrapped__(params, inputs, cfg).maps
-            return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values())
+    def recording(params, x, stride=1, padding=None):
+        kernel = params["w"].shape[0]
+        resolved = kernel // 2 if padding is None else padding
+        convs[(tuple(x.shape), tuple(params["w"].shape), stride, resolved)] = None
+        return conv2d(params, x, stride, padding)
 
-        return _leaf_grads(jax.jit(jax.grad(loss))(params))
+    monkeypatch.setattr(model.nn, "conv2d", recording)
+    jax.eval_shape(lambda p: model.apply.__wrapped__(p, _inputs(cfg, seed=7), cfg), params)
+    monkeypatch.undo()
+    assert len(convs) > 10 and all(w[0] <= nn.MAX_MATMUL_GRAD_KERNEL for _, w, _, _ in convs)
 
-    fast = grads()
-    monkeypatch.setattr(model.nn, "MAX_MATMUL_GRAD_KERNEL", 0)  # every conv takes XLA's gradient
-    reference = grads()
-    assert fast.keys() == reference.keys()
-    for name, value in fast.items():
-        scale = float(np.max(np.abs(reference[name]))) or 1.0
-        np.testing.assert_allclose(
-            value, reference[name], rtol=1e-9, atol=1e-12 * scale, err_msg=name
-        )
+    rng = np.random.default_rng(7)
+    arrays = []
+    for x_shape, w_shape, stride, padding in convs:
+        x, w = rng.standard_normal(x_shape), rng.standard_normal(w_shape)
+        out = jax.eval_shape(lambda x, w: conv2d({"w": w}, x, stride, padding), x, w)  # noqa: B023
+        arrays.append((x, w, rng.standard_normal(out.shape)))
+
+    @jax.jit
+    def weight_grads(arrays):
+        pairs = []
+        for (x, w, cotangent), (_, _, stride, padding) in zip(arrays, convs, strict=True):
+            _, fast = jax.vjp(lambda w: conv2d({"w": w}, x, stride, padding), w)  # noqa: B023
+            _, xla = jax.vjp(lambda w: nn.conv2d_reference(x, w, stride, padding), w)  # noqa: B023
+            pairs.append((fast(cotangent)[0], xla(cotangent)[0]))
+        return pairs
+
+    for conv, (fast, xla) in zip(convs, weight_grads(arrays), strict=True):
+        scale = float(np.max(np.abs(xla))) or 1.0
+        np.testing.assert_allclose(fast, xla, rtol=1e-9, atol=1e-12 * scale, err_msg=str(conv))

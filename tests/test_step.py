@@ -1,14 +1,14 @@
-"""The jitted train step: data parallelism (one process and two), frozen DinoV2, a gradient for
-every leaf, overfitting.
+"""The jitted train step: data parallelism (two processes), frozen DinoV2, a gradient for every
+leaf, overfitting.
 
 Every test shares one tiny model, one StepConfig and (through make_train_step's cache) the compiled
-steps, so the whole file compiles the step twice: on 1 device and on 4 simulated CPU devices. The
-4-device run is the reference of both data-parallel tests, so it runs once.
+1-device step: the reference of the data-parallel test, the DinoV2 test and the overfitting test.
 
-Two processes joined by jax.distributed on loopback must train exactly like one: each worker
+Two processes joined by jax.distributed on loopback must train exactly like one device: each worker
 (tests/_distributed_worker.py) has 2 CPU devices, so the global mesh has 4 devices in 2 processes,
-each feeding half of the global batch; the reference is this process on its 4 simulated CPU devices
-with the whole batch (same params, same batch, same steps).
+each feeding half of the global batch and each device one quarter (the worker checks its shards);
+the reference is this process on one device with the whole batch (same params, same batch, same
+steps). One test thus covers data parallelism over the devices of a process and over processes.
 """
 
 import pathlib
@@ -62,15 +62,13 @@ def _train(params, batch, devices, steps):
 
 
 @pytest.fixture(scope="module")
-def four_devices(tiny):
-    """STEPS steps of the whole batch on the 4-device mesh, float64: (trainable params on the
-    host, the sharded image's shard shapes). The reference of both data-parallel tests."""
+def one_device(tiny):
+    """STEPS steps of the whole batch on one device, float64: the trainable params on the host.
+    The reference of the data-parallel test."""
     _, params = tiny
-    assert len(jax.devices()) >= 4, "tests/conftest.py asks for 4 CPU devices"
     with jax.enable_x64(True):
-        _, state, sharded = _train(params, make_batch(), jax.devices()[:4], STEPS)
-        shards = [shard.data.shape for shard in sharded["image"].addressable_shards]
-        return _host(state.params), shards
+        _, state, _ = _train(params, make_batch(), jax.devices()[:1], STEPS)
+        return _host(state.params)
 
 
 def _assert_params_close(result: dict, reference: dict) -> None:
@@ -84,15 +82,6 @@ def _assert_params_close(result: dict, reference: dict) -> None:
     assert errors[worst] <= 1e-5, (worst, errors[worst])
 
 
-@pytest.mark.slow
-def test_four_devices_batch_one_equal_one_device_batch_four(tiny, four_devices, x64):
-    _, params = tiny
-    parallel, shards = four_devices
-    assert len(shards) == 4 and shards[0][0] == BATCH // 4
-    _, single, _ = _train(params, make_batch(), jax.devices()[:1], STEPS)
-    _assert_params_close(_host(single.params), parallel)
-
-
 WORKER = pathlib.Path(__file__).with_name("_distributed_worker.py")
 WORKER_TIMEOUT_S = 420
 
@@ -104,7 +93,7 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-def test_two_process_run_matches_single_process(tiny, four_devices, tmp_path):
+def test_two_processes_of_two_devices_train_like_one_device(tiny, one_device, tmp_path):
     try:
         socket.create_server(("127.0.0.1", 0)).close()
     except OSError as e:
@@ -134,8 +123,7 @@ def test_two_process_run_matches_single_process(tiny, four_devices, tmp_path):
                 worker.kill()
     for i, worker in enumerate(workers):
         assert worker.returncode == 0, f"worker {i} failed:\n{logs[i][-3000:]}"
-    reference, _ = four_devices
-    _assert_params_close(weights.flatten_params(weights.load_params(out)), reference)
+    _assert_params_close(weights.flatten_params(weights.load_params(out)), one_device)
 
 
 @pytest.mark.slow
@@ -155,6 +143,8 @@ def test_dino_is_frozen_and_not_in_the_optimiser_state(tiny, x64):
 
 @pytest.mark.slow
 def test_every_trainable_leaf_gets_a_finite_nonzero_gradient(tiny):
+    # Through the training loss, so this is also the model's every-leaf gradient test (the frozen
+    # DinoV2's zero gradient is tests/test_model.py's).
     # At 256² the deep fusion attends over 2x2 tokens. At 128² it has a single key, so eq. 8's
     # softmax is 1 whatever the query and the bottleneck path (feature block 8, DinoV2 projection)
     # gets no gradient at all: a property of eq. 8 at that size, not of the step.
