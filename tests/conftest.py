@@ -14,6 +14,8 @@ hundred small ones again (initialising a model alone is about 60). A cached exec
 program XLA would compile again, so results do not change; only compile time is saved.
 """
 
+import contextlib
+import fcntl
 import os
 import tempfile
 
@@ -68,14 +70,52 @@ def fixtures_dir():
     return FIXTURES
 
 
+@contextlib.contextmanager
+def once_per_test_run(name: str):
+    """Hold the test run's lock `name` (both xdist workers take turns).
+
+    For work that the first worker does and the second then reuses (a dataset on disk, a program
+    in the compilation cache): run concurrently on 2 cores, each copy would take twice as long.
+    """
+    path = pathlib.Path(tempfile.gettempdir()) / f"hafmat-{_RUN}-{name}.lock"
+    with open(path, "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 @pytest.fixture(scope="session")
-def synth_dataset(tmp_path_factory):
-    """A tiny synthetic dataset (128², 3 subjects x 2 views, seed 3), read-only, for all tests."""
+def synth_dataset():
+    """A tiny synthetic dataset (128², 3 subjects x 2 views, seed 3), read-only, for all tests.
+
+    Written once per test run (by whichever xdist worker asks first) next to the compile cache.
+    """
     from train import synth
 
-    root = tmp_path_factory.mktemp("synth") / "data"
-    synth.generate(root, subjects=3, views=2, resolution=128, seed=3, progress=False)
+    root = pathlib.Path(tempfile.gettempdir()) / f"hafmat-synth-{_RUN}"
+    with once_per_test_run("synth"):
+        if not (root / "meta.json").is_file():  # generate() writes meta.json last, atomically
+            synth.generate(root, subjects=3, views=2, resolution=128, seed=3, overwrite=True,
+                           progress=False)  # fmt: skip
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_run_data(synth_dataset, tmp_path_factory):
+    """`synth_dataset`, once `TINY_RUN`'s training step on it is compiled into the test run's
+    cache (the first worker compiles it, the other then loads it). Tests that train `TINY_RUN`
+    ask for this instead of `synth_dataset`: their first step is then a cache hit."""
+    from train import loop
+    from train.config import TrainConfig
+
+    out = tmp_path_factory.mktemp("tiny_run") / "run"
+    with once_per_test_run("tiny-run-step"):
+        config = TrainConfig(data=synth_dataset, out=out, **TINY_RUN, steps=1, eval_every=0,
+                             progress=False)  # fmt: skip
+        loop.run(config)
+    return synth_dataset
 
 
 @pytest.fixture(scope="session")
@@ -95,3 +135,18 @@ def untrained_run(tmp_path_factory):
     }  # fmt: skip
     checkpoint.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
     return run
+
+
+SLOWEST_FILES = (
+    "test_step.py", "test_faults.py", "test_nn.py", "test_render_grads.py", "test_model.py",
+    "test_render.py", "test_synth.py", "test_lighting.py", "test_losses.py", "test_bsdf_grads.py",
+    "test_readme.py", "test_commands.py", "test_envmap.py", "test_benchmark.py",
+)  # fmt: skip
+"""Test files taking 35 s or more of a 2-core run (measured 2026-12-15), slowest first."""
+
+
+def pytest_collection_modifyitems(items):
+    """Collect the slowest files first. `--dist loadfile` hands files to the xdist workers in
+    collection order, so a long file started last would leave one worker running it alone."""
+    rank = {name: index for index, name in enumerate(SLOWEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))

@@ -32,7 +32,7 @@ def _mtimes(run):
 
 
 @pytest.fixture(scope="module")
-def study(synth_dataset, tmp_path_factory):
+def study(tiny_run_data, tmp_path_factory):
     """A cut-off study: Full seed 0 finished, Full seed 1 stopped at step 1; then the full command
     again with both seeds.
 
@@ -52,13 +52,13 @@ def study(synth_dataset, tmp_path_factory):
         logs[name] = err.getvalue()
         assert code == 0, logs[name]
 
-    base = ["--data", str(synth_dataset), "--out", str(out)]
+    base = ["--data", str(tiny_run_data), "--out", str(out)]
     run("first", ["ablate", *base, *COMMON, "--rows", "full", "--no-progress"])
     full = row_dir(out, "full", 0)
     logs["full_files"] = _mtimes(full)
     # Seed 1 cut off after one of its two steps: its run folder has a step-1 checkpoint only.
     half = row_dir(out, "full", 1)
-    train = ["train", "--data", str(synth_dataset), "--out", str(half), *COMMON[:-1], "1"]
+    train = ["train", "--data", str(tiny_run_data), "--out", str(half), *COMMON[:-1], "1"]
     run("half", [*train, "--seed", "1", "--no-progress"])
     run("again", ["ablate", *base, *COMMON, "--rows", "full,wo_dino", "--seeds", "0,1"])
     return out, logs

@@ -51,7 +51,7 @@ def test_torch_peer_matches_the_jax_step():
 
 
 @pytest.mark.slow
-def test_json_rows_and_the_reader(tmp_path, synth_dataset):
+def test_json_rows_and_the_reader(tmp_path, tiny_run_data):
     """--json writes {machine, rows}; --data adds the reader's row.
 
     tiny:128:1 with TINY_RUN's lights is the program `hafmat train` compiles for TINY_RUN (the
@@ -60,7 +60,7 @@ def test_json_rows_and_the_reader(tmp_path, synth_dataset):
     lights = str(TINY_RUN["relit_lights"])
     result = run_bench(
         "--cases", "tiny:128:1", "--remat", "off", "--repeats", "1", "--lights", lights,
-        "--data", str(synth_dataset), "--json", str(out),
+        "--data", str(tiny_run_data), "--json", str(out),
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     payload = json.loads(out.read_text())

@@ -114,10 +114,10 @@ def _error_lines(err):
 
 
 @pytest.fixture(scope="module")
-def straight(synth_dataset, tmp_path_factory):
+def straight(tiny_run_data, tmp_path_factory):
     """The uninterrupted run: checkpoints after each of its STEPS steps."""
     out = tmp_path_factory.mktemp("straight") / "run"
-    assert cli.main(_flags(synth_dataset, out, "--steps", str(STEPS))) == 0
+    assert cli.main(_flags(tiny_run_data, out, "--steps", str(STEPS))) == 0
     return out
 
 

@@ -25,7 +25,8 @@ SEED = 0
 
 
 @pytest.fixture(scope="module")
-def init_file(tmp_path_factory):
+def init_file(tiny_run_data, tmp_path_factory):
+    """Initial weights for the runs here (which then train the compiled `tiny_run_data` step)."""
     path = tmp_path_factory.mktemp("init") / "params.safetensors"
     weights.save_params(path, model.init_params(jax.random.key(SEED), config.preset("tiny")))
     return path

@@ -44,17 +44,17 @@ def python_blocks() -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def demo_root(tmp_path_factory, synth_dataset, untrained_run):
+def demo_root(tmp_path_factory, tiny_run_data, untrained_run):
     """A folder laid out like the repository root after `hafmat demo` (tiny stand-ins)."""
     from train import experiments
 
     root = tmp_path_factory.mktemp("readme_root")
     (root / "assets").symlink_to(ROOT / "assets")
     (root / "data").mkdir()
-    (root / "data" / "syn").symlink_to(synth_dataset)
+    (root / "data" / "syn").symlink_to(tiny_run_data)
     demo = root / "demo_out"
     demo.mkdir()
-    (demo / "data").symlink_to(synth_dataset)
+    (demo / "data").symlink_to(tiny_run_data)
     (demo / "run").symlink_to(untrained_run)
     photo = demo / "astronaut.png"
     io.write_png(photo, resize(skimage_data.astronaut() / 255.0, (96, 80), anti_aliasing=True))
