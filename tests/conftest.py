@@ -145,8 +145,15 @@ SLOWEST_FILES = (
 """Test files taking 35 s or more of a 2-core run (measured 2026-12-15), slowest first."""
 
 
+def pytest_configure(config):
+    # pytest-xdist >= 3.8 hands out the files of `--dist loadfile` by number of tests unless told
+    # to keep the collection order (which puts the slowest first, below).
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
 def pytest_collection_modifyitems(items):
-    """Collect the slowest files first. `--dist loadfile` hands files to the xdist workers in
-    collection order, so a long file started last would leave one worker running it alone."""
+    """Collect the slowest files first. `--dist loadfile` then hands them to the xdist workers
+    first: a long file started last would leave one worker running it alone at the end."""
     rank = {name: index for index, name in enumerate(SLOWEST_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))

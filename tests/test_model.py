@@ -155,6 +155,7 @@ def test_outputs_depend_on_the_inputs(tiny):
     assert not np.allclose(other.maps["normal"], output.maps["normal"])
 
 
+@pytest.mark.slow
 def test_dino_gets_no_gradient_through_the_model(tiny):
     # The model freezes DinoV2 itself (a user's own loss on model.apply cannot move it), not only
     # the training step. Every other leaf's gradient is checked through the training loss, at
@@ -252,37 +253,42 @@ def _leaf_grads(grads) -> dict:
 
 
 @pytest.mark.slow
-def test_deep_residual_lets_the_bottleneck_reach_the_output():
-    # At 128² the bottleneck is one token: eq. 8 as printed makes the decoder's own deep features
-    # (encoder block 8) irrelevant; with the residual they reach the output. Four channels per
-    # GroupNorm group so that a 1x1 block-8 output is not normalised to a constant.
-    base = dataclasses.replace(config.preset("tiny", with_dino=False), gn_groups=4)
+def test_deep_residual_lets_the_bottleneck_reach_the_output(monkeypatch):
+    # At 128² the bottleneck is one token, so eq. 8 as printed (one key: the softmax is 1 whatever
+    # the query) ignores the decoder's own deep features (encoder block 8); the residual of the
+    # "eq8_residual" row brings them back. The config's flag reaches every decoder's deep fusion
+    # (one trace of each config, nothing compiled) ...
+    base = config.preset("tiny", with_dino=False)
     residual = config.ablation(base, "eq8_residual")
     assert residual.deep_residual and not base.deep_residual
-    params = model.init_params(jax.random.key(5), base)
-    inputs = _inputs(base, batch=1, seed=4)
+    calls = {base.deep_residual: [], residual.deep_residual: []}
+    attention_fusion = model.fusion.attention_fusion
 
-    def block8_grad_and_normal(cfg):
-        """One compiled program per config: block 8's weight gradient and the normal map (the
-        gradient of that one leaf only, so XLA compiles no other weight gradient)."""
+    def recording(params, x, guidance_features, heads, residual=False):
+        calls[bool(residual)].append(x.shape[1:3])
+        return attention_fusion(params, x, guidance_features, heads, residual)
 
-        def loss(block8_w):
-            block8 = {**params["feature_encoder"]["block8"]}
-            block8["conv"] = {**block8["conv"], "w": block8_w}
-            encoder = {**params["feature_encoder"], "block8": block8}
-            maps = model.apply({**params, "feature_encoder": encoder}, inputs, cfg).maps
-            return sum(jnp.mean((value - 0.3) ** 2) for value in maps.values()), maps["normal"]
+    monkeypatch.setattr(model.fusion, "attention_fusion", recording)
+    for cfg in (base, residual):
+        params = jax.eval_shape(functools.partial(model.init_params, cfg=cfg), jax.random.key(5))
+        jax.eval_shape(lambda p: model.apply.__wrapped__(p, _inputs(cfg), cfg), params)  # noqa: B023
+    monkeypatch.undo()
+    assert calls[False] == calls[True] == [(1, 1)] * len(calls[False]) and calls[False]
+    # ... where, on one token, only the residual passes a gradient to the decoder features.
+    rng = np.random.default_rng(4)
+    params = model.fusion.attention_fusion_init(jax.random.key(5), 16)
+    x, guidance_features = (jnp.asarray(rng.standard_normal((1, 1, 1, 16)), jnp.float32)
+                            for _ in range(2))  # fmt: skip
 
-        block8_w = params["feature_encoder"]["block8"]["conv"]["w"]
-        return jax.jit(jax.grad(loss, has_aux=True))(block8_w)
+    def grad_to_x(residual):
+        def output(x):
+            fused = attention_fusion(params, x, guidance_features, base.heads, residual)
+            return jnp.sum(jnp.sin(fused))
 
-    printed, first = block8_grad_and_normal(base)
-    with_residual, second = block8_grad_and_normal(residual)
-    assert not bool(jnp.any(printed != 0))
-    assert bool(jnp.all(jnp.isfinite(with_residual)))
-    assert bool(jnp.any(with_residual != 0))
-    # Same params, different outputs.
-    assert not np.allclose(first, second)
+        return np.asarray(jax.grad(output)(x))
+
+    assert not np.any(grad_to_x(False))
+    assert np.all(np.isfinite(grad_to_x(True))) and np.any(grad_to_x(True))
 
 
 def test_every_dino_token_reaches_the_bottleneck(monkeypatch):

@@ -449,13 +449,19 @@ def test_conv2d_matmul_weight_gradient_equals_autodiff_of_xla_conv(
     def fast(params, x):
         return nn.conv2d(params, x, stride=stride, padding=padding)
 
-    expected, reference_vjp = jax.vjp(reference, params, x)
-    value, fast_vjp = jax.vjp(fast, params, x)
+    @jax.jit  # one program: run op by op, the k*k taps would each compile on their own
+    def values_and_vjps(params, x, cotangent):
+        expected, reference_vjp = jax.vjp(reference, params, x)
+        value, fast_vjp = jax.vjp(fast, params, x)
+        return value, expected, fast_vjp(cotangent), reference_vjp(cotangent)
+
+    out_shape = jax.eval_shape(reference, params, x).shape
+    cotangent = jnp.asarray(rng.standard_normal(out_shape))
+    value, expected, fast_grads, reference_grads = values_and_vjps(params, x, cotangent)
     np.testing.assert_array_equal(value, expected)  # the forward is the same XLA convolution
-    cotangent = jnp.asarray(rng.standard_normal(expected.shape))
     for got, want in zip(
-        jax.tree_util.tree_leaves(fast_vjp(cotangent)),
-        jax.tree_util.tree_leaves(reference_vjp(cotangent)),
+        jax.tree_util.tree_leaves(fast_grads),
+        jax.tree_util.tree_leaves(reference_grads),
         strict=True,
     ):
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
