@@ -79,21 +79,37 @@ def test_json_rows_and_the_reader(tmp_path, tiny_run_data):
     assert jax_row["compile_s"] > 0 and jax_row["peak_gb"] > 0
 
 
-@pytest.mark.parametrize(
-    ("args", "message"),
-    [
-        (("--lights", "0"), "error: --lights must be >= 1"),
-        (("--cases", "tiny:100:1"), "error: --cases 'tiny:100:1': size must be a positive"),
-        (("--cases", "huge:128:1"), "error: --cases 'huge:128:1': unknown preset 'huge'"),
-        (("--cases", "tiny:128"), "error: --cases entries are PRESET:SIZE:BATCH"),
-        (("--repeats", "x"), "error: argument --repeats: invalid int value"),
-        (("--data", "/nonexistent/dataset"), "error: "),
-    ],
-)
-def test_bad_arguments_give_one_line(args, message):
+BAD_ARGUMENTS = [
+    (("--lights", "0"), "error: --lights must be >= 1"),
+    (("--cases", "tiny:100:1"), "error: --cases 'tiny:100:1': size must be a positive"),
+    (("--cases", "huge:128:1"), "error: --cases 'huge:128:1': unknown preset 'huge'"),
+    (("--cases", "tiny:128"), "error: --cases entries are PRESET:SIZE:BATCH"),
+    (("--repeats", "x"), "error: argument --repeats: invalid int value"),
+    (("--data", "/nonexistent/dataset"), "error: "),
+]
+
+
+def _one_error_line(stderr: str, message: str) -> None:
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    assert lines[0].startswith(message), lines[0]
+    assert "Traceback" not in stderr
+
+
+@pytest.mark.parametrize(("args", "message"), BAD_ARGUMENTS)
+def test_bad_arguments_give_one_line(args, message, capsys):
+    from bench import step as bench_step
+
+    try:
+        code = bench_step.main(list(args))
+    except SystemExit as stop:  # argparse's own errors
+        code = stop.code
+    assert code == 2
+    _one_error_line(capsys.readouterr().err, message)
+
+
+def test_a_bad_argument_exits_2_from_the_command_line():
+    args, message = BAD_ARGUMENTS[0]
     result = run_bench(*args)
     assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    assert lines[0].startswith(message), lines[0]
-    assert "Traceback" not in result.stderr
+    _one_error_line(result.stderr, message)
