@@ -1,10 +1,10 @@
 """Shared test set-up.
 
-Four simulated CPU devices are requested before JAX starts so the data-parallel tests can run on a
-CPU-only machine; everything else runs on device 0 as usual. The request is an environment variable
-(`JAX_NUM_CPU_DEVICES`), so the `hafmat` subprocesses the tests start see the same four devices:
-XLA keys a compiled program on the devices of the process, so only then can a subprocess reuse a
-program this process compiled (and the other way round).
+Four simulated CPU devices are requested before JAX starts so that device selection can be tested
+on a CPU-only machine; everything else runs on device 0 as usual. The request is an environment
+variable (`JAX_NUM_CPU_DEVICES`), so the `hafmat` subprocesses the tests start see the same four
+devices: XLA keys a compiled program on the devices of the process, so only then can a subprocess
+reuse a program this process compiled (and the other way round).
 
 Many tests train the same tiny step (in this process and in `hafmat` subprocesses), so one
 persistent XLA compilation cache is shared by the whole test run: both xdist workers and their
@@ -12,6 +12,10 @@ subprocesses (through the environment). Every program goes in, however quickly i
 takes about 50 ms even for one elementwise op, and every new process would compile the same few
 hundred small ones again (initialising a model alone is about 60). A cached executable is the same
 program XLA would compile again, so results do not change; only compile time is saved.
+
+What the two xdist workers would otherwise both compute at once (the session dataset, `TINY_RUN`'s
+step) is made once per test run under a file lock (`once_per_test_run`), and the slowest files are
+collected first (`SLOWEST_FILES`) so that `--dist loadfile` starts them first.
 """
 
 import contextlib
