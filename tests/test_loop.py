@@ -25,8 +25,7 @@ SEED = 0
 
 
 @pytest.fixture(scope="module")
-def init_file(tiny_run_data, tmp_path_factory):
-    """Initial weights for the runs here (which then train the compiled `tiny_run_data` step)."""
+def init_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("init") / "params.safetensors"
     weights.save_params(path, model.init_params(jax.random.key(SEED), config.preset("tiny")))
     return path
@@ -61,21 +60,21 @@ def _config(dataset, out, init_file, **changes):
 
 
 @pytest.mark.slow
-def test_resume_is_bit_identical_to_an_uninterrupted_run(synth_dataset, init_file, tmp_path):
+def test_resume_is_bit_identical_to_an_uninterrupted_run(tiny_run_data, init_file, tmp_path):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
     # The uninterrupted run goes through the Python API, the resumed one through the CLI.
     result = train.run(
-        _config(synth_dataset, straight, init_file, steps=5, eval_every=5, eval_samples=2)
+        _config(tiny_run_data, straight, init_file, steps=5, eval_every=5, eval_samples=2)
     )
     assert (result.run_dir, result.step, result.exit_code) == (straight, 5, 0)
     assert result.checkpoint == straight / "checkpoints" / "step_00000005"
     assert np.isfinite(result.metrics["loss"]) and set(result.evaluation) >= {"psnr_material"}
-    assert cli.main(_args(synth_dataset, resumed, init_file, "--steps", "3")) == 0
+    assert cli.main(_args(tiny_run_data, resumed, init_file, "--steps", "3")) == 0
     # Step 3 is the middle of epoch 0: the data order position must be restored too (and the
     # resumed run then crosses into epoch 1).
     meta = checkpoint.read_meta(checkpoint.latest_checkpoint(resumed))
     assert (meta["step"], meta["data"]["epoch"], meta["data"]["position"]) == (3, 0, 3)
-    assert cli.main(_args(synth_dataset, resumed, init_file, "--steps", "5", "--resume")) == 0
+    assert cli.main(_args(tiny_run_data, resumed, init_file, "--steps", "5", "--resume")) == 0
 
     final = checkpoint.latest_checkpoint(straight)
     assert final.name == "step_00000005"
@@ -104,17 +103,17 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(synth_dataset, init_fil
 
 
 @pytest.mark.slow
-def test_existing_run_needs_resume_and_bad_flags_exit_2(synth_dataset, init_file, tmp_path, capsys):
+def test_existing_run_needs_resume_and_bad_flags_exit_2(tiny_run_data, init_file, tmp_path, capsys):
     out = tmp_path / "run"
     (out / "checkpoints" / "step_00000001").mkdir(parents=True)
     for name in ("params.safetensors", "opt_state.safetensors", "meta.json"):
         (out / "checkpoints" / "step_00000001" / name).write_text("x")
     (out / "checkpoints" / "latest").write_text("step_00000001\n")
-    assert cli.main(_args(synth_dataset, out, init_file, "--steps", "1")) == 2
+    assert cli.main(_args(tiny_run_data, out, init_file, "--steps", "1")) == 2
     assert "--resume" in capsys.readouterr().err
-    assert cli.main(_args(synth_dataset, tmp_path / "b", init_file, "--devices", "64")) == 2
+    assert cli.main(_args(tiny_run_data, tmp_path / "b", init_file, "--devices", "64")) == 2
     assert "--devices 64" in capsys.readouterr().err
-    assert cli.main(_args(synth_dataset, tmp_path / "c", init_file, "--steps", "0")) == 2
+    assert cli.main(_args(tiny_run_data, tmp_path / "c", init_file, "--steps", "0")) == 2
     assert "--steps" in capsys.readouterr().err
 
 
@@ -172,7 +171,7 @@ def _patch_batches(monkeypatch, at_call, action):
 
 @pytest.mark.slow
 def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(
-    synth_dataset, init_file, tmp_path, monkeypatch, capsys
+    tiny_run_data, init_file, tmp_path, monkeypatch, capsys
 ):
     def poison(batch):
         batch["image"] = np.full_like(batch["image"], np.nan)
@@ -181,7 +180,7 @@ def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(
     _patch_batches(monkeypatch, 3, poison)
     out = tmp_path / "nan"
     assert (
-        cli.main(_args(synth_dataset, out, init_file, "--steps", "5", "--checkpoint-every", "2"))
+        cli.main(_args(tiny_run_data, out, init_file, "--steps", "5", "--checkpoint-every", "2"))
         == 1
     )
     err = capsys.readouterr().err
@@ -192,14 +191,14 @@ def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(
 
 
 @pytest.mark.slow
-def test_ctrl_c_saves_and_exits(synth_dataset, init_file, tmp_path, monkeypatch, capsys):
+def test_ctrl_c_saves_and_exits(tiny_run_data, init_file, tmp_path, monkeypatch, capsys):
     def interrupt(batch):
         os.kill(os.getpid(), signal.SIGINT)
         return batch
 
     _patch_batches(monkeypatch, 2, interrupt)
     out = tmp_path / "interrupted"
-    assert cli.main(_args(synth_dataset, out, init_file, "--steps", "5")) == 130
+    assert cli.main(_args(tiny_run_data, out, init_file, "--steps", "5")) == 130
     assert "stopped by SIGINT: saved step 2" in capsys.readouterr().err
     meta = checkpoint.read_meta(checkpoint.latest_checkpoint(out))
     assert meta["step"] == 2
