@@ -1,7 +1,7 @@
 """The network: promised vs. made shapes (stax-style), ranges, determinism, gradients, errors.
 
-Only the tiny preset runs for real (128²); small and paper are
-checked through `jax.eval_shape`, which traces without compiling or computing.
+Only the tiny preset runs for real (128²); small and paper are checked through `jax.eval_shape`,
+which traces without compiling or computing.
 """
 
 import dataclasses
@@ -243,13 +243,6 @@ def test_remat_block_has_the_same_value_and_gradient():
         jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(checkpointed), strict=True
     ):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
-
-
-def _leaf_grads(grads) -> dict:
-    return {
-        "/".join(str(getattr(k, "key", k)) for k in path): leaf
-        for path, leaf in jax.tree_util.tree_flatten_with_path(grads)[0]
-    }
 
 
 @pytest.mark.slow
