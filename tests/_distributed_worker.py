@@ -8,12 +8,21 @@ As a script (launched twice by tests/test_step.py):
 each process asks for 2 CPU devices, joins the loopback coordinator 127.0.0.1:P, feeds its half of
 the global batch of `BATCH` samples (a quarter on each of its devices, which it checks), takes
 `STEPS` steps on the 4-device mesh, and process 0 writes the resulting params.
+
+Both processes run one SPMD program, but their compilation-cache keys differ (JAX hashes each
+process's view of the CPU topology), so each would compile it, two ~30-80 s compiles at once on a
+2-core test machine. Process 0 compiles the step and writes the executable next to `--out`; the
+other process loads it from there (`jax.experimental.serialize_executable`, which is what
+`jax_share_binary_between_hosts` does through the coordinator for equal keys).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import pathlib
 import sys
+import time
 
 import numpy as np
 
@@ -98,13 +107,43 @@ def float64_params(params: dict) -> dict:
     return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), params)
 
 
-def run_steps(params: dict, batch: dict, mesh, steps: int = STEPS) -> dict:
+EXECUTABLE_WAIT_S = 400
+
+
+def shared_executable(lowered, path: pathlib.Path, mesh):
+    """The compiled program of `lowered`: compiled by process 0 and written to `path`, loaded
+    from there by every other process (which waits up to `EXECUTABLE_WAIT_S` for it)."""
+    import jax
+    from jax.experimental import serialize_executable
+
+    if jax.process_index() == 0:
+        compiled = lowered.compile()
+        payload, _, _ = serialize_executable.serialize(compiled)
+        partial = path.with_name(path.name + ".partial")
+        partial.write_bytes(payload)
+        os.replace(partial, path)  # the reader never sees half a file
+        return compiled
+    deadline = time.monotonic() + EXECUTABLE_WAIT_S
+    while not path.exists():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{path}: process 0 wrote no executable in {EXECUTABLE_WAIT_S} s")
+        time.sleep(0.2)
+    return serialize_executable.deserialize_and_load(
+        path.read_bytes(), lowered.in_tree, lowered.out_tree,
+        execution_devices=list(mesh.devices.flat),
+    )  # fmt: skip
+
+
+def run_steps(
+    params: dict, batch: dict, mesh, executable: pathlib.Path, steps: int = STEPS
+) -> dict:
     """`steps` train steps from `params` on the mesh; returns the trainable params on the host.
 
     Args:
         params: model params (host arrays).
         batch: this process's share of the global batch.
         mesh: the ('data',) mesh.
+        executable: where process 0 leaves the compiled step for the others (`shared_executable`).
         steps: how many steps.
 
     Returns:
@@ -119,6 +158,7 @@ def run_steps(params: dict, batch: dict, mesh, steps: int = STEPS) -> dict:
     state = step.replicate(step.init_state(params, cfg, jax.random.key(SEED)), mesh)
     train_step = step.make_train_step(cfg, mesh)
     sharded = step.shard_batch(batch, mesh, cfg.model)
+    train_step = shared_executable(train_step.lower(state, sharded), executable, mesh)
     rows = [shard.data.shape[0] for shard in sharded["image"].addressable_shards]
     per_device = len(batch["image"]) // jax.local_device_count()
     assert rows == [per_device] * jax.local_device_count(), rows  # each device its own share
@@ -160,7 +200,7 @@ def main(argv=None) -> int:
     share = BATCH // args.num_processes
     full = make_batch()
     local = {k: v[args.process_id * share : (args.process_id + 1) * share] for k, v in full.items()}
-    result = run_steps(params, local, mesh)
+    result = run_steps(params, local, mesh, pathlib.Path(args.out).with_suffix(".executable"))
     if args.process_id == 0:
         weights.save_params(args.out, weights.unflatten_params(result))
     jax.distributed.shutdown()
