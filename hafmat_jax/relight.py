@@ -23,6 +23,10 @@ from hafmat_jax.weights import atomic_write
 
 DEFAULT_ENV_SAMPLES = 1024
 
+sample_envmap = jax.jit(bsdf.envmap_lights, static_argnums=1, static_argnames="detach_pdf")
+"""`bsdf.envmap_lights(env, num, key, yaw)`, jitted (num static): one compile per map size, where
+the op-by-op version compiles each of its ~50 operations per size (seconds per process)."""
+
 
 def environment_lights(
     env: np.ndarray,
@@ -45,7 +49,7 @@ def environment_lights(
       DirectionalLights with [K, 3] leaves.
     """
     env = jnp.asarray(env, jnp.float32) * exposure
-    return bsdf.envmap_lights(env, samples, jax.random.key(seed), yaw=math.radians(yaw_deg))
+    return sample_envmap(env, samples, jax.random.key(seed), math.radians(yaw_deg))
 
 
 def point_light_from_meta(entry: Mapping) -> bsdf.PointLights:

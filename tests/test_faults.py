@@ -2,10 +2,11 @@
 
 Training tests share one uninterrupted 4-step run (tiny preset, 128², batch 1, 4 rig lights, a
 checkpoint after every step) and compare against it; they resume from copies of its checkpoints
-so each trains only a step or two. The kill -9 and SIGTERM tests run `hafmat train` as
-subprocesses; they see this process's 4 simulated devices and compile cache (tests/conftest.py), so
-they run the very executable `straight` ran and the kill -9 test can ask for bit-identical
-checkpoints. The bad-input sweep goes through `train.cli.main` in-process.
+so each trains only a step or two. The kill -9 and SIGTERM tests run the `hafmat train` they
+interrupt as a subprocess and resume it in this process; the subprocess sees this process's 4
+simulated devices and compile cache (tests/conftest.py), so it runs the very executable `straight`
+ran and the kill -9 test can ask for bit-identical checkpoints. The bad-input sweep goes through
+`train.cli.main` in-process.
 
 The sweep (`BAD_INPUTS`), one row per case: every one exits 2 with exactly one `error:` line that
 names the file or flag, no traceback, and nothing written outside `--out`:
@@ -166,11 +167,10 @@ def test_kill_9_at_a_random_point_then_resume_matches_the_uninterrupted_run(
     process.kill()
     process.wait()
     assert process.returncode == -signal.SIGKILL
-    # Whatever the kill interrupted, the latest checkpoint is whole and the run resumes from it.
+    # Whatever the kill interrupted, the latest checkpoint is whole and the run resumes from it
+    # (here, in this process: the executable `straight` ran, without a second process start-up).
     assert checkpoint.verify_checkpoint(checkpoint.latest_checkpoint(out))
-    flags = _flags(synth_dataset, out, "--steps", str(STEPS), "--resume")
-    process = _train_process(flags, subprocess_env, tmp_path)
-    assert process.wait(timeout=400) == 0, process.communicate()
+    assert cli.main(_flags(synth_dataset, out, "--steps", str(STEPS), "--resume")) == 0
     _assert_same_checkpoint(checkpoint.latest_checkpoint(out), _step_folder(straight, STEPS))
 
 

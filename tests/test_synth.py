@@ -472,7 +472,7 @@ def test_background_looks_up_the_map_with_the_lights_yaw():
     env[62:66, 240:244] = 100.0  # a spot near phi = +160 deg on the horizon
     yaw = math.radians(40.0)  # a Python float, as the generator passes it
     # The generator's own jitted sampler (same shapes and types: compiled once per session).
-    lights = render.photo_lights(jnp.asarray(env), envmaps.ENV_SAMPLES, jax.random.key(0), yaw)
+    lights = relight.sample_envmap(jnp.asarray(env), envmaps.ENV_SAMPLES, jax.random.key(0), yaw)
     # The spot holds ~99% of the power, so nearly every importance-sampled light aims at it.
     brightest = np.asarray(lights.direction).mean(axis=0)
     brightest /= np.linalg.norm(brightest)

@@ -20,8 +20,6 @@ BLOCK = 2048  # body pixels shaded per call of the jitted renderer
 # Where each material map lies in the stacked [N, 9] encodings (MAP_NAMES order).
 _OFFSETS = tuple(itertools.accumulate((MAP_CHANNELS[name] for name in MAP_NAMES), initial=0))
 
-photo_lights = jax.jit(bsdf.envmap_lights, static_argnums=1)
-"""`bsdf.envmap_lights(env, count, key, yaw)`, jitted (count static): the photo's lights."""
 _to_srgb = jax.jit(bsdf.linear_to_srgb)
 
 

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import bsdf
+from hafmat_jax import relight
 from hafmat_jax.schema import ENVMAP_NAMES, GUIDANCE_DIR, IMAGE, MASK
 from train.synth import (
     body,
@@ -135,7 +136,7 @@ def make_view(
     source, lights_map, background_map, luminance = hdris[int(rng.integers(len(hdris)))]
     exposure = float(rng.uniform(0.6, 1.3) / luminance)
     env_yaw = float(rng.uniform(0, 360))
-    photo_lights = render.photo_lights(
+    photo_lights = relight.sample_envmap(
         jnp.asarray(lights_map * np.float32(exposure)),
         envmaps.ENV_SAMPLES,
         jax.random.key(int(rng.integers(2**31))),
