@@ -56,16 +56,21 @@ def step_config(model_config):
 
 
 def make_batch(
-    size: int = BATCH, resolution: int = RESOLUTION, seed: int = SEED, dtype=np.float64
+    size: int = BATCH,
+    resolution: int = RESOLUTION,
+    seed: int = SEED,
+    dtype=np.float64,
+    width: int | None = None,
 ) -> dict:
     """A batch of smooth, structured samples (every model input and ground-truth map).
 
     Args:
         size: samples.
-        resolution: H = W.
+        resolution: H (and W unless `width`).
         seed: the samples' random parameters.
         dtype: the arrays' dtype (float64 for the comparisons: AdamW divides by sqrt(v) + 1e-8,
             which blows float32 rounding noise in near-zero gradients up to visible differences).
+        width: W, if not H.
 
     Returns:
         {name: [size, H, W, C]} for image, mask, the five maps and every guidance component.
@@ -73,7 +78,8 @@ def make_batch(
     from hafmat_jax import guidance
 
     rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:resolution, 0:resolution] / resolution
+    height, width = resolution, width or resolution
+    yy, xx = np.mgrid[0:height, 0:width] / np.array([height, width])[:, None, None]
     samples = []
     for _ in range(size):
         centre = rng.uniform(0.35, 0.65, 2)
@@ -88,7 +94,7 @@ def make_batch(
             "normal": (normal + 1) / 2,
             "diffuse": colour * (0.8 + 0.2 * yy[..., None]),
             "roughness": (rng.uniform(0.2, 0.6) + 0.3 * xx)[..., None],
-            "specular": np.full((resolution, resolution, 1), rng.uniform(0.1, 0.4)),
+            "specular": np.full((height, width, 1), rng.uniform(0.1, 0.4)),
             "sss": (rng.uniform(0.3, 0.7) - 0.2 * yy)[..., None],
         }
         sample["image"] = sample["diffuse"] * (0.5 + 0.5 * normal[..., 2:]) * mask

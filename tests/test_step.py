@@ -1,8 +1,9 @@
 """The jitted train step: data parallelism (two processes), frozen DinoV2, a gradient for every
 leaf, overfitting.
 
-Every test shares one tiny model, one StepConfig and (through make_train_step's cache) the compiled
-1-device step: the reference of the data-parallel test, the DinoV2 test and the overfitting test.
+Every test shares one tiny model and one StepConfig, and one of two compiled 1-device steps: float64
+with 4 samples at 128² (the reference of the data-parallel test, the DinoV2 test) or float32 with
+one 256x128 sample (one run of it serves the every-leaf gradient and the overfitting tests).
 
 Two processes joined by jax.distributed on loopback must train exactly like one device: each worker
 (tests/_distributed_worker.py) has 2 CPU devices, so the global mesh has 4 devices in 2 processes,
@@ -20,7 +21,6 @@ import jax
 import numpy as np
 import pytest
 from _distributed_worker import (
-    BATCH,
     SEED,
     STEPS,
     float64_params,
@@ -141,42 +141,48 @@ def test_dino_is_frozen_and_not_in_the_optimiser_state(tiny, x64):
         np.testing.assert_array_equal(frozen[name], value, err_msg=name)
 
 
-@pytest.mark.slow
-def test_every_trainable_leaf_gets_a_finite_nonzero_gradient(tiny):
-    # Through the training loss, so this is also the model's every-leaf gradient test (the frozen
-    # DinoV2's zero gradient is tests/test_model.py's).
-    # At 256² the deep fusion attends over 2x2 tokens. At 128² it has a single key, so eq. 8's
-    # softmax is 1 whatever the query and the bottleneck path (feature block 8, DinoV2 projection)
-    # gets no gradient at all: a property of eq. 8 at that size, not of the step.
+@pytest.fixture(scope="module")
+def one_sample_run(tiny):
+    """Up to OVERFIT_STEPS float32 steps on one 256x128 sample (one device, batch 1), stopping
+    once the loss is down to a tenth: the first step's gradient and every step's loss.
+
+    At 128² the deep fusion would attend over a single token: eq. 8's softmax is then 1 whatever
+    the query, and the bottleneck path (feature block 8, the DinoV2 projection) gets no gradient
+    at all, a property of eq. 8 at that size, not of the step. At 256x128 it has two keys.
+    """
     cfg, params = tiny
-    batch = make_batch(1, resolution=256, seed=3, dtype=np.float32)
-    trainable, frozen = step.split_params(params)
-    trainable = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), trainable)
-    frozen = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), frozen)
-    grad_fn = jax.jit(jax.grad(step.loss_and_metrics, has_aux=True), static_argnums=4)
-    gradients, _ = grad_fn(trainable, frozen, batch, jax.random.key(0), step_config(cfg))
-    gradients = _host(gradients)
-    assert gradients.keys() == _host(trainable).keys()
+    params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)
+    batch = make_batch(1, resolution=256, width=128, seed=7, dtype=np.float32)
+    step_cfg = step_config(cfg)
+    mesh = step.make_mesh(jax.devices()[:1])
+    state = step.replicate(step.init_state(params, step_cfg, jax.random.key(SEED)), mesh)
+    train_step = step.make_train_step(step_cfg, mesh)
+    sharded = step.shard_batch(batch, mesh, cfg)
+    losses, first_mu = [], None
+    for _ in range(OVERFIT_STEPS):
+        state, metrics = train_step(state, sharded)
+        losses.append(float(metrics["loss"]))
+        if first_mu is None:  # copied now: the next step donates this state
+            first_mu = _host(state.opt_state[0].mu)
+        if losses[-1] <= 0.1 * losses[0]:
+            break
+    return {"trainable": _host(state.params), "first_mu": first_mu, "losses": losses}
+
+
+@pytest.mark.slow
+def test_every_trainable_leaf_gets_a_finite_nonzero_gradient(one_sample_run):
+    # Through the training loss, so this is also the model's every-leaf gradient test (the frozen
+    # DinoV2's zero gradient is tests/test_model.py's). AdamW's first moment after one step from
+    # zero is (1 - b1) times the gradient, so it is zero or non-finite exactly where that is.
+    gradients = one_sample_run["first_mu"]
+    assert gradients.keys() == one_sample_run["trainable"].keys()
     for name, gradient in gradients.items():
         assert np.isfinite(gradient).all(), name
         assert np.abs(gradient).max() > 0, f"{name} gets no gradient"
 
 
 @pytest.mark.slow
-def test_tiny_model_overfits_one_sample(tiny, x64):
-    _, params = tiny
-    one = make_batch(1, seed=7)
-    # One sample repeated to the shared batch size: reuses the compiled 1-device step.
-    batch = {k: np.repeat(v, BATCH, axis=0) for k, v in one.items()}
-    cfg = step_config(tiny_config())
-    mesh = step.make_mesh(jax.devices()[:1])
-    state = step.replicate(step.init_state(params, cfg, jax.random.key(SEED)), mesh)
-    train_step = step.make_train_step(cfg, mesh)
-    sharded = step.shard_batch(batch, mesh, cfg.model)
-    losses = []
-    for _ in range(OVERFIT_STEPS):
-        state, metrics = train_step(state, sharded)
-        losses.append(float(metrics["loss"]))
-        if losses[-1] <= 0.1 * losses[0]:
-            break
+def test_tiny_model_overfits_one_sample(one_sample_run):
+    losses = one_sample_run["losses"]
+    assert all(np.isfinite(losses)), losses
     assert losses[-1] <= 0.1 * losses[0], losses
