@@ -179,14 +179,8 @@ def test_sigterm_saves_the_step_in_flight_and_exits_143(
     synth_dataset, straight, subprocess_env, tmp_path
 ):
     out = _copy_run(straight, tmp_path / "preempted", 1)
-    command = [
-        sys.executable, "-m", "train.cli",
-        *_flags(synth_dataset, out, "--steps", "1000", "--checkpoint-every", "1000", "--resume"),
-    ]  # fmt: skip
-    process = subprocess.Popen(
-        command, cwd=tmp_path, env=subprocess_env, stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    flags = _flags(synth_dataset, out, "--steps", "1000", "--checkpoint-every", "1000", "--resume")
+    process = _train_process(flags, subprocess_env, tmp_path)
     metrics = out / loop.METRICS_FILE
     lines_before = len(metrics.read_text().splitlines())
     deadline = time.monotonic() + 300

@@ -26,6 +26,7 @@ SEED = 0
 
 @pytest.fixture(scope="module")
 def init_file(tmp_path_factory):
+    """The tiny preset's initial weights (seed SEED) as a file, for --init."""
     path = tmp_path_factory.mktemp("init") / "params.safetensors"
     weights.save_params(path, model.init_params(jax.random.key(SEED), config.preset("tiny")))
     return path

@@ -46,19 +46,24 @@ def _host(tree) -> dict:
     return weights.flatten_params(jax.tree_util.tree_map(np.asarray, tree))
 
 
-def _train(params, batch, devices, steps):
-    """`steps` steps on a mesh of `devices`; returns the state after the first and the last step."""
+def _train(params, batch, devices, steps, stop_below=0.0):
+    """Up to `steps` steps on a mesh of `devices`, stopping once the loss is at most `stop_below`
+    times the first one. Returns (the frozen params, AdamW's first moment and the metrics after
+    the first step, on the host), the final state and every step's loss."""
     cfg = step_config(tiny_config())
     mesh = step.make_mesh(devices)
     state = step.replicate(step.init_state(params, cfg, jax.random.key(SEED)), mesh)
     train_step = step.make_train_step(cfg, mesh)
     sharded = step.shard_batch(batch, mesh, cfg.model)
-    first = None
+    first, losses = None, []
     for i in range(steps):
         state, metrics = train_step(state, sharded)
+        losses.append(float(metrics["loss"]))
         if i == 0:  # the old state was donated: copy what the checks need to the host now
             first = (_host(state.frozen), _host(state.opt_state[0].mu), metrics)
-    return first, state, sharded
+        if losses[-1] <= stop_below * losses[0]:
+            break
+    return first, state, losses
 
 
 @pytest.fixture(scope="module")
@@ -150,22 +155,12 @@ def one_sample_run(tiny):
     the query, and the bottleneck path (feature block 8, the DinoV2 projection) gets no gradient
     at all, a property of eq. 8 at that size, not of the step. At 256x128 it has two keys.
     """
-    cfg, params = tiny
+    _, params = tiny
     params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)
     batch = make_batch(1, resolution=256, width=128, seed=7, dtype=np.float32)
-    step_cfg = step_config(cfg)
-    mesh = step.make_mesh(jax.devices()[:1])
-    state = step.replicate(step.init_state(params, step_cfg, jax.random.key(SEED)), mesh)
-    train_step = step.make_train_step(step_cfg, mesh)
-    sharded = step.shard_batch(batch, mesh, cfg)
-    losses, first_mu = [], None
-    for _ in range(OVERFIT_STEPS):
-        state, metrics = train_step(state, sharded)
-        losses.append(float(metrics["loss"]))
-        if first_mu is None:  # copied now: the next step donates this state
-            first_mu = _host(state.opt_state[0].mu)
-        if losses[-1] <= 0.1 * losses[0]:
-            break
+    (_, first_mu, _), state, losses = _train(
+        params, batch, jax.devices()[:1], OVERFIT_STEPS, stop_below=0.1
+    )
     return {"trainable": _host(state.params), "first_mu": first_mu, "losses": losses}
 
 
