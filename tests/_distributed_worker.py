@@ -118,19 +118,27 @@ EXECUTABLE_WAIT_S = 400
 
 def shared_executable(lowered, path: pathlib.Path, mesh):
     """The compiled program of `lowered`: compiled by process 0 and written to `path`, loaded
-    from there by every other process (which waits up to `EXECUTABLE_WAIT_S` for it)."""
+    from there by every other process (which waits up to `EXECUTABLE_WAIT_S` for it, or until
+    process 0 leaves a `.failed` note with its error)."""
     import jax
     from jax.experimental import serialize_executable
 
+    failed = path.with_name(path.name + ".failed")  # process 0's error, so the others stop waiting
     if jax.process_index() == 0:
-        compiled = lowered.compile()
-        payload, _, _ = serialize_executable.serialize(compiled)
+        try:
+            compiled = lowered.compile()
+            payload, _, _ = serialize_executable.serialize(compiled)
+        except Exception as error:
+            failed.write_text(f"{type(error).__name__}: {error}")
+            raise
         partial = path.with_name(path.name + ".partial")
         partial.write_bytes(payload)
         os.replace(partial, path)  # the reader never sees half a file
         return compiled
     deadline = time.monotonic() + EXECUTABLE_WAIT_S
     while not path.exists():
+        if failed.exists():
+            raise RuntimeError(f"{path}: process 0 failed to compile: {failed.read_text()}")
         if time.monotonic() > deadline:
             raise TimeoutError(f"{path}: process 0 wrote no executable in {EXECUTABLE_WAIT_S} s")
         time.sleep(0.2)
