@@ -400,3 +400,11 @@ def test_results_curves_are_collected_from_each_rows_metrics(tmp_path):
     assert "results/curves.png" in out.read_text()
     assert results.main(["--results", str(folder), "--out", str(out),
                          "--curves", str(tmp_path / "none")]) == 2  # fmt: skip
+
+
+def test_the_machine_record_names_the_devices_the_rows_trained_on():
+    import jax
+
+    kind = jax.devices()[0].device_kind
+    assert experiments.machine(1)["devices"] == f"1 x {kind}"
+    assert experiments.machine()["devices"] == f"{jax.local_device_count()} x {kind}"

@@ -30,6 +30,7 @@ from hafmat_jax.schema import MAP_NAMES
 from hafmat_jax.weights import atomic_write
 from train import checkpoint, data, evaluate, loop
 from train.config import TrainConfig
+from train.devices import select_devices
 from train.loop import RunResult
 
 #: Table 2 row labels (one definition, in hafmat_jax.config).
@@ -304,11 +305,15 @@ def _settings(config: TrainConfig) -> dict:
     return values
 
 
-def machine() -> dict:
-    """The machine a study ran on: host, CPU, JAX devices (recorded in table2.json)."""
+def machine(devices_per_process: int | None = None) -> dict:
+    """The machine a study ran on: host, CPU, the JAX devices its rows trained on (table2.json).
+
+    Args:
+        devices_per_process: the rows' `devices` setting (None: all local devices).
+    """
     import platform
 
-    devices = jax.devices()
+    devices = select_devices(devices_per_process)
     return {
         "host": platform.node(),
         "cpu": platform.processor() or platform.machine(),
@@ -403,8 +408,8 @@ def ablate(
     results = [finished[row] for row in plan if row in finished]
     study = summarise_study(results, skipped)
     study.update(
-        steps=steps, preset=preset, seeds=list(seeds), machine=machine(), command=command,
-        settings=_settings(base.replace(ablation=None)),
+        steps=steps, preset=preset, seeds=list(seeds), machine=machine(base.devices),
+        command=command, settings=_settings(base.replace(ablation=None)),
     )  # fmt: skip
     return study
 
