@@ -3,6 +3,7 @@ Full checkpoint, and the start summary / plain progress lines of `hafmat train` 
 
 import json
 
+import jax
 import numpy as np
 import pytest
 from conftest import tiny_run_flags
@@ -403,8 +404,6 @@ def test_results_curves_are_collected_from_each_rows_metrics(tmp_path):
 
 
 def test_the_machine_record_names_the_devices_the_rows_trained_on():
-    import jax
-
     kind = jax.devices()[0].device_kind
     assert experiments.machine(1)["devices"] == f"1 x {kind}"
     assert experiments.machine()["devices"] == f"{jax.local_device_count()} x {kind}"

@@ -309,7 +309,7 @@ def machine(devices_per_process: int | None = None) -> dict:
     """The machine a study ran on: host, CPU, the JAX devices its rows trained on (table2.json).
 
     Args:
-        devices_per_process: the rows' `devices` setting (None: all local devices).
+        devices_per_process: the rows' `devices` setting (None: every device, as in training).
     """
     import platform
 
