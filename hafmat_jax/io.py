@@ -3,9 +3,14 @@
 Everything here is NumPy on the host; arrays are channels-last float32 `[H, W, C]`.
 
 - EXR (OpenEXR 3.x) holds linear HDR data: environment maps, or any map at full precision.
-- PNG (8 or 16 bit) and JPEG hold values in [0, 1]: photos (sRGB) and the stored material encodings.
-  PNGs are decoded and encoded by libpng through `imagecodecs` (Pillow would truncate 16-bit colour
-  PNGs to 8 bit); JPEG and other formats go through `skimage.io`.
+- PNG (8 or 16 bit), JPEG and the other formats Pillow reads hold values in [0, 1]: photos (sRGB)
+  and the stored material encodings. PNGs are decoded and encoded by libpng through `imagecodecs`
+  (Pillow would truncate 16-bit colour PNGs to 8 bit); JPEG and the rest are decoded by Pillow.
+  Every file comes in upright (its EXIF orientation applied) as grey, grey + alpha, RGB or RGBA,
+  with alpha only where the file has transparency: palette images become RGB(A), CMYK and YCbCr
+  RGB (as Pillow's `convert("RGB")`), 1-bit grey 0/1; other modes (float, 32-bit integer, CIELAB)
+  are refused naming the mode. docs/predict.md ("Which images predict reads") lists what each
+  kind gives.
 - `read_header` reads size, channels and format from a PNG or EXR header without decoding pixels.
 - The stored encodings (normal `(n + 1) / 2`, diffuse sRGB, scalars linear) and the channel count
   of every file stem come from `hafmat_jax.schema`.
@@ -26,7 +31,7 @@ import imagecodecs
 import jax
 import numpy as np
 import OpenEXR
-import skimage.io
+from PIL import Image
 
 from bsdf.srgb import linear_to_srgb, srgb_to_linear
 from hafmat_jax import schema
@@ -280,8 +285,85 @@ def read_header(path):
 # PNG / JPEG / any image
 
 
+# EXIF orientation (tag 0x0112): how the stored rows and columns become the picture the camera
+# meant; value 1 (or none, or any other) is upright as stored.
+_EXIF_ORIENTATION = 0x0112
+_UPRIGHT = {
+    2: lambda a: a[:, ::-1],  # mirrored left-right
+    3: lambda a: a[::-1, ::-1],  # turned 180 degrees
+    4: lambda a: a[::-1],  # mirrored top-bottom
+    5: lambda a: a.transpose(1, 0, 2),  # mirrored along the main diagonal
+    6: lambda a: np.rot90(a, -1),  # to be turned 90 degrees clockwise
+    7: lambda a: a[::-1, ::-1].transpose(1, 0, 2),  # mirrored along the other diagonal
+    8: lambda a: np.rot90(a, 1),  # to be turned 90 degrees counter-clockwise
+}
+
+# Pillow mode -> the Pillow mode its pixels are taken in: grey "L", grey + alpha "LA", "RGB",
+# "RGBA", or 16-bit grey "I;16". "P" (palette) is RGB, or RGBA when it has transparency.
+_PILLOW_MODES = {
+    "1": "L",
+    "L": "L",
+    "LA": "LA",
+    "La": "LA",  # premultiplied alpha: Pillow divides it out
+    "RGB": "RGB",
+    "RGBA": "RGBA",
+    "RGBa": "RGBA",
+    "RGBX": "RGB",  # X is padding, not alpha
+    "CMYK": "RGB",  # as Pillow converts it (no ICC profile); K is ink, not alpha
+    "YCbCr": "RGB",
+    "PA": "RGBA",
+    "I;16": "I;16",
+    "I;16L": "I;16",
+    "I;16B": "I;16",
+    "I;16N": "I;16",
+}
+_PILLOW_MODE_NAMES = {
+    "F": "32-bit float pixels: an unsupported bit depth; store float data as EXR",
+    "I": "32-bit integer pixels: an unsupported bit depth; use 8 or 16 bits",
+    "LAB": "CIELAB colour; convert it to sRGB first",
+    "HSV": "HSV colour; convert it to sRGB first",
+}
+
+
+def _upright(image, orientation):
+    """[H, W, C] pixels as stored -> as the EXIF orientation says they are seen."""
+    turn = _UPRIGHT.get(orientation) if isinstance(orientation, int) else None
+    return image if turn is None else np.ascontiguousarray(turn(image))
+
+
+def _exif_orientation(source):
+    """The EXIF orientation of an open Pillow image or of raw EXIF bytes (a PNG's eXIf chunk).
+
+    1 (upright) when there is none or the EXIF cannot be parsed: odd or damaged EXIF, common in
+    camera files, does not spoil the pixels.
+    """
+    try:
+        if isinstance(source, Image.Image):
+            exif = source.getexif()
+        else:
+            exif = Image.Exif()
+            exif.load(source)
+        return exif.get(_EXIF_ORIENTATION, 1)
+    except Exception:
+        return 1
+
+
+def _png_exif(blob):
+    """The payload of a PNG's eXIf chunk, or b"" (the chunks are walked by their lengths)."""
+    offset = len(_PNG_SIGNATURE)
+    while offset + 8 <= len(blob):
+        length, kind = struct.unpack(">I4s", blob[offset : offset + 8])
+        if kind == b"eXIf":
+            return blob[offset + 8 : offset + 8 + length]
+        if kind == b"IEND":
+            break
+        offset += 12 + length
+    return b""
+
+
 def _read_png(path):
-    """A PNG as stored: [H, W, C] uint8 or uint16 (palette images expanded to RGB(A))."""
+    """A PNG as stored: [H, W, C] uint8 or uint16 (palette, tRNS and < 8-bit grey expanded by
+    libpng to grey/grey+alpha/RGB/RGBA), and its EXIF orientation."""
     try:
         blob = path.read_bytes()
     except OSError as error:
@@ -291,32 +373,91 @@ def _read_png(path):
         image = np.asarray(imagecodecs.png_decode(blob))
     except Exception as error:  # libpng reports corrupt data as PngError, ValueError, ...
         raise InputError(f"{path}: truncated or corrupt PNG ({_one_line(error)})") from None
-    return image
+    exif = _png_exif(blob)
+    return image, (_exif_orientation(exif) if exif else 1)
+
+
+def _pillow_pixels(path, image):
+    """The pixels of an opened Pillow image as [H, W] or [H, W, C] uint8 / uint16.
+
+    Grey, grey + alpha, RGB and RGBA are kept; palette images become RGB (RGBA when they have
+    transparency), CMYK and YCbCr become RGB, 1-bit becomes 0/255 grey, premultiplied alpha is
+    divided out, 16-bit grey stays 16 bit, a 16-bit RGB(A) TIFF is decoded at 16 bits.
+    """
+    mode = image.mode
+    if mode == "P":
+        transparent = "transparency" in image.info or image.palette.mode == "RGBA"
+        target = "RGBA" if transparent else "RGB"
+    elif mode == "I" and image.format == "PPM":
+        target = "I;16"  # Pillow's 16-bit PGM: values scaled to 0..65535
+    elif mode in _PILLOW_MODES:
+        target = _PILLOW_MODES[mode]
+        if mode in ("L", "RGB") and "transparency" in image.info:
+            target += "A"  # a transparent grey level or colour becomes an alpha channel
+    else:
+        what = _PILLOW_MODE_NAMES.get(mode, "an image mode this reader does not take")
+        raise InputError(
+            f"{path}: {image.format or 'image'} in Pillow mode {mode} ({what}); "
+            "use grey, grey+alpha, RGB, RGBA, palette or CMYK"
+        )
+    if (
+        image.format == "TIFF"
+        and target in ("RGB", "RGBA")
+        and set(image.tag_v2.get(258, ())) == {16}  # BitsPerSample: Pillow keeps only 8 of them
+    ):
+        pixels = np.asarray(imagecodecs.tiff_decode(path.read_bytes()))
+        if pixels.dtype != np.uint16 or pixels.shape != (image.height, image.width, len(target)):
+            raise InputError(f"{path}: 16-bit TIFF decoded as {pixels.dtype} {pixels.shape}")
+        return pixels
+    if target == "I;16":
+        return np.asarray(image).astype(np.uint16)
+    return np.asarray(image if target == mode else image.convert(target))
+
+
+def _read_with_pillow(path):
+    """Any other image file Pillow decodes (first frame): its pixels and EXIF orientation."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Pillow warns about odd EXIF, palettes, sizes, ...
+            with Image.open(path) as image:
+                _check_pixel_count(path, image.height, image.width)
+                frames = getattr(image, "n_frames", 1)
+                if frames > 1 and image.format != "MPO":  # MPO: a camera JPEG + its previews
+                    raise InputError(
+                        f"{path}: {image.format} with {frames} frames (an animation or a "
+                        "multi-page file); expected a single still image"
+                    )
+                image.load()
+                orientation = _exif_orientation(image)
+                pixels = _pillow_pixels(path, image)
+    except InputError:
+        raise
+    except Exception as error:  # Pillow raises OSError, ValueError, SyntaxError, ...
+        raise InputError(f"{path}: not a readable image ({_one_line(error)})") from None
+    return pixels, orientation
 
 
 def _read_integer_image(path):
-    """A PNG or JPEG as stored: [H, W, C] bool, uint8 or uint16."""
+    """An image file, upright, as [H, W, C] uint8 or uint16, C = 1 grey, 2 grey + alpha, 3 RGB or
+    4 RGBA (alpha only where the file has transparency): PNG through libpng, the rest Pillow."""
     if path.suffix.lower() in PNG_SUFFIXES:
-        image = _read_png(path)
+        image, orientation = _read_png(path)
     else:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                image = np.asarray(skimage.io.imread(str(path)))
-        except Exception as error:  # Pillow/imageio raise OSError, ValueError, SyntaxError, ...
-            raise InputError(f"{path}: not a readable image ({_one_line(error)})") from None
+        image, orientation = _read_with_pillow(path)
     if image.ndim == 2:
         image = image[..., None]
-    if image.ndim != 3:
+    if image.ndim != 3 or image.shape[-1] not in _PNG_COLOUR_CHANNELS.values():
         raise InputError(f"{path}: expected a single still image, got array shape {image.shape}")
-    return image
+    return _upright(image, orientation)
 
 
 def read_image(path, channels=None, expected_size=None):
-    """Read a PNG (8/16 bit), JPEG or EXR as float32 values in [0, 1].
+    """Read a PNG (8/16 bit), JPEG, any other image Pillow reads, or EXR as float32 in [0, 1].
 
     Integer images are scaled by their full range (255 or 65535); EXR values are clipped to [0, 1].
-    No colour transfer is applied: a photo stays sRGB-encoded, a stored map stays in its encoding.
+    No colour transfer is applied: a photo stays sRGB-encoded, a stored map stays in its encoding
+    (an embedded ICC profile is not applied). The image is turned as its EXIF orientation says;
+    palette, CMYK, YCbCr and 1-bit images come in as RGB(A) or grey (see the module docstring).
 
     Args:
         path: file path.
@@ -329,17 +470,15 @@ def read_image(path, channels=None, expected_size=None):
         [H, W, C] float32 array in [0, 1].
 
     Raises:
-        InputError: missing/truncated/non-image file, unsupported bit depth, channels that cannot be
-            converted, wrong size.
+        InputError: missing/truncated/non-image file, unsupported bit depth or Pillow mode, an
+            animation or multi-page file, channels that cannot be converted, wrong size.
     """
     path = _existing_file(path)
     if path.suffix.lower() in EXR_SUFFIXES:
         image = np.clip(read_exr(path), 0.0, 1.0)
     else:
         stored = _read_integer_image(path)
-        if stored.dtype == np.bool_:
-            image = stored.astype(np.float32)
-        elif stored.dtype == np.uint8:
+        if stored.dtype == np.uint8:
             image = stored.astype(np.float32) / 255.0
         elif stored.dtype == np.uint16:
             image = stored.astype(np.float32) / 65535.0

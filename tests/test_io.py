@@ -8,12 +8,13 @@ import pathlib
 import struct
 import zlib
 
+import imagecodecs
 import numpy as np
 import OpenEXR
 import pytest
-from PIL import Image
+from PIL import Image, ImageOps
 
-from hafmat_jax import io, schema
+from hafmat_jax import io, predict, schema
 from hafmat_jax.errors import InputError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -433,3 +434,340 @@ def test_read_mask_rules(tmp_path):
     binary = io.read_mask(tmp_path / "label.png", threshold=0.5)
     np.testing.assert_array_equal(binary, (soft >= 0.5).astype(np.float32))
     assert binary.shape == (4, 6, 1) and binary.dtype == np.float32
+
+
+# ----------------------------------------------------------------------------------- image kinds
+# Every kind of file Pillow writes comes in as the right grey / grey+alpha / RGB / RGBA, upright;
+# the references are Pillow's own decoding, conversion and EXIF transpose of the same file.
+
+HEIGHT, WIDTH = 16, 24  # stored size of the files below (not square: a wrong turn shows)
+
+
+def _photo(seed=0):
+    """[16, 24, 3] uint8: smooth colour ramps plus a little noise (JPEG keeps it close)."""
+    rows, columns = np.mgrid[0:HEIGHT, 0:WIDTH]
+    ramps = np.stack([columns / WIDTH, rows / HEIGHT, 1 - columns / WIDTH], axis=-1) * 200 + 20
+    noise = np.random.default_rng(seed).integers(-20, 21, ramps.shape)
+    return np.clip(ramps + noise, 0, 255).astype(np.uint8)
+
+
+def _alpha(seed=1):
+    """[16, 24] uint8 alpha: a transparent left third, opaque right, soft values between."""
+    alpha = np.full((HEIGHT, WIDTH), 255, np.uint8)
+    alpha[:, : WIDTH // 3] = 0
+    alpha[:, WIDTH // 3 : WIDTH // 2] = np.random.default_rng(seed).integers(1, 255, (HEIGHT, 4))
+    return alpha
+
+
+KEY = (0, 255, 0)  # the transparent colour of an RGB PNG with tRNS
+
+
+def _keyed():
+    """`_photo` with its left third the key colour KEY."""
+    photo = _photo()
+    photo[:, : WIDTH // 3] = KEY
+    return photo
+
+
+def _palette(transparent):
+    """A 16-colour palette image of `_photo`; index 0 transparent when asked."""
+    image = Image.fromarray(_photo()).quantize(16)
+    if transparent:
+        image.info["transparency"] = 0
+    return image
+
+
+def _exif(orientation):
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    return exif.tobytes()
+
+
+def _pillow_reference(path, mode):
+    """Pillow's own reading of `path`: EXIF-transposed, converted to `mode`, in [0, 1]."""
+    with Image.open(path) as image:
+        upright = ImageOps.exif_transpose(image).convert(mode)
+        pixels = np.asarray(upright, np.float64)
+    return pixels / (65535.0 if mode.startswith("I") else 255.0)
+
+
+def _write_png16(path, pixels):
+    """A 16-bit PNG of uint16 `pixels` ([H, W] grey or [H, W, C]), encoded by libpng."""
+    path.write_bytes(imagecodecs.png_encode(pixels))
+
+
+def _grey16():
+    return np.random.default_rng(7).integers(0, 65536, (HEIGHT, WIDTH)).astype(np.uint16)
+
+
+def _rgb16(channels=3):
+    shape = (HEIGHT, WIDTH, channels)
+    return np.random.default_rng(channels).integers(0, 65536, shape).astype(np.uint16)
+
+
+# (file name, how it is written, writer(path)) for the table of docs/predict.md.
+IMAGE_KINDS = [
+    ("rgb.jpg", "JPEG", lambda p: Image.fromarray(_photo()).save(p, quality=95)),
+    (
+        "cmyk.jpg",
+        "JPEG, CMYK (Adobe, inverted, as Photoshop saves it)",
+        lambda p: Image.fromarray(_photo()).convert("CMYK").save(p, quality=95),
+    ),
+    ("cmyk.tif", "TIFF, CMYK", lambda p: Image.fromarray(_photo()).convert("CMYK").save(p)),
+    ("grey.jpg", "JPEG, grey", lambda p: Image.fromarray(_photo()[..., 1]).save(p)),
+    ("grey.png", "PNG, 8-bit grey", lambda p: Image.fromarray(_photo()[..., 1]).save(p)),
+    ("grey16.png", "PNG, 16-bit grey", lambda p: _write_png16(p, _grey16())),
+    ("grey16.tif", "TIFF, 16-bit grey", lambda p: Image.fromarray(_grey16()).save(p)),
+    ("grey16.pgm", "PGM, 16-bit (maxval 65535)", lambda p: Image.fromarray(_grey16()).save(p)),
+    (
+        "bilevel.png",
+        "PNG, 1-bit",
+        lambda p: Image.fromarray(_photo()[..., 0] > 128).convert("1").save(p),
+    ),
+    (
+        "bilevel.bmp",
+        "BMP, 1-bit",
+        lambda p: Image.fromarray(_photo()[..., 0] > 128).convert("1").save(p),
+    ),
+    (
+        "grey_alpha.png",
+        "PNG, grey + alpha",
+        lambda p: Image.fromarray(np.dstack([_photo()[..., 1], _alpha()]), "LA").save(p),
+    ),
+    (
+        "grey_alpha.tif",
+        "TIFF, grey + alpha",
+        lambda p: Image.fromarray(np.dstack([_photo()[..., 1], _alpha()]), "LA").save(p),
+    ),
+    ("palette.png", "PNG, 16-colour palette", lambda p: _palette(False).save(p)),
+    (
+        "palette_trns.png",
+        "PNG, palette, index 0 transparent (tRNS)",
+        lambda p: _palette(True).save(p, transparency=0),
+    ),
+    ("palette.gif", "GIF", lambda p: _palette(False).save(p)),
+    (
+        "palette_trns.gif",
+        "GIF, index 0 transparent",
+        lambda p: _palette(True).save(p, transparency=0),
+    ),
+    ("rgb.png", "PNG, 8-bit RGB", lambda p: Image.fromarray(_photo()).save(p)),
+    (
+        "rgb_trns.png",
+        "PNG, RGB, one colour transparent (tRNS)",
+        lambda p: Image.fromarray(_keyed()).save(p, transparency=KEY),
+    ),
+    (
+        "rgba.png",
+        "PNG, 8-bit RGBA",
+        lambda p: Image.fromarray(np.dstack([_photo(), _alpha()])).save(p),
+    ),
+    ("rgb16.png", "PNG, 16-bit RGB", lambda p: _write_png16(p, _rgb16(3))),
+    ("rgba16.png", "PNG, 16-bit RGBA", lambda p: _write_png16(p, _rgb16(4))),
+    ("rgb16.tif", "TIFF, 16-bit RGB", lambda p: p.write_bytes(imagecodecs.tiff_encode(_rgb16(3)))),
+    ("rgb.bmp", "BMP", lambda p: Image.fromarray(_photo()).save(p)),
+    (
+        "rgba.webp",
+        "WebP, lossless RGBA",
+        lambda p: Image.fromarray(np.dstack([_photo(), _alpha()])).save(
+            p, lossless=True, exact=True
+        ),
+    ),
+    (
+        "rgba.tga",
+        "TGA, RGBA",
+        lambda p: Image.fromarray(np.dstack([_photo(), _alpha()])).save(p),
+    ),
+    (
+        "exif6.jpg",
+        "JPEG, EXIF orientation 6 (turn 90° clockwise)",
+        lambda p: Image.fromarray(_photo()).save(p, quality=95, exif=_exif(6)),
+    ),
+    (
+        "exif3.jpg",
+        "JPEG, EXIF orientation 3 (upside down)",
+        lambda p: Image.fromarray(_photo()).save(p, quality=95, exif=_exif(3)),
+    ),
+    (
+        "exif8.png",
+        "PNG, eXIf orientation 8 (turn 90° counter-clockwise)",
+        lambda p: Image.fromarray(_photo()).save(p, exif=_exif(8)),
+    ),
+    (
+        "float.tif",
+        "TIFF, 32-bit float grey",
+        lambda p: Image.fromarray(_photo()[..., 0].astype(np.float32) / 255).save(p),
+    ),
+    (
+        "int32.tif",
+        "TIFF, 32-bit integer grey",
+        lambda p: Image.fromarray(_photo()[..., 0].astype(np.int32) * 1000).save(p),
+    ),
+    ("lab.tif", "TIFF, CIELAB", lambda p: Image.fromarray(_photo()).convert("LAB").save(p)),
+    (
+        "animated.gif",
+        "GIF, 2 frames",
+        lambda p: _palette(False).save(
+            p, save_all=True, append_images=[_palette(False).rotate(90)]
+        ),
+    ),
+]
+KINDS = {name: write for name, _, write in IMAGE_KINDS}
+
+
+def _kind(tmp_path, name):
+    path = tmp_path / name
+    KINDS[name](path)
+    return path
+
+
+@pytest.mark.parametrize("name", ["cmyk.jpg", "cmyk.tif"])
+def test_cmyk_reads_as_pillows_rgb(tmp_path, name):
+    """C, M, Y are not R, G, B and K is not alpha: the image is Pillow's convert("RGB")."""
+    path = _kind(tmp_path, name)
+    image = io.read_image(path)
+    assert image.shape == (HEIGHT, WIDTH, 3)
+    np.testing.assert_allclose(image, _pillow_reference(path, "RGB"), atol=1e-7)
+    # Pillow's CMYK is 255 - RGB with K = 0, so the picture is the one written (JPEG: nearly).
+    error = np.abs(image * 255 - _photo()).mean()
+    assert error == 0 if name.endswith(".tif") else error < 3
+    predicted, mask = predict.photo_and_mask(path, warn=lambda message: None)
+    assert predicted.shape == (HEIGHT, WIDTH, 3) and np.all(mask == 1)  # no alpha: whole frame
+
+
+@pytest.mark.parametrize(
+    ("name", "mode"),
+    [
+        ("palette.png", "RGB"),
+        ("palette.gif", "RGB"),
+        ("palette_trns.png", "RGBA"),
+        ("palette_trns.gif", "RGBA"),
+        ("rgb_trns.png", "RGBA"),
+        ("grey.jpg", "L"),
+        ("grey.png", "L"),
+        ("bilevel.png", "L"),
+        ("bilevel.bmp", "L"),
+        ("grey_alpha.png", "LA"),
+        ("grey_alpha.tif", "LA"),
+        ("grey16.tif", "I;16"),
+        ("grey16.pgm", "I"),
+        ("rgb.bmp", "RGB"),
+        ("rgba.webp", "RGBA"),
+        ("rgba.tga", "RGBA"),
+        ("rgba.png", "RGBA"),
+    ],
+)
+def test_each_kind_reads_as_pillow_converts_it(tmp_path, name, mode):
+    path = _kind(tmp_path, name)
+    image = io.read_image(path)
+    expected = _pillow_reference(path, mode)
+    expected = expected[..., None] if expected.ndim == 2 else expected
+    assert image.shape == expected.shape and image.dtype == np.float32
+    np.testing.assert_allclose(image, expected, atol=1e-7)
+    if mode in ("RGBA", "LA"):  # the transparent pixels are the ones the file says
+        assert 0 < np.mean(image[..., -1] == 0) < 1
+
+
+def test_16_bit_files_keep_16_bits(tmp_path):
+    for name, stored in (
+        ("grey16.png", _grey16()[..., None]),
+        ("grey16.tif", _grey16()[..., None]),
+        ("grey16.pgm", _grey16()[..., None]),
+        ("rgb16.png", _rgb16(3)),
+        ("rgba16.png", _rgb16(4)),
+        ("rgb16.tif", _rgb16(3)),
+    ):
+        image = io.read_image(_kind(tmp_path, name))
+        np.testing.assert_array_equal(np.rint(image * 65535.0), stored, err_msg=name)
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+@pytest.mark.parametrize("suffix", [".jpg", ".png", ".tif", ".webp"])
+def test_exif_orientation_turns_the_image_as_the_camera_says(tmp_path, orientation, suffix):
+    path = tmp_path / f"oriented{suffix}"
+    picture = Image.fromarray(_photo())
+    if suffix == ".tif":
+        picture.save(path, tiffinfo={0x0112: orientation})
+    else:
+        options = {".jpg": {"quality": 95}, ".webp": {"lossless": True}}.get(suffix, {})
+        picture.save(path, exif=_exif(orientation), **options)
+    image = io.read_image(path)
+    expected = _pillow_reference(path, "RGB")
+    turned = orientation >= 5
+    assert image.shape == ((WIDTH, HEIGHT, 3) if turned else (HEIGHT, WIDTH, 3))
+    np.testing.assert_allclose(image, expected, atol=1e-7)
+    if suffix != ".jpg":  # lossless: the stored pixels, moved
+        assert sorted(map(tuple, np.rint(image * 255).reshape(-1, 3))) == sorted(
+            map(tuple, _photo().reshape(-1, 3))
+        )
+    # A mask written upright beside it fits the upright photo.
+    mask = tmp_path / "mask.png"
+    io.write_png(mask, np.ones(image.shape[:2]))
+    predicted, _ = predict.photo_and_mask(path, mask)
+    assert predicted.shape == image.shape
+
+
+@pytest.mark.parametrize(
+    ("name", "fragment"),
+    [
+        ("float.tif", "mode F"),
+        ("int32.tif", "mode I"),
+        ("lab.tif", "mode LAB"),
+        ("animated.gif", "2 frames"),
+    ],
+)
+def test_other_kinds_are_one_line_errors_naming_the_mode(tmp_path, name, fragment):
+    path = _kind(tmp_path, name)
+    _assert_input_error(path, lambda: io.read_image(path), fragment)
+    _assert_input_error(path, lambda: predict.photo_and_mask(path), fragment)
+
+
+def _channels_name(image):
+    return {1: "grey", 2: "grey + alpha", 3: "RGB", 4: "RGBA"}[image.shape[-1]]
+
+
+def _bits(image):
+    on_8_bit_grid = np.array_equal((np.rint(image * 255.0) / 255.0).astype(np.float32), image)
+    return "8-bit" if on_8_bit_grid else "16-bit"
+
+
+def image_kinds_table(folder):
+    """The markdown table of docs/predict.md: each kind written into `folder` and read back."""
+    lines = [
+        "| file | written as | Pillow mode | stored H x W | `io.read_image` gives "
+        "| `hafmat predict` uses |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, written_as, write in IMAGE_KINDS:
+        path = folder / name
+        write(path)
+        with Image.open(path) as image:
+            mode, (width, height) = image.mode, image.size
+        warned = []
+        try:
+            image = io.read_image(path)
+        except InputError as error:
+            message = str(error).replace(f"{folder}/", "")
+            gives, uses = f"error: {message}", "the same error"
+        else:
+            gives = f"{_channels_name(image)}, {_bits(image)}, {image.shape[0]} x {image.shape[1]}"
+            try:
+                photo, mask = predict.photo_and_mask(path, warn=warned.append)
+            except InputError as error:
+                uses = "error: " + str(error).replace(f"{folder}/", "")
+            else:
+                source = "grey repeated" if image.shape[-1] in (1, 2) else "RGB"
+                where = "whole frame (warns)" if warned else f"alpha > 0.5 ({mask.mean():.0%})"
+                uses = f"{source}; mask: {where}"
+                assert photo.shape == (*image.shape[:2], 3)
+        lines.append(
+            f"| `{name}` | {written_as} | {mode} | {height} x {width} | {gives} | {uses} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def test_the_image_kinds_table_is_the_one_in_docs_predict(tmp_path):
+    """docs/predict.md ("Which images predict reads") shows what this table says, as it is."""
+    table = image_kinds_table(tmp_path)
+    docs = (ROOT / "docs" / "predict.md").read_text()
+    assert table in docs, "docs/predict.md needs this table (paste it):\n" + table
