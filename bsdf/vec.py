@@ -202,3 +202,19 @@ def plane_dot(a, b):
         else:
             terms.append(x * y)
     return sum(terms[1:], terms[0]) if terms else 0.0
+
+
+def clip_straight_through(x, low=0.0, high=1.0):
+    """`clip(x, low, high)` in value, identity in gradient (the gradient does not die at a bound).
+
+    A head that learns a correction on top of a base map must be able to move back inside the
+    range from outside it; a plain clip gives zero gradient there, so such pixels would stay stuck.
+
+    Args:
+        x: array of any shape.
+        low, high: the bounds.
+
+    Returns:
+        Same shape as `x`, values in [low, high].
+    """
+    return x + jax.lax.stop_gradient(jnp.clip(x, low, high) - x)
