@@ -217,4 +217,4 @@ def clip_straight_through(x, low=0.0, high=1.0):
     Returns:
         Same shape as `x`, values in [low, high].
     """
-    return x + jax.lax.stop_gradient(jnp.clip(x, low, high) - x)
+    return x + lax.stop_gradient(jnp.clip(x, low, high) - x)
