@@ -13,6 +13,9 @@ from hafmat_jax.errors import InputError
 PAPER_WIDTHS = (64, 128, 128, 128, 512, 512, 1024, 1024)
 """Channel widths of the eight encoder blocks (paper §3)."""
 
+PRIOR_HEADS: tuple[str, ...] = ("paper", "residual")
+"""`ModelConfig.prior_head` values: the paper's heads, or the prior-residual head."""
+
 NUM_BLOCKS = 8
 RESOLUTION_MULTIPLE = 2 ** (NUM_BLOCKS - 1)
 """H and W must be divisible by this: block 8 is at H/128."""
@@ -40,6 +43,9 @@ class ModelConfig:
         remat: wrap each block in `jax.checkpoint` (less activation memory in training).
         deep_residual: eq. 8 with a residual, ``x + MHA(x, g, g)``; False (the default) is eq. 8
             as printed, where the attention output replaces x.
+        prior_head: "paper" (the default: conv3x3 + sigmoid heads, as printed) or "residual" (a
+            labelled deviation: each map with priors is a zero-initialised correction on a fixed
+            blend of them; `hafmat_jax.prior_head`).
     """
 
     name: str
@@ -55,6 +61,7 @@ class ModelConfig:
     components: tuple[str, ...] = tuple(guidance.COMPONENTS)
     remat: bool = False
     deep_residual: bool = False
+    prior_head: str = "paper"
 
     def __post_init__(self):
         widths = tuple(self.widths)
@@ -79,6 +86,11 @@ class ModelConfig:
         if self.heads < 1 or widths[-1] % self.heads:
             raise InputError(
                 f"ModelConfig.heads: {self.heads} does not divide the deep width {widths[-1]}"
+            )
+        if self.prior_head not in PRIOR_HEADS:
+            raise InputError(
+                f"ModelConfig.prior_head: unknown head {self.prior_head!r} (valid: "
+                f"{', '.join(PRIOR_HEADS)})"
             )
         if self.use_guidance and not self.components:
             raise InputError("ModelConfig.components: use_guidance needs at least one component")

@@ -10,6 +10,8 @@ Param tree::
     feature_encoder: {block1..block8: {conv, norm}}
     guidance_encoder: {block1..block8: {conv, norm}}                 (unless w/o Guid)
     dino: DinoV2 ViT params (frozen)                                 (when use_dino)
+    prior_blend: {map: [K] blend weights} (frozen)   (residual prior head with priors, see
+                                                      `prior_head`; a labelled deviation)
     bottleneck: {dino_proj: conv1x1, merge: conv1x1}                 (parts as needed)
     decoders: {normal|diffuse|ssr: {deep_fusion, up7..up1: {conv, norm}, medium_fusion,
                shallow_fusion, head}}
@@ -21,9 +23,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from bsdf import vec
 from bsdf.maps import Materials
-from hafmat_jax import dinov2, fusion, guidance, nn, schema
+from hafmat_jax import dinov2, fusion, guidance, nn, prior_head, schema
 from hafmat_jax.config import NUM_BLOCKS, RESOLUTION_MULTIPLE, ModelConfig, group_count
 from hafmat_jax.errors import InputError
 from hafmat_jax.schema import MAP_CHANNELS
@@ -33,8 +34,16 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 FEATURE_INPUT_CHANNELS = 4
 """The feature encoder sees the foreground (3) and the mask (1)."""
 
-DECODER_CHANNELS: dict[str, int] = {"normal": 3, "diffuse": 3, "ssr": 3}
-"""Head channels of the three decoders; "ssr" stacks roughness, specular and sss."""
+DECODER_MAPS: dict[str, tuple[str, ...]] = {
+    "normal": ("normal",),
+    "diffuse": ("diffuse",),
+    "ssr": ("roughness", "specular", "sss"),
+}
+"""The maps each decoder's head predicts, in channel order ("ssr" stacks three scalar maps)."""
+DECODER_CHANNELS: dict[str, int] = {
+    decoder: sum(MAP_CHANNELS[name] for name in names) for decoder, names in DECODER_MAPS.items()
+}
+"""Head channels of the three decoders."""
 MEDIUM_LEVEL = 5
 SHALLOW_LEVEL = 2
 
@@ -99,7 +108,24 @@ def encoder(params: dict, x, cfg: ModelConfig) -> list:
     return features
 
 
-def decoder_init(key, cfg: ModelConfig, out_channels: int, dtype=jnp.float32) -> dict:
+def head_init(key, cfg: ModelConfig, decoder_name: str, dtype=jnp.float32) -> dict:
+    """The conv3x3 head of one decoder; zero on the channels of maps with a residual base.
+
+    The residual prior head (`prior_head`) starts at the blend of the priors, so its correction
+    is zero at step 0; channels of maps without a base keep torch's default init.
+    """
+    params = nn.conv2d_init(key, cfg.widths[0], DECODER_CHANNELS[decoder_name], 3, dtype=dtype)
+    residual = prior_head.blend_sources(cfg)
+    keep = []
+    for name in DECODER_MAPS[decoder_name]:
+        keep += [name not in residual] * MAP_CHANNELS[name]
+    if all(keep):
+        return params
+    keep = jnp.asarray(keep, dtype)
+    return {"w": params["w"] * keep, "b": params["b"] * keep}
+
+
+def decoder_init(key, cfg: ModelConfig, decoder_name: str, dtype=jnp.float32) -> dict:
     """Params of one decoder: its own fusion modules, 7 up blocks and a conv3x3 head."""
     widths = cfg.widths
     keys = iter(jax.random.split(key, NUM_BLOCKS + 3))
@@ -117,7 +143,7 @@ def decoder_init(key, cfg: ModelConfig, out_channels: int, dtype=jnp.float32) ->
             params[f"{stage}_fusion"] = fusion.maffm_init(
                 next(keys), channels, group_count(cfg, channels), dtype
             )
-    params["head"] = nn.conv2d_init(next(keys), widths[0], out_channels, 3, dtype=dtype)
+    params["head"] = head_init(next(keys), cfg, decoder_name, dtype)
     return params
 
 
@@ -196,9 +222,12 @@ def init_params(key, cfg: ModelConfig, dtype=jnp.float32) -> dict:
         params["bottleneck"] = bottleneck
     decoder_keys = jax.random.split(keys[5], len(DECODER_CHANNELS))
     params["decoders"] = {
-        name: decoder_init(sub_key, cfg, channels, dtype)
-        for sub_key, (name, channels) in zip(decoder_keys, DECODER_CHANNELS.items(), strict=True)
+        name: decoder_init(sub_key, cfg, name, dtype)
+        for sub_key, name in zip(decoder_keys, DECODER_CHANNELS, strict=True)
     }
+    blend = prior_head.init_blend(cfg, dtype)
+    if blend:
+        params[prior_head.BLEND_KEY] = blend
     return params
 
 
@@ -230,7 +259,11 @@ def _check_inputs(params: dict, inputs: dict, cfg: ModelConfig):
         )
     if params["feature_encoder"]["block1"]["conv"]["w"].shape[-1] != cfg.widths[0]:
         raise InputError(f"params: feature encoder widths do not match config {cfg.name!r}")
-    expected_parts = {"guidance_encoder": bool(guidance.components_for(cfg)), "dino": cfg.use_dino}
+    expected_parts = {
+        "guidance_encoder": bool(guidance.components_for(cfg)),
+        "dino": cfg.use_dino,
+        prior_head.BLEND_KEY: bool(prior_head.blend_sources(cfg)),
+    }
     for part, wanted in expected_parts.items():
         if wanted != (part in params):
             state = "lack" if wanted else "have an unexpected"
@@ -257,17 +290,17 @@ def _dino_features(params: dict, foreground, size, cfg: ModelConfig):
     return nn.resize_area(grid, *size)
 
 
-def _outputs(raw: dict) -> tuple[dict, Materials]:
-    """Decoder heads to stored encodings and shader-ready materials."""
-    normal = vec.safe_normalize(raw["normal"])
-    ssr = jax.nn.sigmoid(raw["ssr"])
-    maps = {
-        "normal": schema.encode_normal(normal),
-        "diffuse": jax.nn.sigmoid(raw["diffuse"]),
-        "roughness": ssr[..., 0:1],
-        "specular": ssr[..., 1:2],
-        "sss": ssr[..., 2:3],
-    }
+def _outputs(raw: dict, inputs: dict, blend: dict | None, cfg: ModelConfig):
+    """Decoder heads to stored encodings and shader-ready materials (paper or residual head)."""
+    head_maps = {}
+    for decoder_name, names in DECODER_MAPS.items():
+        channel = 0
+        for name in names:
+            count = MAP_CHANNELS[name]
+            head_maps[name] = raw[decoder_name][..., channel : channel + count]
+            channel += count
+    maps = prior_head.maps_from_heads(head_maps, inputs, blend, cfg)
+    maps = {name: maps[name] for name in schema.MAP_NAMES}
     return maps, schema.materials_from_maps(maps)
 
 
@@ -366,5 +399,5 @@ def apply(params: dict, inputs: dict, cfg: ModelConfig) -> Output:
         for stage in ("shallow", "medium"):
             if stage in weights:
                 fusion_weights[f"{name}/{stage}"] = weights[stage]
-    maps, materials = _outputs(raw)
+    maps, materials = _outputs(raw, inputs, params.get(prior_head.BLEND_KEY), cfg)
     return Output(maps=maps, materials=materials, fusion_weights=fusion_weights)

@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 
 from hafmat_jax import __version__
 from hafmat_jax.errors import InputError
-from train.config import PAPER_EPOCHS, TrainConfig
+from train.config import PAPER_EPOCHS, SCHEDULES, TrainConfig
 
 
 class _Parser(argparse.ArgumentParser):
@@ -165,6 +165,18 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--weight-decay", type=float, default=d["weight_decay"], help="AdamW weight decay"
     )
+    p.add_argument(
+        "--schedule", default=d["schedule"], choices=SCHEDULES,
+        help="learning-rate schedule: constant (paper) or cosine (to lr/10 at the last step)",
+    )  # fmt: skip
+    p.add_argument(
+        "--warmup", type=int, default=d["warmup"], help="steps of linear lr warm-up (0: none)"
+    )
+    p.add_argument(
+        "--prior-head", default=d["prior_head"],
+        help="paper (the paper's heads) or residual: a correction on a blend of the priors "
+        "(a deviation from the paper, docs/model.md)",
+    )  # fmt: skip
     p.add_argument("--remat", action="store_true", help="rematerialise per block (less memory)")
     p.add_argument("--dino", default=d["dino"], help="converted DinoV2 weights (.safetensors)")
     p.add_argument(

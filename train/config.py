@@ -35,7 +35,9 @@ _POSITIVE = (
 #: The integers that may be None ("not given").
 _OPTIONAL = ("steps", "epochs", "devices", "num_processes", "process_id")
 #: Integers where 0 has a meaning: a seed, "never evaluate", the first process.
-_NON_NEGATIVE = ("seed", "eval_every", "process_id")
+_NON_NEGATIVE = ("seed", "eval_every", "process_id", "warmup")
+SCHEDULES: tuple[str, ...] = ("constant", "cosine")
+"""The learning-rate schedules (`--schedule`)."""
 
 
 def flag(field: str) -> str:
@@ -60,6 +62,12 @@ class TrainConfig:
         resume: continue from the run folder's latest checkpoint.
         lr: AdamW learning rate.
         weight_decay: AdamW decoupled weight decay.
+        schedule: the learning-rate schedule: "constant" (the paper's) or "cosine" (decay to
+            `lr / 10` at the last step).
+        warmup: steps of linear warm-up from 0 to `lr` (0: none).
+        prior_head: "paper" (the paper's heads) or "residual" (a labelled deviation: each map a
+            zero-initialised correction on a blend of its priors fitted on the training split;
+            `hafmat_jax.prior_head`).
         remat: rematerialise every encoder/decoder block (less memory, more compute).
         dino: converted DinoV2 weights (.safetensors), or None.
         init: start from these model params (a checkpoint's params.safetensors), or None.
@@ -93,6 +101,9 @@ class TrainConfig:
     resume: bool = False
     lr: float = 1e-4
     weight_decay: float = 1e-2
+    schedule: str = "constant"
+    warmup: int = 0
+    prior_head: str = "paper"
     remat: bool = False
     dino: pathlib.Path | None = None
     init: pathlib.Path | None = None
@@ -148,6 +159,17 @@ class TrainConfig:
                 raise InputError(
                     f"{flag(name)}: must be True or False, got {getattr(self, name)!r}"
                 )
+        if self.schedule not in SCHEDULES:
+            raise InputError(
+                f"--schedule: unknown schedule {self.schedule!r} (valid: {', '.join(SCHEDULES)})"
+            )
+        if self.prior_head not in model_config.PRIOR_HEADS:
+            raise InputError(
+                f"--prior-head: unknown head {self.prior_head!r} (valid: "
+                f"{', '.join(model_config.PRIOR_HEADS)})"
+            )
+        if self.steps is not None and self.warmup >= self.steps:
+            raise InputError(f"--warmup: {self.warmup} is not below --steps {self.steps}")
         if self.steps is not None and self.epochs is not None:
             raise InputError("--steps and --epochs: give one of them, not both")
         if self.preset not in model_config.PRESETS:

@@ -108,9 +108,15 @@ def _check_vector3(meta_path: Path, where: str, value: Any) -> None:
         raise InputError(f"{meta_path}: {where} must be a list of 3 numbers, got {value!r}")
 
 
-#: The synthetic generator version whose priors are predicted from the photo and whose photos and
-#: relit images have cast shadows (docs/data.md, "How hard is the benchmark").
-CALIBRATED_GENERATOR = 2
+#: The synthetic generator version whose priors are predicted from the photo and share an error,
+#: and whose photos and relit images have cast shadows (docs/data.md, "How hard is the benchmark").
+CALIBRATED_GENERATOR = 3
+_OLD_GENERATORS = {
+    1: "its HM/AFHR priors are degraded copies of the ground truth and nothing casts shadows",
+    2: "its HM and AFHR priors have independent errors, so a plain average of the two beats "
+    "either by up to 2 dB",
+}
+"""What an older generator's datasets lack (`generator_note`)."""
 
 
 def generator_note(meta: dict) -> str | None:
@@ -128,8 +134,8 @@ def generator_note(meta: dict) -> str | None:
     if version >= CALIBRATED_GENERATOR:
         return None
     return (
-        f"this dataset was written by hafmat synth generator version {version}: its HM/AFHR priors "
-        "are degraded copies of the ground truth and nothing casts shadows, so it is easier than "
+        f"this dataset was written by hafmat synth generator version {version}: "
+        f"{_OLD_GENERATORS.get(version, _OLD_GENERATORS[1])}, so it is easier than "
         f"the calibrated benchmark (version {CALIBRATED_GENERATOR}); regenerate it with hafmat "
         "synth --overwrite"
     )

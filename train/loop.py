@@ -228,6 +228,8 @@ def model_config_for(config: TrainConfig):
         cfg = config_lib.ablation(cfg, config.ablation)
     if config.remat:
         cfg = dataclasses.replace(cfg, remat=True)
+    if config.prior_head != cfg.prior_head:
+        cfg = dataclasses.replace(cfg, prior_head=config.prior_head)
     return cfg
 
 
@@ -277,16 +279,6 @@ def init_or_resume(config: TrainConfig) -> Session:
     if vgg_params is None:
         notes.append("no --vgg weights: the VGG term of L_relit (eq. 11) is off")
     dino_random = cfg.use_dino and config.dino is None and config.init is None
-    step_config = step.StepConfig(
-        model=cfg,
-        loss=losses.LossConfig(
-            num_lights=config.relit_lights,
-            vgg_lights=config.vgg_lights,
-            vgg_weight=config.vgg_weight,
-        ),
-        learning_rate=config.lr,
-        weight_decay=config.weight_decay,
-    )
 
     mesh = step.make_mesh(devices.select_devices(config.devices))
     local_devices = sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
@@ -303,6 +295,22 @@ def init_or_resume(config: TrainConfig) -> Session:
         total_steps = config.steps
     else:
         total_steps = (config.epochs or PAPER_EPOCHS) * steps_per_epoch
+    if config.warmup >= total_steps:
+        raise InputError(f"--warmup: {config.warmup} is not below the run's {total_steps} steps")
+    step_config = step.StepConfig(
+        model=cfg,
+        loss=losses.LossConfig(
+            num_lights=config.relit_lights,
+            vgg_lights=config.vgg_lights,
+            vgg_weight=config.vgg_weight,
+        ),
+        learning_rate=config.lr,
+        weight_decay=config.weight_decay,
+        schedule=config.schedule,
+        warmup=config.warmup,
+        # Only the cosine schedule depends on the length (a constant run keeps one compiled step).
+        total_steps=total_steps if config.schedule == "cosine" else 0,
+    )
 
     session = Session(
         config=config,
@@ -370,7 +378,7 @@ def summary_lines(session: Session, vgg_on: bool, dino_random: bool) -> list[str
 def _initial_state(session: Session, vgg_params):
     import jax
 
-    from hafmat_jax import model, weights
+    from hafmat_jax import model, prior_head, weights
     from train import step
 
     config = session.config
@@ -423,8 +431,40 @@ def _initial_state(session: Session, vgg_params):
             params = model.init_params(init_key, session.model_config)
         if config.dino:
             params = {**params, "dino": _load_dino(config.dino, session.model_config, template)}
+        if prior_head.BLEND_KEY in params and not config.init:
+            params = {**params, prior_head.BLEND_KEY: _fitted_blend(session)}
         state = step.init_state(params, session.step_config, rng, vgg_params)
     return step.replicate(state, session.mesh)
+
+
+def _fitted_blend(session: Session) -> dict:
+    """The residual head's prior blend, fitted on the training split (said on stderr)."""
+    import jax.numpy as jnp
+
+    from train import blend
+
+    fitted = blend.fit_for_config(session.config.data, session.model_config)
+    if session.is_main:
+        say(
+            "residual prior head (not the paper's): blend of the priors fitted on the train "
+            f"split: {blend.describe(fitted, session.model_config)}"
+        )
+    return {name: jnp.asarray(weights, jnp.float32) for name, weights in fitted.items()}
+
+
+def prior_blend_record(params: dict, cfg) -> dict | None:
+    """meta.json's record of the blend weights: {map: {component: weight}}, or None."""
+    from hafmat_jax import prior_head
+
+    weights = params.get(prior_head.BLEND_KEY)
+    if not weights:
+        return None
+    sources = prior_head.blend_sources(cfg)
+    return {
+        name: {c: round(float(w), 6) for c, w in zip(sources[name], ckpt.to_host(values),
+                                                      strict=True)}
+        for name, values in weights.items()
+    }  # fmt: skip
 
 
 def _config_dict(cfg) -> dict:
@@ -439,14 +479,18 @@ def _check_resumable(session: Session, meta: dict, checkpoint: pathlib.Path) -> 
         "global_batch": session.global_batch,
         "seed": session.config.seed,
         "loss": dataclasses.asdict(session.step_config.loss),
+        "schedule": _schedule_record(session.step_config),
     }
     theirs = {
         "config": meta.get("config"),
         "global_batch": meta.get("data", {}).get("global_batch"),
         "seed": meta.get("seed"),
         "loss": meta.get("loss"),
+        "schedule": _schedule_record_of_meta(meta),
     }
     if isinstance(theirs["config"], dict):
+        # Checkpoints written before the prior head existed had the paper's.
+        theirs["config"] = {"prior_head": "paper", **theirs["config"]}
         # Checkpoints written before the trained resolution was recorded hold the preset's.
         preset_resolution = model_config_for(session.config).resolution
         trained = {**theirs["config"], "resolution": mine["config"]["resolution"]}
@@ -458,6 +502,17 @@ def _check_resumable(session: Session, meta: dict, checkpoint: pathlib.Path) -> 
                 f"--resume: {checkpoint} was trained with a different {key} "
                 f"({theirs[key]!r}, now {mine[key]!r})"
             )
+
+
+def _schedule_record(step_config) -> dict:
+    """The schedule's name and warm-up (what a resumed run must share)."""
+    return {"schedule": step_config.schedule, "warmup": step_config.warmup}
+
+
+def _schedule_record_of_meta(meta: dict) -> dict:
+    """`_schedule_record` of a checkpoint (runs from before schedules: constant, no warm-up)."""
+    optimizer = meta.get("optimizer", {})
+    return {"schedule": optimizer.get("schedule", "constant"), "warmup": optimizer.get("warmup", 0)}
 
 
 def checkpoint_meta(session: Session, step: int) -> dict:
@@ -479,7 +534,10 @@ def checkpoint_meta(session: Session, step: int) -> dict:
             "name": "adamw",
             "learning_rate": session.step_config.learning_rate,
             "weight_decay": session.step_config.weight_decay,
+            **_schedule_record(session.step_config),
+            "total_steps": session.total_steps,
         },
+        "prior_blend": prior_blend_record(session.state.frozen, session.model_config),
         "data": {
             "epoch": step // session.steps_per_epoch,
             "position": step % session.steps_per_epoch,

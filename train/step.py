@@ -23,11 +23,12 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from hafmat_jax import guidance, model
+from hafmat_jax import guidance, model, prior_head
 from train import losses
 
-FROZEN_MODEL_KEYS: tuple[str, ...] = ("dino",)
-"""Top-level model params that are never trained (the DinoV2 backbone)."""
+FROZEN_MODEL_KEYS: tuple[str, ...] = ("dino", prior_head.BLEND_KEY)
+"""Top-level model params that are never trained: the DinoV2 backbone and the residual head's
+prior blend weights (fitted on the training split before the first step)."""
 VGG_KEY = "vgg"
 """Where `TrainState.frozen` keeps the perceptual loss's VGG16 weights, when there are any."""
 DATA_AXIS = "data"
@@ -62,18 +63,48 @@ class StepConfig:
         learning_rate: AdamW learning rate (paper: 1e-4).
         weight_decay: AdamW decoupled weight decay. The paper uses AdamW "with default settings",
             i.e. PyTorch's: betas (0.9, 0.999), eps 1e-8, weight decay 0.01.
+        schedule: "constant" (the paper's) or "cosine" (to learning_rate / 10 at total_steps).
+        warmup: steps of linear warm-up from 0 (0: none).
+        total_steps: the run's length (the cosine schedule's end).
     """
 
     model: Any
     loss: losses.LossConfig = dataclasses.field(default_factory=losses.LossConfig)
     learning_rate: float = 1e-4
     weight_decay: float = 1e-2
+    schedule: str = "constant"
+    warmup: int = 0
+    total_steps: int = 0
+
+
+COSINE_FLOOR = 0.1
+"""The cosine schedule ends at this fraction of the peak learning rate."""
+
+
+def learning_rate(config: StepConfig) -> float | optax.Schedule:
+    """The learning rate (a float for the paper's constant rate) or its optax schedule.
+
+    A constant rate without warm-up stays a float, so such runs have the optimiser state (and the
+    numbers) they had before schedules existed. A schedule reads the step from the optimiser
+    state's count, so a resumed run continues it exactly.
+    """
+    peak = config.learning_rate
+    if config.schedule == "constant":
+        if not config.warmup:
+            return peak
+        return optax.linear_schedule(0.0, peak, config.warmup)
+    if config.schedule == "cosine":
+        return optax.warmup_cosine_decay_schedule(
+            0.0, peak, config.warmup, max(config.total_steps, config.warmup + 1),
+            end_value=peak * COSINE_FLOOR,
+        )  # fmt: skip
+    raise ValueError(f"unknown schedule {config.schedule!r}")
 
 
 def optimizer(config: StepConfig) -> optax.GradientTransformation:
-    """AdamW with PyTorch's defaults and the configured learning rate."""
+    """AdamW with PyTorch's defaults and the configured learning rate (or schedule)."""
     return optax.adamw(
-        config.learning_rate, b1=0.9, b2=0.999, eps=1e-8, weight_decay=config.weight_decay
+        learning_rate(config), b1=0.9, b2=0.999, eps=1e-8, weight_decay=config.weight_decay
     )
 
 

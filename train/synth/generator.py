@@ -27,7 +27,7 @@ from hafmat_jax.schema import DATASET_FORMAT, SPLITS
 from train.synth import envmaps, view, writer
 from train.synth.subjects import sample_subject
 
-VERSION = "2"
+VERSION = "3"
 TEST_FRACTION = 0.25
 """Default fraction of subjects held out for the test split."""
 MAX_RESOLUTION = 4096

@@ -79,16 +79,16 @@ class PriorSettings:
 HM = PriorSettings(
     leak=0.3,
     diffuse_sigma=1.0,
-    gain_sd=0.03,
+    gain_sd=0.07,
     cast_sd=0.02,
     light_error_deg=5.0,
     shape_sigma=3.0,
-    normal_sigma=2.0,
+    normal_sigma=1.6,
     detail=0.03,
     tilt_deg=0.0,
-    roughness=ScalarSettings(0.5, 0.07, 0.008, 0.0, 2.0, 0.3),
-    specular=ScalarSettings(0.5, 0.12, 0.004, 0.0, 2.0, 0.3),
-    sss=ScalarSettings(0.95, 0.01, 0.002, 0.0, 0.7, 0.05),
+    roughness=ScalarSettings(0.5, 0.03, 0.004, 0.0, 2.0, 0.3),
+    specular=ScalarSettings(0.5, 0.06, 0.002, 0.0, 2.0, 0.3),
+    sss=ScalarSettings(0.95, 0.008, 0.0015, 0.0, 0.7, 0.05),
 )
 """HumanMaterial: smooth, accurate on average, all five maps."""
 
@@ -101,12 +101,91 @@ AFHR = PriorSettings(
     shape_sigma=2.0,
     normal_sigma=1.0,
     detail=0.5,
-    tilt_deg=10.5,
-    roughness=ScalarSettings(0.8, 0.1, 0.015, 0.1, 0.5, 0.5),
-    specular=ScalarSettings(0.8, 0.12, 0.004, 0.1, 0.5, 0.5),
+    tilt_deg=10.0,
+    roughness=ScalarSettings(0.8, 0.08, 0.012, 0.1, 0.5, 0.5),
+    specular=ScalarSettings(0.8, 0.05, 0.002, 0.1, 0.5, 0.5),
     sss=None,
 )
 """AFHR: sharp, more biased, no SSS."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SharedSettings:
+    """What both networks get wrong about a subject: the error component they share.
+
+    Two networks trained on similar data make similar mistakes (the same skin tone read too
+    bright, the same garment called glossy, the same light misjudged). So each prior's error is
+    this shared part, drawn once per subject from its own stream, plus the prior's own part; a
+    blend of the two priors then removes only the own parts.
+    """
+
+    light_error_deg: float  # a common rotation of the fitted light
+    diffuse_gain_sd: float  # per-class relative albedo gain (`signed`)
+    diffuse_cast_sd: float  # common per-channel colour cast
+    tilt_deg: float  # common tilt of the normals
+    shape_error: float  # size of a common smooth normal error field (tangent offset) at 256²
+    shape_cells: int  # that field's cells across the image
+    roughness: tuple[float, float]  # per-class (relative gain sd, offset sd)
+    specular: tuple[float, float]
+    sss: tuple[float, float]
+
+
+SHARED = SharedSettings(
+    light_error_deg=6.0,
+    diffuse_gain_sd=0.05,
+    diffuse_cast_sd=0.02,
+    tilt_deg=4.0,
+    shape_error=0.15,
+    shape_cells=6,
+    roughness=(0.08, 0.01),
+    specular=(0.09, 0.003),
+    sss=(0.015, 0.0025),
+)
+"""The shared part (calibrated with HM and AFHR, docs/data.md)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SharedError:
+    """One subject's draw of the shared error (`draw_shared`); sizes follow SHARED."""
+
+    light_rotation: np.ndarray  # [3, 3]
+    diffuse_gain: np.ndarray  # [len(CLASSES)] relative gain per class
+    diffuse_cast: np.ndarray  # [3]
+    tilt: np.ndarray  # [3, 3]
+    shape_field: np.ndarray  # [cells, cells, 2] tangent offsets (x, y)
+    scalar: dict  # map name -> ([len(CLASSES)] relative gains, [len(CLASSES)] offsets)
+
+
+def draw_shared(rng: np.random.Generator, settings: SharedSettings = SHARED) -> SharedError:
+    """The shared error of one subject (a fixed number of draws, whatever the subject wears)."""
+    count = len(CLASSES)
+    light = body.axis_angle(rng.normal(size=3), np.radians(settings.light_error_deg))
+    diffuse_gain = signed(rng, settings.diffuse_gain_sd, count)
+    diffuse_cast = signed(rng, settings.diffuse_cast_sd, 3)
+    tilt = body.axis_angle(rng.normal(size=3), np.radians(settings.tilt_deg))
+    cells = settings.shape_cells
+    field = settings.shape_error * rng.normal(size=(cells, cells, 2))
+    scalar = {}
+    for name in ("roughness", "specular", "sss"):
+        gain_sd, offset_sd = getattr(settings, name)
+        scalar[name] = (signed(rng, gain_sd, count), signed(rng, offset_sd, count))
+    return SharedError(light, diffuse_gain, diffuse_cast, tilt, field, scalar)
+
+
+def shape_error_field(shared: SharedError, size: int) -> np.ndarray:
+    """The shared smooth normal error as [size, size, 3] tangent offsets (cubic upsampling).
+
+    Its size grows as sqrt(256 / size): a GT normal map rasterised at 128² holds less fine detail
+    than at 256², so the priors' blurs cost less there, and without this the normal rows would be
+    about 2 dB easier at 128² than at 256² (docs/data.md).
+    """
+    cells = shared.shape_field.shape[0]
+    field = shared.shape_field * np.sqrt(256.0 / size)
+    planes = [
+        scipy.ndimage.zoom(field[..., c], size / cells, order=3, mode="nearest") for c in range(2)
+    ]
+    offsets = np.stack([p[:size, :size] for p in planes], axis=-1)
+    return np.concatenate([offsets, np.zeros((size, size, 1))], axis=-1)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -114,17 +193,15 @@ AFHR = PriorSettings(
 
 
 def smooth(image: np.ndarray, sigma: float) -> np.ndarray:
-    """A near-Gaussian blur of std `sigma` px over the first two axes: two box filters.
+    """A Gaussian blur of std `sigma` px over the first two axes (`sigma` <= 0: unchanged).
 
-    Box filters cost the same per pixel whatever their width (running sums), unlike a Gaussian
-    kernel; two passes of width w have variance 2 (w^2 - 1)/12 = sigma^2. `sigma` below 0.3 px
-    returns the image unchanged.
+    A true Gaussian, not box filters: a box of integer width cannot blur by less than ~0.6 px, so
+    at 128² (sizes halve) the small blurs of version 2 vanished and the priors got sharper.
     """
-    if sigma < 0.3:
+    if sigma <= 0:
         return image
-    width = max(1, round(np.sqrt(6 * sigma * sigma + 1)))
-    size = (width, width) + (1,) * (image.ndim - 2)
-    return scipy.ndimage.uniform_filter(scipy.ndimage.uniform_filter(image, size), size)
+    sigmas = (sigma, sigma) + (0,) * (image.ndim - 2)
+    return scipy.ndimage.gaussian_filter(image, sigmas, mode="nearest", truncate=3.0)
 
 
 def masked_blur(image: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
@@ -189,22 +266,36 @@ def fitted_shading(normals, photo_lights, rotation) -> np.ndarray:
     return np.maximum(irradiance / np.pi * np.maximum(normals[..., 2:3], 0.15), 1e-3)
 
 
-def diffuse_prior(gt, photo, mask, photo_lights, settings, scale, rng) -> np.ndarray:
-    """`GT^(1-leak) (photo / S)^leak`, with gain, cast and blur (see the module docstring)."""
-    rotation = body.axis_angle(rng.normal(size=3), np.radians(settings.light_error_deg))
+def diffuse_prior(gt, photo, mask, classes, photo_lights, settings, shared, scale, rng):
+    """`GT^(1-leak) (photo / S)^leak`, with gains, cast and blur (see the module docstring).
+
+    The light misestimate is the shared rotation then the prior's own; the albedo gain is the
+    shared per-class gain times the prior's global one, the cast the shared one times its own.
+
+    Returns:
+        [H, W, 3] sRGB in [0, 1], 0 off the body.
+    """
+    own = body.axis_angle(rng.normal(size=3), np.radians(settings.light_error_deg))
     shape = smooth_shape(gt["normal"], mask, settings.shape_sigma * scale)
-    shading = fitted_shading(shape, photo_lights, rotation)
+    shading = fitted_shading(shape, photo_lights, own @ shared.light_rotation)
     explained = np.clip(_linear(photo) / shading, 1e-3, 1.0)
     truth = np.maximum(_linear(gt["diffuse"]), 1e-3)
     albedo = truth ** (1 - settings.leak) * explained**settings.leak
+    region_gain = np.where(classes >= 0, 1 + shared.diffuse_gain[np.maximum(classes, 0)], 1.0)
+    albedo *= region_gain[..., None] * (1 + shared.diffuse_cast)
     albedo *= (1 + signed(rng, settings.gain_sd)) * (1 + signed(rng, settings.cast_sd, 3))
     albedo = masked_blur(np.clip(albedo, 0, 1), mask, settings.diffuse_sigma * scale)
     return np.where(mask[..., None], np.clip(_srgb(albedo), 0, 1), 0.0)
 
 
-def normal_prior(gt, photo, mask, settings, scale, rng) -> np.ndarray:
-    """A smooth body shape plus detail hallucinated from the photo's luminance gradient."""
+def normal_prior(gt, photo, mask, settings, shared, scale, rng) -> np.ndarray:
+    """A smooth body shape with the shared shape error and tilt, plus hallucinated detail.
+
+    Returns:
+        [H, W, 3] stored encoding (n + 1) / 2, 0 off the body.
+    """
     shape = smooth_shape(gt["normal"], mask, settings.normal_sigma * scale)
+    shape = unit(shape + shape_error_field(shared, mask.shape[0])) @ shared.tilt.T
     log_luminance = smooth(np.log(_linear(photo).mean(axis=-1) + 1e-3), scale)
     rows, columns = np.gradient(log_luminance)
     # Gradients per pixel of a 256² image, so the invented relief does not depend on resolution.
@@ -215,15 +306,16 @@ def normal_prior(gt, photo, mask, settings, scale, rng) -> np.ndarray:
     return np.where(mask[..., None], encode_normal(unit(normal)), 0.0)
 
 
-def scalar_prior(truth, classes, photo, mask, settings, generic, scale, rng) -> np.ndarray:
-    """Per-class value with gain, offset, confusion and kept detail; smoothed inside classes.
+def scalar_prior(truth, classes, photo, mask, settings, shared, generic, scale, rng):
+    """Per-class value with shared and own gain/offset, confusion and kept detail, smoothed.
 
     Args:
         truth: [H, W, 1] the GT map.
         classes: [H, W] material class index (-1 off the body).
         photo: [H, W, 3] sRGB photo.
         mask: [H, W] bool.
-        settings: ScalarSettings.
+        settings: ScalarSettings (the prior's own part).
+        shared: ([len(CLASSES)] gains, [len(CLASSES)] offsets), this map's shared part.
         generic: the value a network falls back to where the photo shows nothing.
         scale: image size / 256.
         rng: the view's generator.
@@ -231,6 +323,7 @@ def scalar_prior(truth, classes, photo, mask, settings, generic, scale, rng) -> 
     Returns:
         [H, W, 1] in [0, 1], 0 off the body.
     """
+    shared_gain, shared_offset = shared
     value = truth[..., 0].astype(np.float64)
     present = [int(k) for k in np.unique(classes) if k >= 0]
     means = {k: float(value[classes == k].mean()) for k in present}
@@ -241,8 +334,8 @@ def scalar_prior(truth, classes, photo, mask, settings, generic, scale, rng) -> 
         others = [g for g in GARMENTS if g in present and g != k]
         if k in GARMENTS and others and rng.uniform() < settings.confuse:
             source = others[int(rng.integers(len(others)))]
-        gain = 1 + signed(rng, settings.gain_sd)
-        offset = signed(rng, settings.offset_sd)
+        gain = (1 + shared_gain[k]) * (1 + signed(rng, settings.gain_sd))
+        offset = shared_offset[k] + signed(rng, settings.offset_sd)
         out[inside] = means[source] * gain + offset + settings.keep * (value[inside] - means[k])
     out = class_blur(out, classes, settings.sigma * scale)
     grey = photo.mean(axis=-1)
@@ -253,18 +346,19 @@ def scalar_prior(truth, classes, photo, mask, settings, generic, scale, rng) -> 
     return np.where(mask, np.clip(out, 0, 1), 0.0)[..., None]
 
 
-def prior_maps(prefix, settings, gt, classes, photo, mask, photo_lights, rng) -> dict:
+def prior_maps(prefix, settings, shared, gt, classes, photo, mask, photo_lights, rng) -> dict:
     """Every map of one prior network for one view.
 
     Args:
         prefix: "hm" or "afhr" (the guidance file prefix).
-        settings: PriorSettings.
+        settings: PriorSettings (the prior's own error).
+        shared: the subject's SharedError (`draw_shared`), the same for both priors.
         gt: GT maps in stored encodings (as written).
         classes: [H, W] material class index (-1 off the body).
         photo: [H, W, 3] the photo, sRGB as written.
         mask: [H, W] bool body mask.
         photo_lights: the photo's DirectionalLights.
-        rng: the view's generator.
+        rng: the view's generator for this prior's own error.
 
     Returns:
         dict "<prefix>_normal", "<prefix>_diffuse", "<prefix>_roughness", "<prefix>_specular"
@@ -272,21 +366,31 @@ def prior_maps(prefix, settings, gt, classes, photo, mask, photo_lights, rng) ->
     """
     scale = mask.shape[0] / 256.0
     out = {
-        f"{prefix}_normal": normal_prior(gt, photo, mask, settings, scale, rng),
-        f"{prefix}_diffuse": diffuse_prior(gt, photo, mask, photo_lights, settings, scale, rng),
+        f"{prefix}_normal": normal_prior(gt, photo, mask, settings, shared, scale, rng),
+        f"{prefix}_diffuse": diffuse_prior(
+            gt, photo, mask, classes, photo_lights, settings, shared, scale, rng
+        ),
     }
     for name in ("roughness", "specular", "sss"):
         scalar = getattr(settings, name)
         if scalar is not None:
             out[f"{prefix}_{name}"] = scalar_prior(
-                gt[name], classes, photo, mask, scalar, GENERIC_VALUE[name], scale, rng
-            )
+                gt[name], classes, photo, mask, scalar, shared.scalar[name],
+                GENERIC_VALUE[name], scale, rng,
+            )  # fmt: skip
     return out
 
 
-def priors(gt, classes, photo, mask, photo_lights, rng) -> dict:
-    """The HM prior (five maps) and the AFHR prior (four maps) of one view."""
+def priors(gt, classes, photo, mask, photo_lights, rng, shared_rng) -> dict:
+    """The HM prior (five maps) and the AFHR prior (four maps) of one view.
+
+    Args:
+        gt, classes, photo, mask, photo_lights: as `prior_maps`.
+        rng: the view's generator of the priors' own errors.
+        shared_rng: the subject's generator of the shared error (the same for all its views).
+    """
+    shared = draw_shared(shared_rng)
     return {
-        **prior_maps("hm", HM, gt, classes, photo, mask, photo_lights, rng),
-        **prior_maps("afhr", AFHR, gt, classes, photo, mask, photo_lights, rng),
+        **prior_maps("hm", HM, shared, gt, classes, photo, mask, photo_lights, rng),
+        **prior_maps("afhr", AFHR, shared, gt, classes, photo, mask, photo_lights, rng),
     }

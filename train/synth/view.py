@@ -5,7 +5,7 @@ PNGs will store them), the guidance and the photo under a random vendored HDRI, 
 relit images. The photo and the relit images carry the posed body's cast shadows (`shadows`); the
 HM and AFHR priors are predicted from the photo (`priors`). Its random streams are keyed by (seed,
 stream, subject, view): stream 1 draws the framing and lighting, stream 3 the P-Nor body fit,
-stream 4 the priors' errors.
+stream 4 the priors' own errors, stream 5 (per subject, not per view) the error both priors share.
 """
 
 from __future__ import annotations
@@ -151,7 +151,8 @@ def make_view(
     # The priors see the photo as written (8-bit), like a network would.
     photo = render.quantise(rendered[IMAGE])
     prior_rng = np.random.default_rng([seed, 4, subject.index, view_index])
-    guides.update(priors.priors(gt, classes, photo, mask, photo_lights, prior_rng))
+    shared_rng = np.random.default_rng([seed, 5, subject.index])  # the same for every view
+    guides.update(priors.priors(gt, classes, photo, mask, photo_lights, prior_rng, shared_rng))
 
     files = {MASK: mask[..., None].astype(np.float32), **gt, **rendered}
     files.update({f"{GUIDANCE_DIR}/{name}": value for name, value in guides.items()})
