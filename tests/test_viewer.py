@@ -194,10 +194,13 @@ def test_a_folder_outside_a_dataset_gets_the_environments_it_is_given(tmp_path, 
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("query", "light"),
-    [("point=0.4,-0.2,1.5", ("point", (0.4, -0.2, 1.5))), ("env=real_1&yaw=45", ("real_1", 45.0))],
+    [
+        ("point=0.4,-0.2,1.5&zoom=1", ("point", (0.4, -0.2, 1.5))),
+        ("env=real_1&yaw=45&zoom=1", ("real_1", 45.0)),
+    ],
 )
 def test_the_canvas_matches_bsdf_render(page, stored, synth_dataset, tmp_path, query, light):
-    """The documented command line: the canvas is the top-left W x H of the screenshot."""
+    """The documented command line: at ?zoom=1 the canvas is the screenshot's top-left W x H."""
     shot = tmp_path / "shot.png"
     command = [
         CHROMIUM,
@@ -220,7 +223,7 @@ def test_the_canvas_matches_bsdf_render(page, stored, synth_dataset, tmp_path, q
 @pytest.mark.slow
 def test_dragging_the_light_and_turning_the_environment(page, stored, synth_dataset, browser):
     maps, mask = stored
-    browser.open(headless.file_url(page, "point=-0.5,0.5,1"))
+    browser.open(headless.file_url(page, "point=-0.5,0.5,1&zoom=1"))
     before = settled(browser)
     assert (
         agreement(before, reference_srgb(maps, mask, point_lights((-0.5, 0.5, 1))), mask)
@@ -247,7 +250,7 @@ def test_dragging_the_light_and_turning_the_environment(page, stored, synth_data
     )
 
     # An environment: drag the yaw slider with the mouse.
-    browser.open(headless.file_url(page, "env=real_1&yaw=30"))
+    browser.open(headless.file_url(page, "env=real_1&yaw=30&zoom=1"))
     turned_from = settled(browser)
     rect = browser.evaluate(
         "(() => { const r = document.getElementById('yaw').getBoundingClientRect();"
@@ -285,12 +288,12 @@ def test_dragging_the_light_and_turning_the_environment(page, stored, synth_data
 def test_views_wipe_and_query_errors(page, stored, view_dir, browser):
     maps, mask = stored
     for name in MAP_NAMES:
-        browser.open(headless.file_url(page, f"view={name}"))
+        browser.open(headless.file_url(page, f"view={name}&zoom=1"))
         shot = settled(browser).astype(np.int64)
         expected = np.rint(np.broadcast_to(maps[name] * mask, (128, 128, 3)) * 255)
         np.testing.assert_array_equal(shot, expected, err_msg=name)
     # The wipe: the photo left of the line, the relit image right of it.
-    browser.open(headless.file_url(page, "point=0.3,0.5,1&photo=wipe&wipe=0.5"))
+    browser.open(headless.file_url(page, "point=0.3,0.5,1&photo=wipe&wipe=0.5&zoom=1"))
     shot = settled(browser).astype(np.int64)
     photo = np.rint(io.read_image(view_dir / "image.png", channels=3) * 255)
     np.testing.assert_array_equal(shot[:, :64], photo[:, :64])
@@ -301,6 +304,8 @@ def test_views_wipe_and_query_errors(page, stored, view_dir, browser):
         ("env=nowhere", "unknown environment"),
         ("point=1,2", "expected X,Y,Z"),
         ("view=albedo", "expected one of"),
+        ("zoom=big", "expected fit or a number"),
+        ("ev=", "not a number"),
     ):
         with pytest.raises(RuntimeError, match=message):
             browser.open(headless.file_url(page, query))
@@ -335,7 +340,7 @@ def test_16_bit_and_float_maps_render_like_bsdf(tmp_path):
     floats.write_text(viewer.render_html(viewer.viewer_data(maps, mask)))
     assert embedded_data(floats)["maps"]["diffuse_specular"]["dtype"] == "float32"
     position = (0.6 * math.sqrt(2), 0.6, 0.8)
-    query = "point={},{},{}".format(*position)
+    query = "point={},{},{}&zoom=1".format(*position)
     with headless.Chromium(size + PANEL, size + 300) as browser:
         for page, (stored, stored_mask) in (
             (sixteen, read_material_maps(tmp_path)),
@@ -344,3 +349,143 @@ def test_16_bit_and_float_maps_render_like_bsdf(tmp_path):
             browser.open(headless.file_url(page, query))
             reference = reference_srgb(stored, stored_mask, point_lights(position))
             assert agreement(settled(browser), reference, stored_mask) >= AGREEMENT
+
+
+# -------------------------------------------------------------------------------------------------
+# the layout: the canvas fits the window, the controls stay in view
+
+FIT_WINDOW = (1000, 700)
+LAYOUT = """(() => {
+  const box = (element) => {
+    const r = element.getBoundingClientRect();
+    return [r.left, r.top, r.right, r.bottom];
+  };
+  const shown = [...document.querySelectorAll("#panel select, #panel input, #panel legend")]
+    .filter((element) => element.getClientRects().length > 0);
+  const byId = (id) => box(document.getElementById(id));
+  return {canvas: byId("view"), photo: byId("photo"), panel: byId("panel"), notes: byId("notes"),
+          controls: shown.map(box), viewport: [innerWidth, innerHeight],
+          scale: viewer.scale(),
+          rendering: getComputedStyle(document.getElementById("view")).imageRendering};
+})()"""
+
+
+def within(rect, viewport):
+    left, top, right, bottom = rect
+    return 0 <= left < right <= viewport[0] and 0 <= top < bottom <= viewport[1]
+
+
+def assert_fits(layout):
+    """The canvas (and the photo when shown) left of the panel, everything inside the window."""
+    viewport = layout["viewport"]
+    assert layout["canvas"][:2] == [0, 0]
+    assert within(layout["canvas"], viewport) and within(layout["panel"], viewport)
+    assert layout["canvas"][2] <= layout["panel"][0]
+    if layout["photo"][2] > 0:
+        assert within(layout["photo"], viewport) and layout["photo"][2] <= layout["panel"][0]
+    assert len(layout["controls"]) >= 5
+    for rect in layout["controls"]:
+        assert within(rect, viewport), rect
+
+
+@needs_chromium
+@pytest.mark.slow
+def test_a_small_prediction_is_scaled_up_to_the_window_with_crisp_pixels(page, tmp_path):
+    """The 128² view fills the window left of the panel; each map pixel is a sharp square."""
+    query = "point=0.3,0.5,1"
+    with headless.Chromium(*FIT_WINDOW) as browser:
+        browser.open(headless.file_url(page, query + "&zoom=1"))
+        one_to_one = settled(browser)
+        browser.open(headless.file_url(page, query))
+        settled(browser)
+        shot = browser.screenshot()
+        layout = browser.evaluate(LAYOUT)
+        imageio.v3.imwrite(tmp_path / "fit.png", shot)
+
+        assert_fits(layout)
+        scale = layout["scale"]
+        left, top, right, bottom = layout["canvas"]
+        assert right - left == bottom - top == pytest.approx(128 * scale)
+        # It is as large as the room beside the panel allows (canvas + 8 px + photo + 8 px).
+        room = FIT_WINDOW[0] - layout["panel"][2] + layout["panel"][0] - 16
+        assert scale == pytest.approx(min(room / 256, FIT_WINDOW[1] / 128))
+        assert 2 < scale and layout["rendering"] == "pixelated"
+        # The screenshot holds the whole prediction: the centre of each map pixel's square on
+        # screen is that pixel of the 1:1 canvas, exactly (nearest neighbour, no smoothing).
+        centres = ((np.arange(128) + 0.5) * scale).astype(int)
+        np.testing.assert_array_equal(shot[np.ix_(centres, centres)], one_to_one)
+
+        # The light follows the pointer on the scaled canvas (camera x, y from its shown size).
+        x, y = 0.25 * right, 0.75 * bottom
+        browser.mouse("mousePressed", x, y)
+        browser.mouse("mouseReleased", x, y)
+        np.testing.assert_allclose(browser.evaluate("viewer.state.point")[:2], (-0.5, -0.5))
+
+        # A smaller window: the canvas shrinks with it, the controls stay in view.
+        browser.call(
+            "Emulation.setDeviceMetricsOverride",
+            width=640,
+            height=400,
+            deviceScaleFactor=1,
+            mobile=False,
+        )
+        browser.wait_for(f"viewer.scale() < {scale}")
+        smaller = browser.evaluate(LAYOUT)
+        assert smaller["viewport"] == [640, 400]
+        assert_fits(smaller)
+        assert smaller["scale"] == pytest.approx((640 - 270 - 16) / 256)
+
+
+@needs_chromium
+@pytest.mark.slow
+def test_a_4000x3000_prediction_is_scaled_down_to_the_window(tmp_path):
+    height, width = 3000, 4000
+    maps = {
+        name: np.broadcast_to(np.float32(value / 255), (height, width, len(value)))
+        for name, value in (
+            ("normal", np.array([128, 128, 255])),
+            ("diffuse", np.array([200, 150, 120])),
+            ("roughness", np.array([128])),
+            ("specular", np.array([10])),
+            ("sss", np.array([100])),
+        )
+    }
+    mask = np.zeros((height, width, 1), np.float32)
+    mask[1000:2000, 1500:2500] = 1
+    big = tmp_path / "big.html"
+    big.write_text(viewer.render_html(viewer.viewer_data(maps, mask)))
+    with headless.Chromium(*FIT_WINDOW, timeout=300) as browser:
+        browser.open(headless.file_url(big, "view=normal"))
+        layout = browser.evaluate(LAYOUT)
+    assert_fits(layout)
+    assert layout["scale"] == pytest.approx(min((FIT_WINDOW[0] - 270 - 8) / width, 700 / height))
+    assert layout["rendering"] != "pixelated"  # scaled down: smoothed, not sampled
+    assert layout["photo"][2] == 0  # no photo in this page
+
+
+@needs_chromium
+@pytest.mark.slow
+def test_out_of_range_query_values_are_clamped_with_a_note(page, browser):
+    browser.open(headless.file_url(page, "env=real_1&pass=64&ev=9&wipe=2&photo=wipe&zoom=0.01"))
+    notes = browser.evaluate("document.body.dataset.notes").split("\n")
+    assert notes == [
+        "?ev=9: outside -4 .. 4; using 4",
+        "?wipe=2: outside 0 .. 1; using 1",
+        "?pass=64: outside 1 .. 32; using 32",
+        "?zoom=0.01: outside 0.1 .. 16; using 0.1",
+    ]
+    browser.wait_for("viewer.settled()")
+    state = browser.evaluate("viewer.state")
+    assert (state["ev"], state["wipe"]) == (4, 1)
+    assert browser.evaluate("[viewer.progress.passes, viewer.scale()]") == [128 // 32, 0.1]
+    layout = browser.evaluate(LAYOUT)
+    assert within(layout["notes"], layout["viewport"])  # shown on the page, in view
+    assert browser.evaluate("document.getElementById('notes').textContent") == "\n".join(notes)
+    browser.open(headless.file_url(page, "point=0.1,0.2,9&pass=2.5&zoom=1"))
+    assert browser.evaluate("document.body.dataset.notes").split("\n") == [
+        "?point=0.1,0.2,9 (z): outside 0.05 .. 6; using 6",
+        "?pass=2.5: a whole number; using 3",
+    ]
+    assert browser.evaluate("viewer.state.point") == [0.1, 0.2, 6]
+    browser.open(headless.file_url(page, "point=0.1,0.2,1&zoom=1"))
+    assert browser.evaluate("document.body.dataset.notes") is None
