@@ -261,7 +261,9 @@ def read_header(path):
     """Size, channel count and format of a PNG or EXR file, from its header only.
 
     A PNG must be 8 or 16 bit, grey / grey+alpha / RGB / RGBA (not palette), and complete (ending
-    with IEND). An EXR must be openable by OpenEXR. Neither may claim more than MAX_PIXELS pixels.
+    with IEND). The size is the stored one: an EXIF orientation that turns the image (which
+    `read_image` applies) is not looked at here. An EXR must be openable by OpenEXR. Neither may
+    claim more than MAX_PIXELS pixels.
 
     Args:
         path: a ``.png`` or ``.exr`` file.
@@ -382,11 +384,11 @@ def _pillow_pixels(path, image):
 
     Grey, grey + alpha, RGB and RGBA are kept; palette images become RGB (RGBA when they have
     transparency), CMYK and YCbCr become RGB, 1-bit becomes 0/255 grey, premultiplied alpha is
-    divided out, 16-bit grey stays 16 bit, a 16-bit RGB(A) TIFF is decoded at 16 bits.
+    divided out, 16-bit grey stays 16 bit.
     """
     mode = image.mode
     if mode == "P":
-        transparent = "transparency" in image.info or image.palette.mode == "RGBA"
+        transparent = "transparency" in image.info or getattr(image.palette, "mode", "") == "RGBA"
         target = "RGBA" if transparent else "RGB"
     elif mode == "I" and image.format == "PPM":
         target = "I;16"  # Pillow's 16-bit PGM: values scaled to 0..65535
@@ -400,18 +402,31 @@ def _pillow_pixels(path, image):
             f"{path}: {image.format or 'image'} in Pillow mode {mode} ({what}); "
             "use grey, grey+alpha, RGB, RGBA, palette or CMYK"
         )
-    if (
-        image.format == "TIFF"
-        and target in ("RGB", "RGBA")
-        and set(image.tag_v2.get(258, ())) == {16}  # BitsPerSample: Pillow keeps only 8 of them
-    ):
-        pixels = np.asarray(imagecodecs.tiff_decode(path.read_bytes()))
-        if pixels.dtype != np.uint16 or pixels.shape != (image.height, image.width, len(target)):
-            raise InputError(f"{path}: 16-bit TIFF decoded as {pixels.dtype} {pixels.shape}")
-        return pixels
     if target == "I;16":
         return np.asarray(image).astype(np.uint16)
     return np.asarray(image if target == mode else image.convert(target))
+
+
+def _is_16_bit_colour_tiff(image):
+    """A TIFF with 16-bit RGB(A) samples, of which Pillow keeps only the high 8 bits."""
+    bits = image.tag_v2.get(258, ()) if image.format == "TIFF" else ()  # BitsPerSample
+    return image.mode in ("RGB", "RGBA") and len(bits) > 0 and set(bits) == {16}
+
+
+def _read_tiff16(path, image):
+    """The stored (unturned) samples of a 16-bit RGB(A) TIFF, decoded by libtiff."""
+    pixels = np.asarray(imagecodecs.tiff_decode(path.read_bytes()))
+    channels = len(image.mode)
+    if (
+        pixels.dtype != np.uint16
+        or pixels.ndim != 3
+        or pixels.shape[-1] != channels
+        or pixels.shape[0] * pixels.shape[1] != image.width * image.height
+    ):
+        raise InputError(
+            f"{path}: 16-bit {image.mode} TIFF decoded as {pixels.dtype} {pixels.shape}"
+        )
+    return pixels
 
 
 def _read_with_pillow(path):
@@ -427,9 +442,13 @@ def _read_with_pillow(path):
                         f"{path}: {image.format} with {frames} frames (an animation or a "
                         "multi-page file); expected a single still image"
                     )
-                image.load()
-                orientation = _exif_orientation(image)
-                pixels = _pillow_pixels(path, image)
+                stored_orientation = _exif_orientation(image)  # the file's own tag
+                image.load()  # Pillow's TIFF reader turns the image here, dropping the tag
+                if _is_16_bit_colour_tiff(image):
+                    pixels, orientation = _read_tiff16(path, image), stored_orientation
+                else:
+                    pixels = _pillow_pixels(path, image)
+                    orientation = _exif_orientation(image)  # what Pillow left undone
     except InputError:
         raise
     except Exception as error:  # Pillow raises OSError, ValueError, SyntaxError, ...
@@ -437,10 +456,19 @@ def _read_with_pillow(path):
     return pixels, orientation
 
 
+def _starts_with(path, signature):
+    try:
+        with open(path, "rb") as file:
+            return file.read(len(signature)) == signature
+    except OSError as error:
+        raise InputError(f"{path}: cannot read ({error.strerror or error})") from None
+
+
 def _read_integer_image(path):
     """An image file, upright, as [H, W, C] uint8 or uint16, C = 1 grey, 2 grey + alpha, 3 RGB or
-    4 RGBA (alpha only where the file has transparency): PNG through libpng, the rest Pillow."""
-    if path.suffix.lower() in PNG_SUFFIXES:
+    4 RGBA (alpha only where the file has transparency): PNG (by suffix or signature) through
+    libpng, the rest through Pillow."""
+    if path.suffix.lower() in PNG_SUFFIXES or _starts_with(path, _PNG_SIGNATURE):
         image, orientation = _read_png(path)
     else:
         image, orientation = _read_with_pillow(path)

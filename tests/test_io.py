@@ -12,6 +12,7 @@ import imagecodecs
 import numpy as np
 import OpenEXR
 import pytest
+import tifffile
 from PIL import Image, ImageOps
 
 from hafmat_jax import io, predict, schema
@@ -668,6 +669,12 @@ def test_each_kind_reads_as_pillow_converts_it(tmp_path, name, mode):
         assert 0 < np.mean(image[..., -1] == 0) < 1
 
 
+def test_a_png_named_jpg_is_still_read_by_libpng(tmp_path):
+    path = tmp_path / "really_a_png.jpg"
+    _write_png16(path, _rgb16(3))
+    np.testing.assert_array_equal(np.rint(io.read_image(path) * 65535.0), _rgb16(3))
+
+
 def test_16_bit_files_keep_16_bits(tmp_path):
     for name, stored in (
         ("grey16.png", _grey16()[..., None]),
@@ -705,6 +712,17 @@ def test_exif_orientation_turns_the_image_as_the_camera_says(tmp_path, orientati
     io.write_png(mask, np.ones(image.shape[:2]))
     predicted, _ = predict.photo_and_mask(path, mask)
     assert predicted.shape == image.shape
+
+
+@pytest.mark.parametrize("orientation", [3, 6, 7])
+def test_a_16_bit_tiff_is_turned_too(tmp_path, orientation):
+    """16-bit RGB TIFFs are decoded by libtiff (Pillow keeps 8 bits): the same turn as Pillow's."""
+    path = tmp_path / "oriented16.tif"
+    tifffile.imwrite(path, _rgb16(3), photometric="rgb", extratags=[(0x0112, "H", 1, orientation)])
+    image = io.read_image(path)
+    # Pillow's own reading keeps the high byte of each sample, turned by its exif_transpose.
+    np.testing.assert_allclose(image, _pillow_reference(path, "RGB"), atol=1 / 255 + 1e-6)
+    assert len(np.unique(np.rint(image * 65535))) > 256  # and all 16 bits are there
 
 
 @pytest.mark.parametrize(
