@@ -27,9 +27,9 @@ person the default misses (it does miss one of two identical astronauts side by 
 `SECOND_PERSON_CONFIDENCE`. Two detections whose masks overlap (IoU > `SAME_PERSON_IOU`) are one
 person (the lower threshold can find the same person twice).
 
-Cost: importing mediapipe takes about 0.7 s and loading the two landmarkers about 0.3 s, once per
-process (cached); each photo then takes about 30-60 ms for one pass, up to twice that with the
-second pass (2-core Intel Xeon, 512 x 512 photo; docs/person.md).
+Cost: the first call imports mediapipe (about 0.8 s) and loads the two landmarkers (0.2 s), once
+per process (cached); then a 512 x 512 photo takes about 40 ms a pass, 80-120 ms for the usual
+two (2-core Intel Xeon under load; docs/person.md "Measurements").
 """
 
 from __future__ import annotations
