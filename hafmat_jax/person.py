@@ -86,10 +86,10 @@ class Person(NamedTuple):
 
     Attributes:
         mask: [H, W] float32 in [0, 1], the person's segmentation at the photo's resolution.
-        keypoints: [33, 2] float32 pixel coordinates (x, y) of `KEYPOINT_NAMES`: x = 0 is the
-            left edge of the photo and W its right edge, y = 0 the top edge (pixel (row i,
-            column j) covers x in [j, j + 1]). Keypoints out of view are extrapolated and may
-            lie outside [0, W] x [0, H].
+        keypoints: [33, 2] float32 pixel coordinates (x, y) of `KEYPOINT_NAMES`: mediapipe's
+            normalised coordinates times W and H, so x runs over [0, W] from the photo's left
+            edge to its right and y over [0, H] from the top. Keypoints out of view are
+            extrapolated and may lie outside that range.
         visibility: [33] float32 in [0, 1], how likely each keypoint is visible (in the frame
             and not occluded).
         world: [33, 3] float32 metric 3D keypoints, mediapipe's world landmarks: metres, origin
@@ -162,12 +162,14 @@ def _libc():
 @contextlib.contextmanager
 def _quiet_native_stderr():
     """Hold back what native code writes to file descriptor 2; pass on all but `_NOISE`."""
+    fd = 2  # where native code writes, whatever sys.stderr is now
+    if sys.stderr is not None:
+        sys.stderr.flush()
     try:
-        fd = sys.stderr.fileno()
-    except (AttributeError, OSError, ValueError):  # stderr replaced (e.g. captured in-process)
-        fd = 2
-    sys.stderr.flush()
-    saved = os.dup(fd)
+        saved = os.dup(fd)
+    except OSError:  # no stderr to redirect (closed): nothing to hold back
+        yield
+        return
     with tempfile.TemporaryFile() as held:
         os.dup2(held.fileno(), fd)
         try:
