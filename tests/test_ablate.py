@@ -25,7 +25,8 @@ COMMON = [
 
 
 def _ablate(data, out, *extra):
-    return cli.main(["ablate", "--data", str(data), "--out", str(out), *COMMON, *extra])
+    return cli.main(["ablate", "--data", str(data), "--out", str(out), *COMMON, "--workers", "1",
+                     *extra])  # fmt: skip
 
 
 def _mtimes(run):
@@ -54,14 +55,15 @@ def study(tiny_run_data, tmp_path_factory):
         assert code == 0, logs[name]
 
     base = ["--data", str(tiny_run_data), "--out", str(out)]
-    run("first", ["ablate", *base, *COMMON, "--rows", "full", "--no-progress"])
+    run("first", ["ablate", *base, *COMMON, "--workers", "1", "--rows", "full", "--no-progress"])
     full = row_dir(out, "full", 0)
     logs["full_files"] = _mtimes(full)
     # Seed 1 cut off after one of its two steps: its run folder has a step-1 checkpoint only.
     half = row_dir(out, "full", 1)
     train = ["train", "--data", str(tiny_run_data), "--out", str(half), *COMMON[:-1], "1"]
     run("half", [*train, "--seed", "1", "--no-progress"])
-    run("again", ["ablate", *base, *COMMON, "--rows", "full,wo_dino", "--seeds", "0,1"])
+    run("again", ["ablate", *base, *COMMON, "--workers", "1", "--rows", "full,wo_dino",
+                  "--seeds", "0,1"])  # fmt: skip
     return out, logs
 
 

@@ -1,18 +1,23 @@
-"""How hard is the synthetic benchmark: prior rows, a learning-free combination, the renderer gap.
+"""How hard is the synthetic benchmark: prior rows, learning-free combinations, the renderer gap.
 
     python tools/benchmark_difficulty.py DATA [--split test] [--json docs/results/benchmark.json]
         [--figure docs/images/benchmark.png] [--docs docs/data.md]
 
 Measures on a dataset split (made by `hafmat synth`):
 - the HM and AFHR rows of Table 1 (`hafmat eval --priors`: the prior maps scored as predictions);
-- "AFHR fit to HM": a learning-free combination of the two priors, the best few lines can do: per
-  view and channel, the least-squares affine map of the AFHR map onto the HM map (AFHR's sharp
-  detail with HM's global level); SSS, which AFHR lacks, is HM's;
+- three learning-free combinations of the two priors (SSS, which AFHR lacks, is HM's in each):
+  "AFHR fit to HM", per view and channel the least-squares affine map of the AFHR map onto the HM
+  map (AFHR's detail at HM's level); "50/50 average"; and "best fixed blend", the per-map weight
+  of `w HM + (1 - w) AFHR` with the best mean PSNR on the *training* split (`train.blend`, the
+  residual head's starting point), scored on this split. Normals are renormalised after blending;
 - "GT, no shadows": the ground-truth maps rendered by `bsdf` (shadowless, as training and scoring
   are) against the shadowed relit ground truth: the relit PSNR no prediction can exceed;
 and draws one figure (photo, GT, HM and AFHR maps, the shadowed relit image under real_1 next to a
 shadowless re-render of the GT maps, and their difference times 4). With --docs, the tables
 between the `benchmark` markers of that markdown file are rewritten from the JSON.
+
+The benchmark's targets (docs/data.md): every prior map within 1.5 dB of the paper's Table 1 row,
+and no learning-free combination more than 1 dB above the better prior on any map.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 from hafmat_jax import figures, io, schema  # noqa: E402
 from hafmat_jax.errors import InputError  # noqa: E402
 from hafmat_jax.relight import lights_from_meta  # noqa: E402
-from train import data, evaluate, experiments  # noqa: E402
+from train import blend, data, evaluate, experiments  # noqa: E402
 
 BEGIN, END = "<!-- benchmark:begin -->", "<!-- benchmark:end -->"
 
@@ -46,32 +51,58 @@ def affine_fit(source: np.ndarray, target: np.ndarray, inside: np.ndarray) -> np
     return np.clip(out, 0.0, 1.0)
 
 
-def combination(batch: dict, b: int) -> dict[str, np.ndarray]:
-    """The learning-free combination of one view's priors (stored encodings)."""
+COMBINATIONS = ("AFHR fit to HM", "50/50 average", "best fixed blend")
+"""The learning-free rows, in the order printed."""
+BAND_DB = 1.5
+"""Each prior map within this of the paper's row."""
+FREE_GAIN_DB = 1.0
+"""No learning-free row may beat the better prior by more than this on any map."""
+
+
+def combinations(batch: dict, b: int, weights: dict) -> dict[str, dict[str, np.ndarray]]:
+    """The learning-free combinations of one view's priors: {row: {map: stored encoding}}."""
     inside = batch[schema.MASK][b, ..., 0] > 0.5
-    maps = {}
+    rows: dict[str, dict[str, np.ndarray]] = {name: {} for name in COMBINATIONS}
     for name in schema.MAP_NAMES:
         hm = np.asarray(batch[f"hm_{name}"][b], np.float64)
         afhr = batch.get(f"afhr_{name}")
         if afhr is None:
-            maps[name] = hm
+            for row in rows.values():
+                row[name] = hm
             continue
-        fitted = affine_fit(np.asarray(afhr[b], np.float64), hm, inside)
-        if name == "normal":
-            vectors = 2 * fitted - 1
-            vectors /= np.maximum(np.linalg.norm(vectors, axis=-1, keepdims=True), 1e-8)
-            fitted = np.where(inside[..., None], schema.encode_normal(vectors), 0.0)
-        maps[name] = fitted
-    return maps
+        afhr = np.asarray(afhr[b], np.float64)
+        affine = affine_fit(afhr, hm, inside)
+        rows["AFHR fit to HM"][name] = blend.blend_maps(name, (1.0,), (affine,), inside)
+        rows["50/50 average"][name] = blend.blend_maps(name, (0.5, 0.5), (hm, afhr), inside)
+        rows["best fixed blend"][name] = blend.blend_maps(name, weights[name], (hm, afhr), inside)
+    return rows
+
+
+def fit_blend(root: pathlib.Path) -> dict[str, tuple[float, ...]]:
+    """The best fixed per-map HM/AFHR weights on the training split (`train.blend`)."""
+    sources = {
+        name: tuple(
+            f"{p}_{name}"
+            for p in schema.PRIOR_SOURCES
+            if f"{p}_{name}" in schema.GUIDANCE_COMPONENTS
+        )
+        for name in schema.MAP_NAMES
+    }
+    sources = {name: found for name, found in sources.items() if len(found) == 2}
+    components = sorted({c for found in sources.values() for c in found})
+    return blend.fit_weights(blend.load_views(root, "train", components), sources)
 
 
 def measure(root: pathlib.Path, split: str) -> dict:
-    """Every row of the report, plus the split's size."""
+    """Every row of the report, plus the split's size and the fitted blend weights."""
     rows = experiments.evaluate_priors(root, split, progress=True)
+    weights = fit_blend(root)
     components = (*schema.HM_COMPONENTS, *schema.AFHR_COMPONENTS)
     dataset = data.Dataset(root, split, components=components, with_relit=True)
     lights = lights_from_meta(root, dataset.meta)
-    combined, ceiling = [], []
+    scored = [n for n in schema.MAP_NAMES if n != "sss"]
+    combined: dict[str, list] = {name: [] for name in COMBINATIONS}
+    ceiling = []
     with dataset:
         for batch in dataset.batches(4, seed=0, drop_last=False, shard=(0, 1)):
             batch = {k: v for k, v in batch.items() if k != "path"}
@@ -79,22 +110,41 @@ def measure(root: pathlib.Path, split: str) -> dict:
                 one = {k: np.asarray(v[b : b + 1]) for k, v in batch.items() if k != "valid"}
                 if not batch["valid"][b]:
                     continue
-                fit = combination(one, 0)
-                scored = [n for n in schema.MAP_NAMES if n != "sss"]
-                combined.extend(
-                    evaluate.score_batch({k: v[None] for k, v in fit.items()}, one, lights, scored)
-                )
+                for row, fit in combinations(one, 0, weights).items():
+                    predicted = {k: v[None] for k, v in fit.items()}
+                    combined[row].extend(evaluate.score_batch(predicted, one, lights, scored))
                 truth = {name: one[name] for name in schema.MAP_NAMES}
                 ceiling.extend(evaluate.score_batch(truth, one, lights, scored=()))
-    rows["AFHR fit to HM"] = evaluate.summarise(combined)
-    rows["AFHR fit to HM"] = {
-        k: v for k, v in rows["AFHR fit to HM"].items() if k in evaluate.MATERIAL_COLUMNS
-    }
+    for row, scores in combined.items():
+        summary = evaluate.summarise(scores)
+        rows[row] = {k: v for k, v in summary.items() if k in evaluate.MATERIAL_COLUMNS}
     gap = evaluate.summarise(ceiling)
     rows["GT, no shadows"] = {k: v for k, v in gap.items() if k in evaluate.RELIT_COLUMNS}
-    return {"dataset": str(root), "split": split, "views": len(combined),
+    return {"dataset": str(root), "split": split, "views": len(ceiling),
+            "resolution": dataset.resolution,
             "generator": dataset.meta.get("generator", {}).get("version"),
-            "rows": rows, "paper": evaluate.PAPER_PRIOR_ROWS}  # fmt: skip
+            "blend_weights": {k: list(v) for k, v in weights.items()},
+            "rows": rows, "paper": evaluate.PAPER_PRIOR_ROWS, "checks": checks(rows)}  # fmt: skip
+
+
+def checks(rows: dict) -> dict:
+    """The two targets: prior maps in the band, combinations' gain over the better prior."""
+    band = {}
+    for prior in ("HM", "AFHR"):
+        for column, value in evaluate.PAPER_PRIOR_ROWS[prior].items():
+            if column in evaluate.MATERIAL_COLUMNS and column in rows[prior]:
+                band[f"{prior} {column}"] = round(rows[prior][column] - value, 3)
+    material = [c for c in evaluate.MATERIAL_COLUMNS if c != "SSS"]
+    gains = {
+        row: {c: round(rows[row][c] - max(rows["HM"][c], rows["AFHR"][c]), 3) for c in material}
+        for row in COMBINATIONS
+    }
+    return {
+        "band": band,
+        "in_band": sum(abs(v) <= BAND_DB for v in band.values()),
+        "gain_over_better_prior": gains,
+        "max_gain": max(v for row in gains.values() for v in row.values()),
+    }
 
 
 def markdown(report: dict) -> str:
@@ -120,11 +170,23 @@ def markdown(report: dict) -> str:
             lines.append(
                 f"| {name} (paper) | " + " | ".join(cell(paper, c) for c in columns) + " |"
             )
-    material = [c for c in evaluate.MATERIAL_COLUMNS if c != "SSS"]
     ours = report["rows"]
-    best = {c: max(ours["HM"][c], ours["AFHR"][c]) for c in material}
-    gains = ", ".join(f"{c} {ours['AFHR fit to HM'][c] - best[c]:+.2f}" for c in material)
-    lines += ["", f"Combination minus the better prior, per map (dB): {gains}."]
+    found = report["checks"]
+    lines += [
+        "",
+        f"Each learning-free row minus the better prior, per map (dB; the target: at most "
+        f"+{FREE_GAIN_DB:.0f}):",
+        "",
+    ]
+    for row, gains in found["gain_over_better_prior"].items():
+        lines.append(f"- {row}: " + ", ".join(f"{c} {g:+.2f}" for c, g in gains.items()))
+    weights = ", ".join(f"{name} {w[0]:.2f}" for name, w in report["blend_weights"].items())
+    band = f"{found['in_band']}/{len(found['band'])}"
+    lines += [
+        "",
+        f"Best fixed blend, the HM weight per map (fitted on the training split): {weights}.",
+        f"Prior maps within {BAND_DB} dB of the paper: {band}.",
+    ]
     for prior in ("HM", "AFHR"):
         off = [
             f"{c} {ours[prior][c] - report['paper'][prior][c]:+.1f}"

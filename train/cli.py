@@ -427,6 +427,11 @@ def _ablate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--json", default=None, help="Table 2 as JSON, and CSV (default: OUT/table2.json)"
     )
+    p.add_argument(
+        "--workers", type=_count(1), default=None,
+        help="ablate processes sharing the rows, each pinned to one CPU core (default: one per "
+        "core on a CPU-only machine, 1 with an accelerator)",
+    )  # fmt: skip
 
 
 def _command_line(command: str, args: argparse.Namespace) -> str:
@@ -444,6 +449,8 @@ def _command_line(command: str, args: argparse.Namespace) -> str:
 
 
 def _ablate(args: argparse.Namespace) -> int:
+    import shlex
+
     from train import experiments
 
     options = {
@@ -451,6 +458,8 @@ def _ablate(args: argparse.Namespace) -> int:
         for field in dataclasses.fields(TrainConfig)
         if hasattr(args, field.name) and field.name not in ("data", "out", "steps", "preset")
     }
+    worker_argv = shlex.split(_command_line("ablate", args))[1:]
+    workers = experiments.start_workers(args.workers, worker_argv, args.out)
     steps = None if args.epochs is not None else args.steps
     study = experiments.ablate(
         args.data, args.out, steps=steps, preset=args.preset,
@@ -459,6 +468,7 @@ def _ablate(args: argparse.Namespace) -> int:
         spread_rows=experiments.parse_list(args.seed_rows, "--seed-rows"),
         progress=not args.no_progress, command=_command_line("ablate", args), **options,
     )  # fmt: skip
+    experiments.join_workers(workers)
     print(experiments.format_study(study))
     json_path = args.json or f"{args.out}/table2.json"
     print("wrote " + ", ".join(experiments.write_study(json_path, study)))

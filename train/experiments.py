@@ -481,6 +481,62 @@ def _train_and_score(row: StudyRow, config: TrainConfig, data_dir, progress: boo
     return result
 
 
+WORKER_ENV = "HAFMAT_ABLATE_WORKER"
+"""Set in the environment of the worker processes `start_workers` starts (their index)."""
+
+
+def start_workers(count: int | None, argv: Sequence[str], out_dir) -> list:
+    """Start the extra `ablate` processes of a study, one per CPU core, each pinned to its core.
+
+    Two training processes pinned one per core train more images per second than one process
+    using both (XLA:CPU's threads scale poorly on a few cores). This process pins itself to the
+    first core and starts `count - 1` copies of the same command (with `--workers 1`) on the
+    others; they share the rows through `claim_row`. Their output goes to OUT/worker_K.log.
+
+    Args:
+        count: processes in all; None: one per core when JAX runs on the CPU, else 1.
+        argv: the `hafmat ablate` arguments (without the program name).
+        out_dir: the study folder.
+
+    Returns:
+        The started subprocess.Popen objects (`join_workers` waits for them).
+    """
+    import subprocess
+
+    if os.environ.get(WORKER_ENV) is not None or not hasattr(os, "sched_setaffinity"):
+        return []
+    cores = sorted(os.sched_getaffinity(0))
+    if count is None:
+        count = len(cores) if jax.default_backend() == "cpu" else 1
+    count = min(count, len(cores))
+    if count <= 1:
+        return []
+    os.sched_setaffinity(0, {cores[0]})
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    workers = []
+    for index, core in enumerate(cores[1:count], start=1):
+        log_path = out_dir / f"worker_{index}.log"
+        command = [sys.executable, "-m", "train", *argv, "--workers", "1"]
+        env = {**os.environ, WORKER_ENV: str(index)}
+        with open(log_path, "a") as log_file:
+            workers.append(subprocess.Popen(
+                command, stdout=log_file, stderr=subprocess.STDOUT, env=env,
+                preexec_fn=functools.partial(os.sched_setaffinity, 0, {core}),
+            ))  # fmt: skip
+        print(f"[ablate] worker {index} on core {core}: {log_path}", file=sys.stderr)
+    print(f"[ablate] this process on core {cores[0]}", file=sys.stderr)
+    return workers
+
+
+def join_workers(workers: Sequence) -> None:
+    """Wait for the processes `start_workers` started (a failed one is reported, not raised)."""
+    for index, worker in enumerate(workers, start=1):
+        code = worker.wait()
+        if code:
+            print_warning(f"ablate worker {index} exited with status {code} (see its log)")
+
+
 WAIT_S = 30.0
 """Seconds between looks at rows another `ablate` process is training."""
 LOCK_FILE = "ablate.lock"
