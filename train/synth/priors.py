@@ -35,8 +35,8 @@ import scipy.ndimage
 
 import bsdf
 from bsdf import envmap
+from hafmat_jax import body
 from hafmat_jax.schema import encode_normal
-from train.synth import body
 from train.synth.look import CLASSES
 from train.synth.maps import unit
 
@@ -88,7 +88,7 @@ HM = PriorSettings(
     tilt_deg=0.0,
     roughness=ScalarSettings(0.5, 0.03, 0.004, 0.0, 2.0, 0.3),
     specular=ScalarSettings(0.5, 0.06, 0.002, 0.0, 2.0, 0.3),
-    sss=ScalarSettings(0.95, 0.008, 0.0015, 0.0, 0.7, 0.05),
+    sss=ScalarSettings(0.95, 0.01, 0.002, 0.0, 0.7, 0.05),
 )
 """HumanMaterial: smooth, accurate on average, all five maps."""
 
@@ -139,7 +139,7 @@ SHARED = SharedSettings(
     shape_cells=6,
     roughness=(0.08, 0.01),
     specular=(0.09, 0.003),
-    sss=(0.015, 0.0025),
+    sss=(0.02, 0.0033),
 )
 """The shared part (calibrated with HM and AFHR, docs/data.md)."""
 
