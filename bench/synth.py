@@ -28,16 +28,13 @@ if sys.path and pathlib.Path(sys.path[0] or ".").resolve() == _BENCH_DIR:
 import numpy as np  # noqa: E402
 
 from bench import _common  # noqa: E402
-from hafmat_jax import relight  # noqa: E402
+from hafmat_jax import body, body_guidance, raster, relight  # noqa: E402
 from hafmat_jax.schema import ENVMAP_NAMES, IMAGE, MAP_NAMES  # noqa: E402
 from train import synth  # noqa: E402
 from train.synth import (  # noqa: E402
-    body,
     envmaps,
-    guidance,
     maps,
     priors,
-    raster,
     render,
     shadows,
     subjects,
@@ -92,7 +89,7 @@ def stage_times(size, repeats):
                 built, camera, fragments, mask, environments, lights["point"]
             ),
             "DensePose + HM + AFHR priors": lambda: (
-                guidance.densepose_map(fragments),
+                body_guidance.densepose_map(fragments),
                 priors.priors(gt, classes, photo, mask, photo_lights, rng),
             ),
             "render photo + 6 relit (shadowed)": lambda: render.render_view(

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import bsdf
-from hafmat_jax import relight
+from hafmat_jax import body, raster, relight
 from hafmat_jax.schema import ENVMAP_NAMES, GUIDANCE_DIR, IMAGE, MAP_NAMES
 from train import synth
-from train.synth import body, envmaps, maps, raster, render, shadows, view
+from train.synth import envmaps, maps, render, shadows, view
 
 SIZE = 128
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import bsdf
-from hafmat_jax import io, relight
+from hafmat_jax import body, body_guidance, io, raster, relight
 from hafmat_jax.errors import InputError
 from hafmat_jax.schema import (
     DATASET_FORMAT,
@@ -28,7 +28,7 @@ from hafmat_jax.schema import (
     relit_name,
 )
 from train import cli, data, synth
-from train.synth import body, envmaps, guidance, raster, render, writer
+from train.synth import envmaps, render, writer
 
 RESOLUTION = 128
 SUBJECTS = 3
@@ -489,7 +489,7 @@ def test_background_looks_up_the_map_with_the_lights_yaw():
 
 def test_densepose_parts_follow_the_body_sides():
     """DensePose's left/right are the person's: MakeHuman's +x (the .L bones) is the body's left."""
-    index, uv = guidance.densepose_tables()
+    index, uv = body_guidance.densepose_tables()
     vertices = body.load_assets().vertices
     centroid = vertices[body.load_assets().triangles].mean(axis=1)
     left = {4, 5, 8, 10, 12, 14, 15, 17, 19, 21, 24}

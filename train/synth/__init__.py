@@ -7,12 +7,14 @@ The relit images are `bsdf.render` of the GT maps *as written* under the lights 
 
 Modules, in the order a sample is made:
 
-- `body`: the MakeHuman mesh, macro targets, rig and linear-blend skinning.
+The MakeHuman body (`hafmat_jax.body`), the rasteriser (`hafmat_jax.raster`) and the P-Nor /
+DensePose drawing (`hafmat_jax.body_guidance`) live in `hafmat_jax`, which a photo's body fit
+(`hafmat_jax.body_fit`) shares.
+
 - `subjects`: random shape, pose and skin tone of a subject; the camera framing of a view.
 - `look`: what a subject wears (skin, garments, patterns) and where the clothes end.
-- `raster`: the numpy z-buffer rasteriser.
 - `maps`: the five ground-truth material maps of a view.
-- `guidance`: P-Nor, DensePose and the HM / AFHR priors.
+- `guidance`: P-Nor's imperfect body fit; `priors`: the HM / AFHR priors.
 - `envmaps`: the photos' HDRIs, the relighting maps in `envmaps/`, photo backdrops.
 - `render`: the photo and the six relit images (`bsdf.render`).
 - `view`: one sample, every map of it.

@@ -12,8 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hafmat_jax import io
-from train.synth import body
+from hafmat_jax import body, io
 
 CLASSES = ("skin", "eye", "top", "trousers", "shoes")
 REGIONS = ("torso", "head", "arm", "leg")

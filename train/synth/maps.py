@@ -16,18 +16,12 @@ import numpy as np
 import skimage.io
 
 import bsdf
-from bsdf import vec
+from hafmat_jax import body, raster
+from hafmat_jax.body_guidance import unit
 from hafmat_jax.schema import encode_normal
-from train.synth import body, raster
 from train.synth.look import Garment, Look
 
-_safe_normalize = jax.jit(vec.safe_normalize)
 _linear_to_srgb = jax.jit(bsdf.linear_to_srgb)
-
-
-def unit(vectors: np.ndarray) -> np.ndarray:
-    """`bsdf.vec.safe_normalize` on a numpy array (zero vectors stay zero). [..., 3] float64."""
-    return np.asarray(_safe_normalize(np.asarray(vectors, np.float32)), np.float64)
 
 
 # -------------------------------------------------------------------------------------------------

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from bsdf.lights import fibonacci_sphere
-from train.synth import raster
+from hafmat_jax import raster
 
 DIRECTIONS = 48
 """Sampled directions per subject."""

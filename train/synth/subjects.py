@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from train.synth import body
+from hafmat_jax import body
 
 
 @dataclass(frozen=True)

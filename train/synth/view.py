@@ -18,20 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import bsdf
-from hafmat_jax import relight
+from hafmat_jax import body, body_guidance, raster, relight
 from hafmat_jax.schema import ENVMAP_NAMES, GUIDANCE_DIR, IMAGE, MASK
-from train.synth import (
-    body,
-    envmaps,
-    guidance,
-    look,
-    maps,
-    priors,
-    raster,
-    render,
-    shadows,
-    subjects,
-)
+from train.synth import envmaps, guidance, look, maps, priors, render, shadows, subjects
 
 
 @dataclass(frozen=True)
@@ -128,8 +117,8 @@ def make_view(
 
     fit_rng = np.random.default_rng([seed, 3, subject.index, view_index])
     guides = {
-        "pnor": guidance.pnor_map(subject, camera, size, fit_rng),
-        "densepose": guidance.densepose_map(fragments),
+        "pnor": guidance.jittered_pnor_map(subject, camera, size, fit_rng),
+        "densepose": body_guidance.densepose_map(fragments),
     }
 
     hdris = envmaps.photo_hdris()

@@ -1,6 +1,8 @@
-"""The MakeHuman body of the synthetic data (DESIGN §7): mesh, macro targets, rig and skinning.
+"""The vendored MakeHuman body (DESIGN §7): mesh, macro targets, rig and skinning.
 
-Everything here is numpy and runs once per subject; the loaded assets are cached per process.
+The synthetic-data generator (`train.synth`) poses it for every subject and the body fit of a photo
+(`hafmat_jax.body_fit`) fits it, so both see one body. Everything here is numpy (the fit has its
+own differentiable JAX skinning, checked against `skin`); the loaded assets are cached per process.
 Coordinates are those of MakeHuman's `base.obj` (decimetres, y up, the body faces +z, +x is the
 body's left side), which are already DESIGN §3 camera space for a body facing the camera.
 
@@ -21,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 
-ASSETS = pathlib.Path(__file__).resolve().parents[2] / "assets" / "body"
+ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets" / "body"
 MAKEHUMAN = ASSETS / "makehuman"
 KEPT_GROUPS = ("body", "helper-l-eye", "helper-r-eye")
 EYE_GROUPS = ("helper-l-eye", "helper-r-eye")
