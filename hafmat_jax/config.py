@@ -150,9 +150,10 @@ ABLATIONS: tuple[str, ...] = (
 )
 """The Table 2 variants; "full" is the unablated model."""
 
-VARIANTS: tuple[str, ...] = (*ABLATIONS, "eq8_residual")
+VARIANTS: tuple[str, ...] = (*ABLATIONS, "eq8_residual", "wo_mprior")
 """Every name `ablation` accepts: the Table 2 variants plus study rows beyond the paper
-("eq8_residual": eq. 8 with a residual, `ModelConfig.deep_residual`)."""
+("eq8_residual": eq. 8 with a residual, `ModelConfig.deep_residual`; "wo_mprior": no material
+priors, the guidance a photo can get without the two material networks: image, P-Nor, DensePose)."""
 
 ABLATION_LABELS: dict[str, str] = {
     "full": "HAFMat (full)",
@@ -163,6 +164,7 @@ ABLATION_LABELS: dict[str, str] = {
     "wo_hm": "w/o HM",
     "wo_afhr": "w/o AFHR",
     "eq8_residual": "eq. 8 + residual",
+    "wo_mprior": "w/o material priors",
 }
 """Table row label of each of `VARIANTS`."""
 
@@ -206,7 +208,7 @@ def ablation(cfg: ModelConfig, name: str) -> ModelConfig:
             "wo_pguid" (guidance = the image only), "wo_maffm" (deep guidance features concatenated
             with encoder block 8, no MAFFM/MHA), "wo_dino", "wo_hm" (drop the five hm_* maps),
             "wo_afhr" (drop the four afhr_* maps), "eq8_residual" (`deep_residual=True`; the
-            same params as full).
+            same params as full), "wo_mprior" (drop both priors' maps: image, P-Nor, DensePose).
 
     Returns:
         The ablated ModelConfig, named "<cfg.name>+<name>" (cfg itself for "full").
@@ -229,6 +231,9 @@ def ablation(cfg: ModelConfig, name: str) -> ModelConfig:
         changes.update(use_dino=False, dino=None)
     elif name == "eq8_residual":
         changes.update(deep_residual=True)
+    elif name == "wo_mprior":
+        dropped = (*guidance.HM_COMPONENTS, *guidance.AFHR_COMPONENTS)
+        changes.update(components=tuple(c for c in cfg.components if c not in dropped))
     else:
         dropped = guidance.HM_COMPONENTS if name == "wo_hm" else guidance.AFHR_COMPONENTS
         changes.update(components=tuple(c for c in cfg.components if c not in dropped))

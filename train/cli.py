@@ -144,7 +144,8 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=d["preset"], help="model preset: paper, small or tiny")
     p.add_argument(
         "--ablation", default=d["ablation"],
-        help="a Table 2 ablation: wo_guid, wo_pguid, wo_maffm, wo_dino, wo_hm or wo_afhr",
+        help="a Table 2 ablation: wo_guid, wo_pguid, wo_maffm, wo_dino, wo_hm or wo_afhr; or "
+        "eq8_residual, wo_mprior (rows beyond the paper)",
     )  # fmt: skip
     length = p.add_mutually_exclusive_group()
     length.add_argument("--steps", type=int, default=d["steps"], help="total optimiser steps")

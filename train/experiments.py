@@ -189,9 +189,10 @@ def train_or_raise(config: TrainConfig) -> RunResult:
 # --- Table 2: the ablation study ------------------------------------------------------------------
 
 #: Every row `ablate` knows, in the paper's order, plus the extra "eq. 8 + residual" reading
-#: (issue 14). A row runs only when `hafmat_jax.config.VARIANTS` has it (`available_rows`).
+#: (issue 14) and "w/o material priors" (the guidance a photo gets without the two material
+#: networks). A row runs only when `hafmat_jax.config.VARIANTS` has it (`available_rows`).
 STUDY_ROWS = ("full", "wo_guid", "wo_pguid", "wo_maffm", "wo_dino", "wo_hm", "wo_afhr",
-              "eq8_residual")  # fmt: skip
+              "eq8_residual", "wo_mprior")  # fmt: skip
 #: Rows trained with every `--seeds` seed by default (issue 14: their seed spread is reported).
 SPREAD_ROWS = ("full", "wo_guid")
 ROW_FILE = "row.json"
