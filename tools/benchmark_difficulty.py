@@ -37,7 +37,11 @@ from hafmat_jax.errors import InputError  # noqa: E402
 from hafmat_jax.relight import lights_from_meta  # noqa: E402
 from train import blend, data, evaluate, experiments  # noqa: E402
 
-BEGIN, END = "<!-- benchmark:begin -->", "<!-- benchmark:end -->"
+
+def markers(tag: str = "") -> tuple[str, str]:
+    """The markers between which --docs rewrites the tables (`<!-- benchmark[:TAG]:begin -->`)."""
+    name = f"benchmark:{tag}" if tag else "benchmark"
+    return f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
 
 
 def affine_fit(source: np.ndarray, target: np.ndarray, inside: np.ndarray) -> np.ndarray:
@@ -237,6 +241,9 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default=str(ROOT / "docs/results/benchmark.json"))
     parser.add_argument("--figure", default=str(ROOT / "docs/images/benchmark.png"))
     parser.add_argument("--docs", default=None, help="markdown file whose tables to rewrite")
+    parser.add_argument(
+        "--tag", default="", help="rewrite between <!-- benchmark:TAG:begin/end --> (e.g. 128)"
+    )
     args = parser.parse_args(argv)
     try:
         root = pathlib.Path(args.data)
@@ -250,11 +257,12 @@ def main(argv=None) -> int:
         if args.docs:
             path = pathlib.Path(args.docs)
             text = path.read_text()
-            if BEGIN not in text or END not in text:
-                raise InputError(f"{path}: no {BEGIN} ... {END} markers to rewrite")
-            head, rest = text.split(BEGIN, 1)
-            _, tail = rest.split(END, 1)
-            path.write_text(f"{head}{BEGIN}\n{markdown(report)}\n{END}{tail}")
+            begin, end = markers(args.tag)
+            if begin not in text or end not in text:
+                raise InputError(f"{path}: no {begin} ... {end} markers to rewrite")
+            head, rest = text.split(begin, 1)
+            _, tail = rest.split(end, 1)
+            path.write_text(f"{head}{begin}\n{markdown(report)}\n{end}{tail}")
             print(f"rewrote the tables in {path}")
     except InputError as error:
         print(f"error: {error}", file=sys.stderr)
