@@ -7,13 +7,18 @@ below its own inputs and must learn to copy them. Here a map with priors starts 
 them and learns what to change:
 
     base_m = sum_k w_{m,k} prior_{m,k}                  (stored encodings; fixed weights)
-    normal = normalize((2 base - 1) + head)             (the correction in vector space)
-    other  = clip(base + head, 0, 1)                    (straight-through: the gradient passes)
+    normal = normalize((2 base - 1) + s_m head)         (the correction in vector space)
+    other  = clip(base + s_m head, 0, 1)                (straight-through: the gradient passes)
 
 with `head` the decoder's conv3x3 output, zero-initialised on these channels, so at step 0 the
 network outputs the blend exactly. The weights `w_{m,k}` (one set per map, summing to 1) are fitted
-on the training split when a run starts (`train.blend`), kept in the params under "prior_blend"
-(frozen: no gradient, no optimiser state, no weight decay), and used unchanged by eval and predict.
+on the training split when a run starts (`train.blend`), and so is `s_m`, the blend's RMS error on
+that split (in the correction's units): the head learns its correction in units of the error it
+has to fix. Without it AdamW's per-parameter steps of about `lr` turn into random corrections of
+the same size for every map, which for SSS and specular (blend errors under 0.01) is far more than
+the error itself (measured: SSS fell from 44 to 15 dB in 750 steps at lr 1e-3). Both are kept in
+the params under "prior_blend" (frozen: no gradient, no optimiser state, no weight decay) and used
+unchanged by eval and predict.
 
 A map with no prior in the config (SSS without HM; every map in w/o Guid and w/o P-Guid) keeps the
 paper's head for that map.
@@ -28,7 +33,7 @@ from bsdf import vec
 from hafmat_jax import guidance, schema
 
 BLEND_KEY = "prior_blend"
-"""Where the params keep the blend weights: {map name: [K] weights, one per source}."""
+"""Where the params keep the blend: {"weights": {map: [K], one per source}, "scale": {map: []}}."""
 NORMAL_FALLBACK = "pnor"
 """The normal map's base when the config has no material prior (w/o material priors)."""
 
@@ -61,10 +66,16 @@ def blend_sources(cfg) -> dict[str, tuple[str, ...]]:
 
 
 def init_blend(cfg, dtype=jnp.float32) -> dict:
-    """Equal blend weights for every map with sources (a run replaces them with fitted ones)."""
+    """Equal weights and unit scales for every map with sources (a run fits both at its start)."""
+    sources = blend_sources(cfg)
+    if not sources:
+        return {}
     return {
-        name: jnp.full((len(found),), 1.0 / len(found), dtype)
-        for name, found in blend_sources(cfg).items()
+        "weights": {
+            name: jnp.full((len(found),), 1.0 / len(found), dtype)
+            for name, found in sources.items()
+        },
+        "scale": {name: jnp.ones((), dtype) for name in sources},
     }
 
 
@@ -81,21 +92,22 @@ def blend_base(weights, priors):
     return sum(weights[k] * prior for k, prior in enumerate(priors))
 
 
-def residual_map(name: str, base, correction):
+def residual_map(name: str, base, correction, scale=1.0):
     """One map from its base blend and the head's correction (stored encoding, in [0, 1]).
 
     Args:
         name: a `schema.MAP_NAMES` entry.
         base: [B, H, W, C] the blend (stored encoding).
         correction: [B, H, W, C] the head's output for this map.
+        scale: the map's correction scale `s_m` (scalar).
 
     Returns:
-        [B, H, W, C]: normals `encode(normalize(2 base - 1 + correction))`; other maps
-        `clip(base + correction, 0, 1)` with a straight-through gradient.
+        [B, H, W, C]: normals `encode(normalize(2 base - 1 + s correction))`; other maps
+        `clip(base + s correction, 0, 1)` with a straight-through gradient.
     """
     if name == "normal":
-        return schema.encode_normal(vec.safe_normalize(2.0 * base - 1.0 + correction))
-    return vec.clip_straight_through(base + correction)
+        return schema.encode_normal(vec.safe_normalize(2.0 * base - 1.0 + scale * correction))
+    return vec.clip_straight_through(base + scale * correction)
 
 
 def paper_map(name: str, raw):
@@ -122,8 +134,9 @@ def maps_from_heads(head_maps: dict, inputs: dict, blend: dict | None, cfg) -> d
     for name, raw in head_maps.items():
         if name in sources:
             priors = [jnp.asarray(inputs[c], raw.dtype) for c in sources[name]]
-            base = blend_base(jax.lax.stop_gradient(blend[name]).astype(raw.dtype), priors)
-            maps[name] = residual_map(name, base, raw)
+            fixed = jax.lax.stop_gradient(blend)
+            base = blend_base(fixed["weights"][name].astype(raw.dtype), priors)
+            maps[name] = residual_map(name, base, raw, fixed["scale"][name].astype(raw.dtype))
         else:
             maps[name] = paper_map(name, raw)
     return maps

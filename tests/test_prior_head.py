@@ -42,9 +42,13 @@ def _unit_encoded(encoded):
 def residual_run():
     cfg = _residual()
     params = model.init_params(jax.random.key(0), cfg)
+    blend_params = params[prior_head.BLEND_KEY]
     params[prior_head.BLEND_KEY] = {
-        name: jnp.asarray([0.3, 0.7] if len(w) == 2 else [1.0], jnp.float32)
-        for name, w in params[prior_head.BLEND_KEY].items()
+        "weights": {
+            name: jnp.asarray([0.3, 0.7] if len(w) == 2 else [1.0], jnp.float32)
+            for name, w in blend_params["weights"].items()
+        },
+        "scale": {name: jnp.asarray(0.5, jnp.float32) for name in blend_params["scale"]},
     }
     inputs = _inputs(cfg)
     return cfg, params, inputs, model.apply(params, inputs, cfg)
@@ -64,7 +68,7 @@ def test_at_initialisation_the_output_is_the_blend_of_the_priors(residual_run):
     cfg, params, inputs, out = residual_run
     for name in schema.MAP_NAMES:
         sources = prior_head.blend_sources(cfg)[name]
-        weights = np.asarray(params[prior_head.BLEND_KEY][name], np.float64)
+        weights = np.asarray(params[prior_head.BLEND_KEY]["weights"][name], np.float64)
         base = sum(w * np.asarray(inputs[c], np.float64) for w, c in zip(weights, sources))
         expected = _unit_encoded(base) if name == "normal" else np.clip(base, 0, 1)
         np.testing.assert_allclose(out.maps[name], expected, rtol=0, atol=2e-6, err_msg=name)
@@ -92,6 +96,13 @@ def test_a_correction_moves_the_output_and_the_clip_keeps_the_range(residual_run
     result = model.apply(moved, inputs, cfg)
     assert np.all(np.asarray(result.maps["diffuse"]) == 1.0)  # pushed past the bound, clipped
     np.testing.assert_array_equal(result.maps["normal"], out.maps["normal"])
+    # A small bias moves the map by the bias times the map's correction scale.
+    head = params["decoders"]["ssr"]["head"]
+    nudged = jax.tree_util.tree_map(lambda x: x, params)
+    nudged["decoders"]["ssr"]["head"] = {**head, "b": head["b"].at[0].add(0.01)}
+    moved_by = model.apply(nudged, inputs, cfg).maps["roughness"] - out.maps["roughness"]
+    inside = (out.maps["roughness"] > 0.01) & (out.maps["roughness"] < 0.99)
+    np.testing.assert_allclose(np.asarray(moved_by)[inside], 0.01 * 0.5, rtol=1e-3)
 
 
 def test_the_clip_passes_the_gradient_at_and_beyond_the_bounds():
@@ -108,7 +119,7 @@ def test_residual_map_gradients_match_finite_differences_in_float64():
         correction = jnp.asarray(rng.uniform(-0.2, 0.2, (2, 4, 4, 3)))
         for name in ("normal", "diffuse"):
             check_grads(
-                lambda b, c, name=name: prior_head.residual_map(name, b, c),
+                lambda b, c, name=name: prior_head.residual_map(name, b, c, 0.7),
                 (base, correction), order=1, modes=("rev",), eps=1e-6,
             )  # fmt: skip
         # Bounded maps: the head's gradient is the identity inside and outside the range.
@@ -148,6 +159,11 @@ def test_the_blend_fit_finds_the_brute_force_best_weight():
     assert w_hm + w_afhr == pytest.approx(1.0)
     # Independent errors of variance 1 : 4 -> the best weight is 4/5 on HM.
     assert w_hm == pytest.approx(0.8, abs=0.1)
+    # The correction scale is the blend's RMS error: for the best weight of independent errors,
+    # sqrt(w^2 0.05^2 + (1 - w)^2 0.1^2).
+    scale = blend.correction_scale(views, "roughness", sources["roughness"], (w_hm, w_afhr))
+    expected = np.sqrt((w_hm * 0.05) ** 2 + (w_afhr * 0.10) ** 2)
+    assert scale == pytest.approx(expected, rel=0.1)
 
 
 def test_train_config_checks_the_new_flags(tmp_path):

@@ -63,6 +63,27 @@ def score_candidates(views: Sequence[Mapping[str, np.ndarray]], name: str, sourc
     return scores
 
 
+SCALE_FLOOR = 1e-3
+"""The smallest correction scale (a blend that is exact on the training split)."""
+
+
+def correction_scale(views, name: str, sources, weights) -> float:
+    """The blend's RMS error on these views, in the residual head's correction units.
+
+    Stored-encoding units for scalar maps and the albedo; vector units (twice the encoding's) for
+    normals, whose correction is added to `2 base - 1`. Floored at SCALE_FLOOR.
+    """
+    total, count = 0.0, 0
+    for view in views:
+        inside = view[schema.MASK][..., 0] > 0.5
+        blended = blend_maps(name, weights, [view[s] for s in sources], inside)
+        error = (blended - np.asarray(view[name], np.float64))[inside]
+        total += float(np.sum(error**2))
+        count += error.size
+    rms = np.sqrt(total / max(count, 1)) * (2.0 if name == "normal" else 1.0)
+    return max(float(rms), SCALE_FLOOR)
+
+
 def fit_weights(views: Sequence[Mapping[str, np.ndarray]], sources: Mapping[str, Sequence[str]]):
     """The best fixed blend of each map on these views.
 
@@ -91,26 +112,30 @@ def load_views(root, split: str, components: Sequence[str]) -> list[dict[str, np
         ]
 
 
-def fit_for_config(root, cfg, split: str = "train") -> dict[str, tuple[float, ...]]:
-    """The residual head's blend weights for a model config, fitted on a dataset split.
+def fit_for_config(root, cfg, split: str = "train") -> dict:
+    """The residual head's blend for a model config, fitted on a dataset split.
 
     Returns:
-        {map name: weights} for the maps with sources ({} for the paper head).
+        {"weights": {map: weights}, "scale": {map: correction scale}} for the maps with sources
+        ({} for the paper head).
     """
     sources = prior_head.blend_sources(cfg)
     if not sources:
         return {}
     components = sorted({c for found in sources.values() for c in found})
-    return fit_weights(load_views(root, split, components), sources)
+    views = load_views(root, split, components)
+    weights = fit_weights(views, sources)
+    scale = {name: correction_scale(views, name, sources[name], weights[name]) for name in sources}
+    return {"weights": weights, "scale": scale}
 
 
-def describe(weights: Mapping[str, Sequence[float]], cfg) -> str:
-    """ "normal hm 0.55 / afhr 0.45, ..." (what a run says and meta.json records)."""
+def describe(fitted: Mapping[str, Mapping], cfg) -> str:
+    """ "normal hm 0.55 / afhr 0.45 (scale 0.21), ..." (what a run says at its start)."""
     sources = prior_head.blend_sources(cfg)
     parts = []
-    for name, values in weights.items():
+    for name, values in fitted["weights"].items():
         terms = " / ".join(
             f"{c.split('_')[0]} {w:.2f}" for c, w in zip(sources[name], values, strict=True)
         )
-        parts.append(f"{name} {terms}")
+        parts.append(f"{name} {terms} (scale {fitted['scale'][name]:.3g})")
     return ", ".join(parts)

@@ -449,22 +449,26 @@ def _fitted_blend(session: Session) -> dict:
             "residual prior head (not the paper's): blend of the priors fitted on the train "
             f"split: {blend.describe(fitted, session.model_config)}"
         )
-    return {name: jnp.asarray(weights, jnp.float32) for name, weights in fitted.items()}
+    return {
+        "weights": {k: jnp.asarray(w, jnp.float32) for k, w in fitted["weights"].items()},
+        "scale": {k: jnp.asarray(v, jnp.float32) for k, v in fitted["scale"].items()},
+    }
 
 
 def prior_blend_record(params: dict, cfg) -> dict | None:
-    """meta.json's record of the blend weights: {map: {component: weight}}, or None."""
+    """meta.json's record of the blend: {map: {component: weight, ..., "scale": s}}, or None."""
     from hafmat_jax import prior_head
 
-    weights = params.get(prior_head.BLEND_KEY)
-    if not weights:
+    blend = params.get(prior_head.BLEND_KEY)
+    if not blend:
         return None
     sources = prior_head.blend_sources(cfg)
-    return {
-        name: {c: round(float(w), 6) for c, w in zip(sources[name], ckpt.to_host(values),
-                                                      strict=True)}
-        for name, values in weights.items()
-    }  # fmt: skip
+    record = {}
+    for name, values in blend["weights"].items():
+        weights = ckpt.to_host(values)
+        record[name] = {c: round(float(w), 6) for c, w in zip(sources[name], weights, strict=True)}
+        record[name]["scale"] = round(float(ckpt.to_host(blend["scale"][name])), 6)
+    return record
 
 
 def _config_dict(cfg) -> dict:
