@@ -277,7 +277,8 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--priors", action="store_true",
-        help="also print the HM and AFHR prior rows (the dataset's priors scored as predictions)",
+        help="also print the HM and AFHR prior rows (the dataset's priors scored as predictions) "
+        "and their best fixed blend (weights fitted on the train split: no learning)",
     )  # fmt: skip
     p.add_argument("--split", default="test", help="dataset split")
     p.add_argument("--json", default=None, help="also write the table as JSON (and CSV beside it)")
@@ -351,7 +352,11 @@ def _eval(args: argparse.Namespace) -> int:
     if args.priors:
         rows.update(
             experiments.evaluate_priors(
-                args.data, args.split, batch_size=max(args.batch, 8), progress=not args.no_progress
+                args.data,
+                args.split,
+                batch_size=max(args.batch, 8),
+                progress=not args.no_progress,
+                with_blend=args.split != "train",
             )
         )
     if params is not None:

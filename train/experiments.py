@@ -110,33 +110,54 @@ PRIOR_METHODS = {"HM": "hm", "AFHR": "afhr"}
 """Table 1 row name -> guidance prefix of the two prior networks."""
 
 
+BLEND_ROW = "Prior blend"
+"""Table 1's learning-free row: the best fixed per-map blend of HM and AFHR (`train.blend`)."""
+
+
 def evaluate_priors(
-    data_dir, split: str = "test", *, batch_size: int = 8, progress: bool = True
-) -> dict[str, dict[str, float]]:
+    data_dir, split: str = "test", *, batch_size: int = 8, progress: bool = True,
+    with_blend: bool = False,
+) -> dict[str, dict[str, float]]:  # fmt: skip
     """The HM and AFHR rows of Table 1: the dataset's prior maps scored as predictions.
 
     Material columns score each prior map against the ground truth; relit columns render the prior
     maps through the same relighting path a prediction takes (`evaluate.score_batch`). AFHR
     predicts no SSS: its SSS column is left out ("/" in the table) and it renders with sss = 0.
+    With `with_blend`, also BLEND_ROW: per map the fixed `w HM + (1 - w) AFHR` whose weight is
+    best on the *train* split (SSS: HM's), the residual prior head's starting point and the best
+    learning-free use of the two priors this project knows.
 
     Returns:
-        {"HM": row, "AFHR": row}.
+        {"HM": row, "AFHR": row} (and BLEND_ROW: row).
     """
+    from train import blend
+
     components = (*schema.HM_COMPONENTS, *schema.AFHR_COMPONENTS)
     dataset = data.Dataset(data_dir, split, components=components, with_relit=True)
     if len(dataset) == 0:
         raise InputError(f"{data_dir}/{split}: no samples")
     lights = lights_from_meta(data_dir, dataset.meta)
-    per_image = {method: [] for method in PRIOR_METHODS}
+    methods = dict(PRIOR_METHODS)
+    if with_blend:
+        sources = {
+            name: tuple(c for c in (f"hm_{name}", f"afhr_{name}") if c in components)
+            for name in schema.MAP_NAMES
+        }
+        weights = blend.fit_weights(blend.load_views(data_dir, "train", components), sources)
+        methods[BLEND_ROW] = None
+    per_image = {method: [] for method in methods}
     with dataset:
         batches = dataset.batches(batch_size, seed=0, drop_last=False, prefetch=2, shard=(0, 1))
         bar = loop.Progress(len(dataset), f"priors {split}", "sample", progress)
         for batch in (_valid_only(bar.advance(batch, _valid_count(batch))) for batch in batches):
-            for method, prefix in PRIOR_METHODS.items():
+            for method, prefix in methods.items():
                 maps, scored = {}, []
                 for name in schema.MAP_NAMES:
                     key = f"{prefix}_{name}"
-                    if key in batch:
+                    if prefix is None:
+                        maps[name] = _blended(name, sources[name], weights[name], batch)
+                        scored.append(name)
+                    elif key in batch:
                         maps[name] = np.asarray(batch[key])
                         scored.append(name)
                     else:
@@ -145,6 +166,17 @@ def evaluate_priors(
                 per_image[method].extend(rows)
         bar.close()
     return {method: evaluate.summarise(rows) for method, rows in per_image.items()}
+
+
+def _blended(name: str, sources, weights, batch: dict) -> np.ndarray:
+    """A batch's blend of one map's priors (`train.blend.blend_maps` per sample)."""
+    from train import blend
+
+    inside = np.asarray(batch[schema.MASK])[..., 0] > 0.5
+    return np.stack([
+        blend.blend_maps(name, weights, [np.asarray(batch[s][b]) for s in sources], inside[b])
+        for b in range(len(inside))
+    ]).astype(np.float32)  # fmt: skip
 
 
 def _refined(maps: dict, batch: dict, steps: int, light_steps: int | None = None) -> dict:
