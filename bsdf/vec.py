@@ -9,6 +9,9 @@ All vector helpers work on the last axis and keep it (`[..., 3] -> [..., 1]`), s
 against per-channel arrays without reshaping.
 """
 
+import functools
+
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -204,17 +207,37 @@ def plane_dot(a, b):
     return sum(terms[1:], terms[0]) if terms else 0.0
 
 
-def clip_straight_through(x, low=0.0, high=1.0):
-    """`clip(x, low, high)` in value, identity in gradient (the gradient does not die at a bound).
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def clip_inward(x, low=0.0, high=1.0):
+    """`clip(x, low, high)` whose gradient does not die at a bound but never pushes further out.
 
-    A head that learns a correction on top of a base map must be able to move back inside the
-    range from outside it; a plain clip gives zero gradient there, so such pixels would stay stuck.
+    Inside the range the gradient is the identity. Beyond a bound it passes only the part that
+    moves `x` back toward the range under gradient descent (positive above `high`, negative below
+    `low`) and is zero otherwise. A plain clip gives zero gradient outside, so a head that learns
+    a correction on top of a base map would leave such pixels stuck; a straight-through clip
+    passes every gradient, so a loss that wants a clipped pixel further out (e.g. darker than
+    black) keeps pushing its value away without bound, invisibly, until it drags its neighbours
+    (measured: SSS errors of 0.9 at a few pixels).
 
     Args:
         x: array of any shape.
-        low, high: the bounds.
+        low, high: the bounds (Python floats).
 
     Returns:
         Same shape as `x`, values in [low, high].
     """
-    return x + lax.stop_gradient(jnp.clip(x, low, high) - x)
+    return jnp.clip(x, low, high)
+
+
+def _clip_inward_fwd(x, low, high):
+    return jnp.clip(x, low, high), x
+
+
+def _clip_inward_bwd(low, high, x, cotangent):
+    inward = (
+        ((x >= low) & (x <= high)) | ((x > high) & (cotangent > 0)) | ((x < low) & (cotangent < 0))
+    )
+    return (jnp.where(inward, cotangent, 0.0),)
+
+
+clip_inward.defvjp(_clip_inward_fwd, _clip_inward_bwd)

@@ -8,7 +8,7 @@ them and learns what to change:
 
     base_m = sum_k w_{m,k} prior_{m,k}                  (stored encodings; fixed weights)
     normal = normalize((2 base - 1) + s_m head)         (the correction in vector space)
-    other  = clip(base + s_m head, 0, 1)                (straight-through: the gradient passes)
+    other  = clip(base + s_m head, 0, 1)                (the gradient passes where it points inward)
 
 with `head` the decoder's conv3x3 output, zero-initialised on these channels, so at step 0 the
 network outputs the blend exactly. The weights `w_{m,k}` (one set per map, summing to 1) are fitted
@@ -103,11 +103,11 @@ def residual_map(name: str, base, correction, scale=1.0):
 
     Returns:
         [B, H, W, C]: normals `encode(normalize(2 base - 1 + s correction))`; other maps
-        `clip(base + s correction, 0, 1)` with a straight-through gradient.
+        `clip(base + s correction, 0, 1)` with `bsdf.vec.clip_inward`'s gradient.
     """
     if name == "normal":
         return schema.encode_normal(vec.safe_normalize(2.0 * base - 1.0 + scale * correction))
-    return vec.clip_straight_through(base + scale * correction)
+    return vec.clip_inward(base + scale * correction)
 
 
 def paper_map(name: str, raw):

@@ -105,16 +105,22 @@ def test_a_correction_moves_the_output_and_the_clip_keeps_the_range(residual_run
     np.testing.assert_allclose(np.asarray(moved_by)[inside], 0.01 * 0.5, rtol=1e-3)
 
 
-def test_the_clip_passes_the_gradient_at_and_beyond_the_bounds():
+def test_the_clip_passes_only_inward_gradients_beyond_the_bounds():
     x = jnp.asarray([-0.5, 0.0, 0.5, 1.0, 1.5])
-    np.testing.assert_array_equal(vec.clip_straight_through(x), jnp.clip(x, 0, 1))
-    np.testing.assert_array_equal(jax.grad(lambda v: vec.clip_straight_through(v).sum())(x), 1.0)
+    np.testing.assert_array_equal(vec.clip_inward(x), jnp.clip(x, 0, 1))
+    # Descent on +sum raises nothing: beyond 1 the gradient (pointing down) passes, below 0 not.
+    np.testing.assert_array_equal(jax.grad(lambda v: vec.clip_inward(v).sum())(x), [0, 1, 1, 1, 1])
+    np.testing.assert_array_equal(jax.grad(lambda v: -vec.clip_inward(v).sum())(x),
+                                  [-1, -1, -1, -1, 0])  # fmt: skip
+    # A loss that wants a clipped pixel back inside can bring it back.
+    loss = lambda v: jnp.sum((vec.clip_inward(v) - 0.5) ** 2)  # noqa: E731
+    assert np.all(np.asarray(jax.grad(loss)(jnp.asarray([-0.5, 1.5]))) * [-1, 1] > 0)
 
 
 def test_residual_map_gradients_match_finite_differences_in_float64():
     with jax.enable_x64():
         rng = np.random.default_rng(1)
-        # Inside the range (where the straight-through clip is the identity, as differences see).
+        # Inside the range (where the clip is the identity, as finite differences see).
         base = jnp.asarray(rng.uniform(0.3, 0.7, (2, 4, 4, 3)))
         correction = jnp.asarray(rng.uniform(-0.2, 0.2, (2, 4, 4, 3)))
         for name in ("normal", "diffuse"):
