@@ -246,8 +246,10 @@ def test_results_page_is_built_from_the_json(tmp_path):
         command="hafmat ablate --data D --out S",
         settings={"lr": 1e-4},
     )
-    experiments.write_study(tmp_path / "table2.json", study)
-    evaluate.write_results(tmp_path / "table1.json", {"HM": columns, "HAFMat small": columns})
+    experiments.write_study(tmp_path / "residual" / "table2.json", study)
+    below = {c: v - 0.5 for c, v in columns.items()}
+    evaluate.write_results(tmp_path / "table1.json", {"HM": below, "AFHR": below,
+                           "Prior blend": columns, "HAFMat small": columns})  # fmt: skip
     mean = {f"{d}/{s}": 0.5 for d in fig5.DECODERS for s in fig5.STAGES}
     change = {"P-Nor": {**{k: 0.0 for k in mean}, "normal/shallow": 0.1}}
     (tmp_path / "fig5.json").write_text(
@@ -271,6 +273,11 @@ def test_results_page_is_built_from_the_json(tmp_path):
     assert "HM (paper)" in page and "HAFMat (paper)" in page
     assert "P-Nor: the normal decoder weights it more" in page
     assert "per-component reading agrees" in page
+    # Full (N 20.1 ± 0.1) against the better prior (19.5) and the blend (20.0).
+    assert "| Full minus better prior | +0.60 (beats) |" in page
+    assert "| Full minus prior blend | +0.10 |" in page  # not beyond the ±0.10 spread
+    assert "keep the paper head in this study too" in page  # the residual study's caveat
+    assert "Table 2 with the paper's heads" in page and "Not run yet" in page  # no paper study
     out = tmp_path / "results.md"
     assert results.main(["--results", str(tmp_path), "--out", str(out)]) == 0
     assert out.read_text() == page + "\n"
@@ -393,16 +400,18 @@ def test_results_curves_are_collected_from_each_rows_metrics(tmp_path):
         lines = [{"step": 5, "loss": 1.0}, {"step": 5, "eval": {"psnr_material": 20.0 + offset}},
                  {"step": 10, "eval": {"psnr_material": 21.0 + offset}}]  # fmt: skip
         (run / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
-    (folder / "table2.json").write_text(json.dumps(table2))
+    (folder / "paper").mkdir()
+    (folder / "paper" / "table2.json").write_text(json.dumps(table2))
     out = tmp_path / "results.md"
-    assert results.main(["--results", str(folder), "--out", str(out), "--curves", str(study)]) == 0
-    curves = json.loads((folder / "curves.json").read_text())
+    given = f"paper={study}"
+    assert results.main(["--results", str(folder), "--out", str(out), "--curves", given]) == 0
+    curves = json.loads((folder / "paper" / "curves.json").read_text())
     assert [(r["label"], r["steps"], r["psnr"]) for r in curves["rows"]] == [
         ("HAFMat (full)", [5, 10], [20.0, 21.0]), ("w/o Guid", [5, 10], [19.0, 20.0])]  # fmt: skip
-    assert (folder / "curves.png").stat().st_size > 0
-    assert "results/curves.png" in out.read_text()
-    assert results.main(["--results", str(folder), "--out", str(out),
-                         "--curves", str(tmp_path / "none")]) == 2  # fmt: skip
+    assert (folder / "paper" / "curves.png").stat().st_size > 0
+    assert "results/paper/curves.png" in out.read_text()
+    for bad in (f"paper={tmp_path / 'none'}", str(study), f"other={study}"):
+        assert results.main(["--results", str(folder), "--out", str(out), "--curves", bad]) == 2
 
 
 def test_the_machine_record_names_the_devices_the_rows_trained_on():

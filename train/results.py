@@ -1,21 +1,22 @@
-"""docs/results.md from the committed study JSON (docs/results/*.json): never typed by hand.
+"""docs/results.md from the committed study JSON (docs/results/**.json): never typed by hand.
 
 Inputs (each optional; a missing one is reported as not run yet, with the command that makes it):
 
-- ``table1.json``: `hafmat eval --priors --checkpoint FULL_RUN --json docs/results/table1.json`
-  (the HM and AFHR prior rows and the Full row on the test split).
-- ``table2.json``: `hafmat ablate ... --json docs/results/table2.json` (every row, seed, steps,
-  wall time, the difference to Full, skipped rows, the machine and the command).
+- ``table1.json``: `hafmat eval --priors --checkpoint RUN --json docs/results/table1.json` (the
+  HM and AFHR prior rows, the learning-free prior blend and a Full row on the test split);
+  ``table1_paper_head.json``, the same for the paper-head Full (its HAFMat row is added).
+- ``STUDY/table2.json`` for each study of `STUDIES` (``residual/``: the prior-residual heads,
+  ``paper/``: the paper's heads): `hafmat ablate ... --json docs/results/STUDY/table2.json`
+  (every row, seed, steps, wall time, the difference to Full, skipped rows, the machine and the
+  command), and ``STUDY/curves.json`` / ``curves.png``: every row's held-out PSNR series,
+  collected by ``--curves STUDY=DIR`` from DIR/ROW/seedN/metrics.jsonl.
 - ``fig5.json`` / ``fig5.png``: `python -m train.fig5 --checkpoint FULL_RUN --data DIR --out
   docs/results`.
 - ``notes.md``: the hand-written reading (why something does or does not reproduce), included
   as is; every number in the tables comes from the JSON.
 
-- ``curves.json`` / ``curves.png``: every row's held-out PSNR series, collected by
-  ``--curves STUDY`` from STUDY/ROW/seedN/metrics.jsonl.
-
 Command: ``python -m train.results [--results docs/results] [--out docs/results.md]
-[--curves STUDY]``.
+[--curves STUDY=DIR ...]``.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import math
 import pathlib
 import sys
 
+from hafmat_jax.config import ABLATION_LABELS
 from hafmat_jax.errors import InputError
 from hafmat_jax.weights import atomic_write
 from train import evaluate
@@ -152,19 +154,30 @@ PAPER_TABLE2 = {
     }.items()
 }
 
-#: The study of issue 14, step by step (N: the step count the convergence rule accepts for Full).
+#: The two studies: docs/results/NAME/ holds each one's table2.json and curves.
+STUDIES = {
+    "residual": "Table 2 with the prior-residual heads (`--prior-head residual`, not the paper's)",
+    "paper": "Table 2 with the paper's heads (`--prior-head paper`)",
+}
+NO_BASE_ROWS = ("wo_guid", "wo_pguid")
+"""Rows whose guidance holds no material prior: in the residual study they keep the paper head."""
+
+#: The study, step by step (N: the step count the convergence rule accepts for Full).
 STUDY_COMMANDS = (
-    "hafmat synth data/bench256 --subjects 64 --views 2 --resolution 256 --seed 0",
-    "# one ablate process per core (or GPU), the same command: they share the rows",
-    "taskset -c 0 hafmat ablate --data data/bench256 --out study --preset small --relit-lights 37 "
-    "--steps N --eval-every 250 --eval-samples 16 --checkpoint-every 250 --seeds 0,1 "
-    "--json docs/results/table2.json &",
-    "taskset -c 1 hafmat ablate ... (the same flags) &",
-    "python -c \"from train.experiments import convergence; print(convergence('study/full/seed0'))\"",  # noqa: E501
-    "hafmat eval --priors --checkpoint study/full/seed0 --data data/bench256 "
+    "hafmat synth data/bench128 --subjects 256 --views 2 --resolution 128 --seed 0",
+    "# ablate starts one process per CPU core itself (--workers); they share the rows",
+    "hafmat ablate --data data/bench128 --out study_residual --prior-head residual --preset small "
+    "--lr 0.001 --schedule cosine --warmup 100 --steps N --eval-every 250 --eval-samples 16 "
+    "--checkpoint-every 250 --seeds 0,1 --seed-rows full --json docs/results/residual/table2.json",
+    "hafmat ablate --data data/bench128 --out study_paper --prior-head paper (the same flags) "
+    "--json docs/results/paper/table2.json",
+    "hafmat eval --priors --checkpoint study_residual/full/seed0 --data data/bench128 "
     "--json docs/results/table1.json",
-    "python -m train.fig5 --checkpoint study/full/seed0 --data data/bench256 --out docs/results",
-    "python -m train.results --curves study",
+    "hafmat eval --checkpoint study_paper/full/seed0 --data data/bench128 "
+    "--json docs/results/table1_paper_head.json",
+    "python -m train.fig5 --checkpoint study_residual/full/seed0 --data data/bench128 "
+    "--out docs/results",
+    "python -m train.results --curves residual=study_residual --curves paper=study_paper",
 )
 
 HEADER = (
@@ -189,14 +202,17 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return lines
 
 
-def table1_section(table1: dict | None, table2: dict | None) -> list[str]:
-    """Table 1: our HM, AFHR and Full rows beside the paper's."""
+def table1_section(table1: dict | None, paper_head: dict | None = None) -> list[str]:
+    """Table 1: our HM, AFHR, prior-blend and Full rows beside the paper's."""
     lines = ["## Table 1 (test split)", ""]
     if table1 is None:
         command = "hafmat eval --priors --checkpoint STUDY/full/seed0 --data DATA --json FILE"
         return [*lines, f"Not run yet: `{command}` (FILE: docs/results/table1.json).", ""]
+    ours = dict(table1["rows"])
+    for label, row in (paper_head or {}).get("rows", {}).items():
+        ours[f"{label}, paper head"] = row
     rows = []
-    for label, row in table1["rows"].items():
+    for label, row in ours.items():
         rows.append([f"{label} (ours)", *(_number(row.get(c)) for c in COLUMNS)])
         paper = evaluate.PAPER_PRIOR_ROWS.get(label)
         if paper is None and label.startswith("HAFMat"):
@@ -207,7 +223,56 @@ def table1_section(table1: dict | None, table2: dict | None) -> list[str]:
             theirs = "HAFMat" if label.startswith("HAFMat") else label
             rows.append([f"{theirs} (paper)", *(_number(paper.get(c)) for c in COLUMNS)])
     lines += _table(["Method", *COLUMNS], rows)
-    return [*lines, "", "PSNR in dB; `/`: a map the method does not predict (AFHR has no SSS).", ""]
+    return [
+        *lines,
+        "",
+        "PSNR in dB; `/`: a map the method does not predict (AFHR has no SSS). Prior blend: per "
+        "map the fixed `w HM + (1 - w) AFHR` with the best mean PSNR on the training split "
+        "(SSS: HM's), no learning; the residual heads start there.",
+        "",
+    ]
+
+
+INPUT_COLUMNS = ("N", "D", "R", "S", "SSS", "Total")
+
+
+def inputs_section(table1: dict | None, table2: dict | None) -> list[str]:
+    """Does Full beat its own inputs? Full minus the better prior and minus the prior blend."""
+    if table1 is None or table2 is None:
+        return []
+    full_label = next((r["label"] for r in table2["rows"] if r["name"] == "full"), None)
+    if full_label is None or full_label not in table2["table"]:
+        return []
+    full = table2["table"][full_label]
+    spread = table2["spread"].get(full_label, {})
+    rows = table1["rows"]
+    better = {c: max(rows[p][c] for p in ("HM", "AFHR") if c in rows[p]) for c in INPUT_COLUMNS}
+    lines = [
+        "### Does the network beat its inputs?",
+        "",
+        f"{full_label} of this study (mean over its seeds) minus the better of the two priors "
+        "and minus the learning-free prior blend, per column (dB); a difference counts only when "
+        "it exceeds Full's seed spread (half-range" + (")." if spread else "; one seed: unknown)."),
+        "",
+    ]
+    table = []
+    beats = {"better prior": 0, "prior blend": 0}
+    for name, reference in (("better prior", better), ("prior blend", rows.get("Prior blend"))):
+        if reference is None:
+            continue
+        cells = []
+        for c in INPUT_COLUMNS:
+            gain = full[c] - reference[c]
+            noise = spread.get(c)
+            # Compared at the table's precision, so a tie on the page is not a win.
+            wins = noise is not None and round(gain, 2) > round(noise, 2)
+            beats[name] += wins and c != "Total"
+            cells.append(f"{gain:+.2f}" + (" (beats)" if wins else ""))
+        table.append([f"Full minus {name}", *cells])
+    if spread:
+        table.append(["Full's seed spread", *(f"±{spread.get(c, 0.0):.2f}" for c in INPUT_COLUMNS)])
+    lines += _table(["", *INPUT_COLUMNS], table)
+    return [*lines, ""]
 
 
 def _row_name(label: str, table2: dict) -> str | None:
@@ -217,11 +282,20 @@ def _row_name(label: str, table2: dict) -> str | None:
     return None
 
 
-def table2_section(table2: dict | None) -> list[str]:
+def table2_section(table2: dict | None, title: str = "Table 2 (ablations, test split)",
+                   residual: bool = False) -> list[str]:  # fmt: skip
     """Table 2: ours (mean ± half-range over seeds) and the paper's, then both differences."""
-    lines = ["## Table 2 (ablations, test split)", ""]
+    lines = [f"## {title}", ""]
     if table2 is None:
         return [*lines, "Not run yet (the study command is under Reproduce).", ""]
+    if residual:
+        no_base = [ABLATION_LABELS[n] for n in NO_BASE_ROWS]
+        lines += [
+            f"Rows without material priors in their guidance ({', '.join(no_base)}) have no "
+            "base to correct and keep the paper head in this study too; w/o material priors "
+            "corrects P-Nor for its normal map and keeps the paper head for the others.",
+            "",
+        ]
     ours, paper_rows, diff_rows = [], [], []
     paper_full = PAPER_TABLE2["full"]
     for label, row in table2["table"].items():
@@ -318,7 +392,7 @@ def runs_section(table2: dict | None) -> list[str]:
             ]
         )
     machine = table2.get("machine", {})
-    lines = ["## Runs", ""]
+    lines = ["### Runs", ""]
     lines += _table(
         [
             "Row",
@@ -385,17 +459,19 @@ def fig5_section(fig5: dict | None) -> list[str]:
     return [*lines, ""]
 
 
-def reproduce_section(table2: dict | None) -> list[str]:
+def reproduce_section(studies: dict) -> list[str]:
     lines = ["## Reproduce", ""]
-    if table2 and table2.get("command"):
-        lines += [
-            "The study (resumable: run it again to continue a cut-off study):",
-            "",
-            "```",
-            table2["command"],
-            "```",
-            "",
-        ]
+    for name, table2 in studies.items():
+        if table2 and table2.get("command"):
+            lines += [
+                f"The {name} study as it ran (resumable: run it again to continue a cut-off "
+                "study):",
+                "",
+                "```",
+                table2["command"],
+                "```",
+                "",
+            ]
     lines += [
         "The whole study, in order (N: the steps per row; a larger N run later extends every "
         "row from its checkpoint, and the convergence line says whether Full met the rule):",
@@ -404,7 +480,7 @@ def reproduce_section(table2: dict | None) -> list[str]:
         *STUDY_COMMANDS,
         "```",
         "",
-        "The tables of this page: `python -m train.results` (from docs/results/*.json).",
+        "The tables of this page: `python -m train.results` (from docs/results/**.json).",
         "",
     ]
     return lines
@@ -457,54 +533,64 @@ def draw_curves(curves: dict, out) -> None:
     plt.close(fig)
 
 
-def curves_section(curves: dict | None) -> list[str]:
+def curves_section(curves: dict | None, study: str) -> list[str]:
     if curves is None:
         return []
     return [
-        "## Training curves",
+        "### Training curves",
         "",
-        "![held-out material PSNR of every run against step](results/curves.png)",
+        f"![held-out material PSNR of every run against step](results/{study}/curves.png)",
         "",
         "Held-out PSNR (mean of the five maps, 16 test views) at every evaluation of every run "
-        "(`python -m train.results --curves STUDY` collects them into docs/results/curves.json).",
+        f"(`python -m train.results --curves {study}=DIR` collects them into "
+        f"docs/results/{study}/curves.json).",
         "",
     ]
+
+
+def _study_intro(table2: dict) -> list[str]:
+    lines = [
+        f"Preset `{table2['preset']}`, {table2['steps']} steps per row, seeds "
+        f"{table2['seeds']}. The convergence rule: the held-out Total (or material "
+        "mean) PSNR of a run moves by less than 0.2 dB over the last quarter of its "
+        "training (`train.experiments.convergence`); the Runs table says which runs met it.",
+        "",
+    ]
+    unconverged = [
+        f"{row['label']} seed {row['seed']}"
+        for row in table2["rows"]
+        if not (row.get("convergence") or {}).get("converged", False)
+    ]
+    if unconverged:
+        lines += [
+            f"**Partial: {len(unconverged)} of {len(table2['rows'])} runs did not meet the "
+            f"convergence rule** ({', '.join(unconverged)}); read those numbers as a reading "
+            "at this training length. The same `ablate` command with a larger `--steps` "
+            "extends every row from its checkpoint.",
+            "",
+        ]
+    return lines
 
 
 def build(folder) -> str:
     """docs/results.md's text from the JSON in `folder`."""
     folder = pathlib.Path(folder)
-    table1, table2 = _load(folder, "table1.json"), _load(folder, "table2.json")
-    fig5 = _load(folder, "fig5.json")
+    table1 = _load(folder, "table1.json")
+    studies = {name: _load(folder / name, "table2.json") for name in STUDIES}
     lines = [HEADER, "", "# Results: Table 1, Table 2 and Fig. 5 on the synthetic benchmark", ""]
-    if table2 is not None:
-        lines += [
-            f"Preset `{table2['preset']}`, {table2['steps']} steps per row, seeds "
-            f"{table2['seeds']}. The convergence rule: the held-out Total (or material "
-            "mean) PSNR of a run moves by less than 0.2 dB over the last quarter of its "
-            "training (`train.experiments.convergence`); the Runs table says which runs met it "
-            "and the Notes how the step count was chosen.",
-            "",
-        ]
-        unconverged = [
-            f"{row['label']} seed {row['seed']}"
-            for row in table2["rows"]
-            if not (row.get("convergence") or {}).get("converged", False)
-        ]
-        if unconverged:
-            lines += [
-                f"**Partial: {len(unconverged)} of {len(table2['rows'])} runs did not meet the "
-                f"convergence rule** ({', '.join(unconverged)}); read every number as a reading "
-                "at this training length. The same `ablate` command with a larger `--steps` "
-                "extends every row from its checkpoint.",
-                "",
-            ]
+    lines += table1_section(table1, _load(folder, "table1_paper_head.json"))
+    for name, title in STUDIES.items():
+        table2 = studies[name]
+        lines += table2_section(table2, title, residual=name == "residual")
+        if table2 is None:
+            continue
+        lines += _study_intro(table2) + inputs_section(table1, table2)
+        lines += runs_section(table2) + curves_section(_load(folder / name, "curves.json"), name)
+    lines += fig5_section(_load(folder, "fig5.json"))
     notes = folder / "notes.md"
-    lines += table1_section(table1, table2) + table2_section(table2) + fig5_section(fig5)
-    lines += runs_section(table2) + curves_section(_load(folder, "curves.json"))
     if notes.is_file():
         lines += ["## Notes", "", notes.read_text().strip(), ""]
-    lines += reproduce_section(table2)
+    lines += reproduce_section(studies)
     return "\n".join(lines)
 
 
@@ -515,25 +601,31 @@ def main(argv=None) -> int:
     parser.add_argument("--results", default="docs/results", help="folder of the study JSON")
     parser.add_argument("--out", default="docs/results.md", help="the Markdown page to write")
     parser.add_argument(
-        "--curves", default=None, metavar="STUDY",
-        help="first collect every row's held-out PSNR series from this study folder (the one "
-        "table2.json was trained in) into RESULTS/curves.json and draw RESULTS/curves.png",
+        "--curves", action="append", default=[], metavar="STUDY=DIR",
+        help="first collect every row's held-out PSNR series of study STUDY "
+        f"({', '.join(STUDIES)}) from its folder DIR into RESULTS/STUDY/curves.json and draw "
+        "RESULTS/STUDY/curves.png",
     )  # fmt: skip
     args = parser.parse_args(argv)
     folder = pathlib.Path(args.results)
-    if args.curves is not None:
-        table2 = _load(folder, "table2.json")
+    for given in args.curves:
+        name, _, study_dir = given.partition("=")
+        if name not in STUDIES or not study_dir:
+            print(f"error: --curves {given}: expected STUDY=DIR, STUDY one of "
+                  f"{', '.join(STUDIES)}", file=sys.stderr)  # fmt: skip
+            return 2
+        table2 = _load(folder / name, "table2.json")
         if table2 is None:
-            print(f"error: --curves needs {folder / 'table2.json'}", file=sys.stderr)
+            print(f"error: --curves needs {folder / name / 'table2.json'}", file=sys.stderr)
             return 2
         try:
-            curves = collect_curves(args.curves, table2)
+            curves = collect_curves(study_dir, table2)
         except InputError as e:
-            print(f"error: --curves {args.curves}: {e}", file=sys.stderr)
+            print(f"error: --curves {given}: {e}", file=sys.stderr)
             return 2
-        atomic_write(folder / "curves.json", json.dumps(curves, indent=1) + "\n")
-        draw_curves(curves, folder / "curves.png")
-        print(f"wrote {folder / 'curves.json'}, {folder / 'curves.png'}")
+        atomic_write(folder / name / "curves.json", json.dumps(curves, indent=1) + "\n")
+        draw_curves(curves, folder / name / "curves.png")
+        print(f"wrote {folder / name / 'curves.json'}, {folder / name / 'curves.png'}")
     atomic_write(args.out, build(args.results) + "\n")
     print(f"wrote {args.out}")
     return 0
