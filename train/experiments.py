@@ -367,13 +367,17 @@ def ablate(
     spread_rows: Sequence[str] = SPREAD_ROWS,
     progress: bool = True,
     command: str | None = None,
+    json_path=None,
     **train_options,
 ) -> dict:
     """Train Full and the ablations (same data, steps and settings) and score them: Table 2.
 
     Resumable: a row whose OUT/<name>/seed<s>/row.json matches its settings is not retrained; a
     row with a checkpoint but no result resumes from it. So a study cut off part-way continues
-    when the same command is run again.
+    when the same command is run again. With `json_path`, the study JSON there is rewritten
+    after every finished row (so the rows done so far can be committed), and rows it already
+    holds with the same settings count as finished: a study continues on another machine from
+    its committed JSON (rows that were part-way restart, their checkpoints stayed behind).
 
     Args:
         data_dir: the dataset.
@@ -419,8 +423,31 @@ def ablate(
         if row.skip is not None
     ]
     finished: dict[StudyRow, dict] = {}
+    committed = _committed_rows(json_path)
+    for row in plan:
+        done = committed.get((row.name, row.seed))
+        if (
+            row.skip is None
+            and done is not None
+            and done.get("settings") == _settings(configs[row])
+        ):
+            print(f"[ablate] {row.label} seed {row.seed}: finished earlier ({json_path})",
+                  file=sys.stderr)  # fmt: skip
+            finished[row] = done
+
+    def record(row: StudyRow, result: dict) -> None:
+        finished[row] = result
+        if json_path is not None:
+            partial = summarise_study([finished[r] for r in plan if r in finished], skipped)
+            partial.update(
+                steps=steps, preset=preset, seeds=list(seeds), machine=machine(base.devices),
+                command=command, settings=_settings(base.replace(ablation=None)),
+                partial=len(finished) < len([r for r in plan if r.skip is None]),
+            )  # fmt: skip
+            write_study(json_path, partial)
+
     with loop.notes_once():
-        pending = [row for row in plan if row.skip is None]
+        pending = [row for row in plan if row.skip is None and row not in finished]
         while pending:
             held = []
             for row in pending:
@@ -428,7 +455,7 @@ def ablate(
                 if result is None:
                     held.append(row)
                 else:
-                    finished[row] = result
+                    record(row, result)
             if held:
                 print(
                     f"[ablate] waiting for {len(held)} row(s) another ablate process is training: "
@@ -445,6 +472,17 @@ def ablate(
         command=command, settings=_settings(base.replace(ablation=None)),
     )  # fmt: skip
     return study
+
+
+def _committed_rows(json_path) -> dict[tuple[str, int], dict]:
+    """The finished rows of a study JSON written earlier (by `ablate`), by (name, seed)."""
+    if json_path is None or not pathlib.Path(json_path).is_file():
+        return {}
+    try:
+        rows = json.loads(pathlib.Path(json_path).read_text()).get("rows", [])
+    except (OSError, ValueError) as error:
+        raise InputError(f"--json {json_path}: not a study JSON ({error})") from None
+    return {(row["name"], row["seed"]): row for row in rows if "columns" in row}
 
 
 def _print_plan(plan: Sequence[StudyRow], base: TrainConfig) -> None:
