@@ -137,7 +137,7 @@ SHARED = SharedSettings(
     tilt_deg=4.0,
     shape_error=0.15,
     shape_cells=6,
-    roughness=(0.08, 0.01),
+    roughness=(0.065, 0.009),
     specular=(0.09, 0.003),
     sss=(0.02, 0.0033),
 )
