@@ -62,8 +62,9 @@ PARITY_TOLERANCE = 1e-4
 GATED = ("loss_rel", "grad_norm_rel", "params_rel")
 """The float64 parity differences that must be below the tolerance."""
 COLUMNS = [
-    "impl", "preset", "size", "batch", "lights", "remat", "data", "trainable_M", "compile_s",
-    "peak_gb", "temporaries_gb", "gflop", "step_ms", "cpu_ms", "images_per_s", "vs_torch",
+    "impl", "preset", "size", "batch", "lights", "head", "remat", "data", "trainable_M",
+    "compile_s", "peak_gb", "temporaries_gb", "gflop", "step_ms", "cpu_ms", "images_per_s",
+    "vs_torch",
 ]  # fmt: skip
 
 
@@ -481,6 +482,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="PRESET:SIZE:BATCH entries, or 'scaling' (small 128/256/512 x batch 1/2/4, paper 512)",
     )
     parser.add_argument("--remat", choices=("both", "on", "off"), default="both")
+    parser.add_argument(
+        "--prior-head", choices=("paper", "residual", "both"), default="paper",
+        help="the model's heads: the paper's, the prior-residual one, or both (same batch)",
+    )  # fmt: skip
     parser.add_argument("--repeats", type=int, default=3, help="timed steps (0: compile only)")
     parser.add_argument("--lights", type=int, default=37, help="M of L_relit (default 37)")
     parser.add_argument("--seed", type=int, default=0, help="init seed")
@@ -571,11 +576,13 @@ def run(args) -> int:
         arrays = random_batch(shapes) if arrays is None else arrays
         common = {"preset": preset, "size": size, "batch": batch, "lights": args.lights}
         case_rows = []
-        for index, remat in enumerate(remats):
-            cfg = dataclasses.replace(cfg_base, remat=remat)
+        heads = ("paper", "residual") if args.prior_head == "both" else (args.prior_head,)
+        variants = [(head, remat) for head in heads for remat in remats]
+        for index, (head, remat) in enumerate(variants):
+            cfg = dataclasses.replace(cfg_base, remat=remat, prior_head=head)
             keep_first = bool(peers) and index == 0
             row, first = jax_case(cfg, arrays, shapes, args, keep_first)
-            case_rows.append({**common, "remat": remat, "data": source, **row})
+            case_rows.append({**common, "head": head, "remat": remat, "data": source, **row})
             print(_common.format_table(case_rows[-1:], COLUMNS), flush=True)
             for impl in peers if first is not None else ():
                 try:
