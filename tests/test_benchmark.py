@@ -133,17 +133,32 @@ def test_a_blocker_between_a_vertex_and_the_light_shadows_it():
 
 
 @pytest.mark.slow
-def test_prior_rows_stay_inside_the_calibration_band(tmp_path):
-    """Table 1's HM and AFHR rows on a small fixed-seed 256² split: within 1.5 dB of the paper."""
-    from train import evaluate, experiments
+def test_prior_rows_stay_inside_the_calibration_band_and_averaging_wins_nothing(tmp_path):
+    """Table 1's HM and AFHR rows on a small fixed-seed 256² split: within 1.5 dB of the paper,
+    and neither the 50/50 average nor the best fixed blend (fitted on the train split) of the two
+    priors beats the better prior by more than 1 dB on any map (their errors share a part)."""
+    from hafmat_jax.metrics import masked_psnr
+    from train import blend, evaluate, experiments
 
     root = synth.generate(tmp_path / "d", subjects=8, views=2, resolution=256, seed=0,
                           test_fraction=0.5, progress=False)  # fmt: skip
-    rows = experiments.evaluate_priors(root, "test", progress=False)
+    rows = experiments.evaluate_priors(root, "test", progress=False, with_blend=True)
     for prior, paper in evaluate.PAPER_PRIOR_ROWS.items():
         for column, value in paper.items():
             if column in evaluate.MATERIAL_COLUMNS:
                 assert abs(rows[prior][column] - value) <= 1.5, (prior, column)
+    components = [f"{p}_{n}" for p in ("hm", "afhr") for n in MAP_NAMES if n != "sss"]
+    views = blend.load_views(root, "test", components)
+    columns = {name: column for column, name in evaluate.MATERIAL_COLUMNS.items()}
+    for name in ("normal", "diffuse", "roughness", "specular"):
+        column = columns[name]
+        better = max(rows["HM"][column], rows["AFHR"][column])
+        assert rows[experiments.BLEND_ROW][column] - better <= 1.0, column
+        average = np.mean([
+            masked_psnr(v[name], blend.blend_maps(name, (0.5, 0.5), (v[f"hm_{name}"],
+                        v[f"afhr_{name}"]), v["mask"][..., 0] > 0.5), v["mask"]) for v in views
+        ])  # fmt: skip
+        assert average - better <= 1.0, column
 
 
 def test_the_reader_says_when_a_dataset_predates_the_calibrated_generator(synth_dataset, tmp_path,
