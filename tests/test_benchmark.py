@@ -133,32 +133,46 @@ def test_a_blocker_between_a_vertex_and_the_light_shadows_it():
 
 
 @pytest.mark.slow
-def test_prior_rows_stay_inside_the_calibration_band_and_averaging_wins_nothing(tmp_path):
-    """Table 1's HM and AFHR rows on a small fixed-seed 256² split: within 1.5 dB of the paper,
-    and neither the 50/50 average nor the best fixed blend (fitted on the train split) of the two
-    priors beats the better prior by more than 1 dB on any map (their errors share a part)."""
+def test_prior_rows_stay_near_the_paper_and_the_priors_share_their_errors(tmp_path):
+    """On a small fixed-seed split (32 subjects, one view each, 128²): the prior rows of Table 1
+    near the paper's, the two priors' errors correlated, and neither the 50/50 average nor the
+    best fixed blend (fitted on the train split) far above the better prior.
+
+    A subject's shared error moves a split's mean PSNR by up to 2 dB at 16 test subjects, so the
+    bounds here are wider than the calibration targets (1.5 dB band, 1 dB gain), which
+    docs/data.md measures on 64 test subjects (tools/benchmark_difficulty.py)."""
     from hafmat_jax.metrics import masked_psnr
     from train import blend, evaluate, experiments
 
-    root = synth.generate(tmp_path / "d", subjects=8, views=2, resolution=256, seed=0,
+    root = synth.generate(tmp_path / "d", subjects=32, views=1, resolution=128, seed=0,
                           test_fraction=0.5, progress=False)  # fmt: skip
     rows = experiments.evaluate_priors(root, "test", progress=False, with_blend=True)
     for prior, paper in evaluate.PAPER_PRIOR_ROWS.items():
         for column, value in paper.items():
             if column in evaluate.MATERIAL_COLUMNS:
-                assert abs(rows[prior][column] - value) <= 1.5, (prior, column)
+                assert abs(rows[prior][column] - value) <= 3.0, (prior, column)
     components = [f"{p}_{n}" for p in ("hm", "afhr") for n in MAP_NAMES if n != "sss"]
     views = blend.load_views(root, "test", components)
     columns = {name: column for column, name in evaluate.MATERIAL_COLUMNS.items()}
     for name in ("normal", "diffuse", "roughness", "specular"):
         column = columns[name]
         better = max(rows["HM"][column], rows["AFHR"][column])
-        assert rows[experiments.BLEND_ROW][column] - better <= 1.0, column
+        assert rows[experiments.BLEND_ROW][column] - better <= 1.5, column
         average = np.mean([
             masked_psnr(v[name], blend.blend_maps(name, (0.5, 0.5), (v[f"hm_{name}"],
                         v[f"afhr_{name}"]), v["mask"][..., 0] > 0.5), v["mask"]) for v in views
         ])  # fmt: skip
-        assert average - better <= 1.0, column
+        assert average - better <= 1.5, column
+        if name in ("normal", "roughness"):
+            # The shared part: across views, the two priors' mean errors go the same way (v2
+            # drew them independently). Measured on 128 views: normal 0.70, roughness 0.51; the
+            # view means of diffuse and specular are dominated by each prior's own global gain.
+            errors = [
+                [float(np.mean((v[f"{p}_{name}"] - v[name])[v["mask"][..., 0] > 0.5]))
+                 for v in views]
+                for p in ("hm", "afhr")
+            ]  # fmt: skip
+            assert np.corrcoef(*errors)[0, 1] > 0.3, name
 
 
 def test_the_reader_says_when_a_dataset_predates_the_calibrated_generator(synth_dataset, tmp_path,
