@@ -1,6 +1,6 @@
 """How hard is the synthetic benchmark: prior rows, learning-free combinations, the renderer gap.
 
-    python tools/benchmark_difficulty.py DATA [--split test] [--json docs/results/benchmark.json]
+    python tools/benchmark_difficulty.py DATA [--split test] [--json docs/results/benchmark_R.json]
         [--figure docs/images/benchmark.png] [--docs docs/data.md]
 
 Measures on a dataset split (made by `hafmat synth`):
@@ -238,7 +238,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("data", help="a dataset folder made by hafmat synth")
     parser.add_argument("--split", default="test")
-    parser.add_argument("--json", default=str(ROOT / "docs/results/benchmark.json"))
+    parser.add_argument(
+        "--json", default=None, help="default: docs/results/benchmark_RESOLUTION.json"
+    )
     parser.add_argument("--figure", default=str(ROOT / "docs/images/benchmark.png"))
     parser.add_argument("--docs", default=None, help="markdown file whose tables to rewrite")
     parser.add_argument(
@@ -248,7 +250,9 @@ def main(argv=None) -> int:
     try:
         root = pathlib.Path(args.data)
         report = measure(root, args.split)
-        out = pathlib.Path(args.json)
+        out = pathlib.Path(
+            args.json or ROOT / f"docs/results/benchmark_{report['resolution']}.json"
+        )
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(report, indent=1) + "\n")
         print(markdown(report))
