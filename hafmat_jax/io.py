@@ -38,7 +38,6 @@ from hafmat_jax import schema
 from hafmat_jax.errors import InputError
 
 PNG_SUFFIXES = (".png",)
-JPEG_SUFFIXES = (".jpg", ".jpeg")
 EXR_SUFFIXES = (".exr",)
 
 MAX_PIXELS = 1 << 28
@@ -49,7 +48,6 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 # PNG colour type -> channels (grey, RGB, grey + alpha, RGBA); 3 is a palette.
 _PNG_COLOUR_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}
-_PNG_PALETTE = 3
 _HALF_MAX = float(np.finfo(np.float16).max)
 
 # One compiled kernel per shape instead of one dispatch (and compile) per primitive.

@@ -54,8 +54,6 @@ log = logging.getLogger(__name__)
 # Every sample has the photo, the mask and the five maps; the relit images only when asked for.
 _BASE_FILES = (schema.IMAGE, schema.MASK, *schema.MAP_NAMES)
 _RELIT_FILES = tuple(schema.relit_name(name) for name in schema.RELIT_NAMES)
-# Batch entries that are not pixel maps (drop "path" before handing a batch to jax).
-METADATA_KEYS = ("path", "valid")
 
 # A mask pixel farther than MASK_SOFT_DISTANCE from both 0 and 1 is "soft"; anti-aliased edges are
 # fine, a grey image is not a mask.

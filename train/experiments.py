@@ -222,7 +222,7 @@ def train_or_raise(config: TrainConfig) -> RunResult:
 
 #: Every row `ablate` knows, in the paper's order, plus the extra "eq. 8 + residual" reading
 #: (issue 14) and "w/o material priors" (the guidance a photo gets without the two material
-#: networks). A row runs only when `hafmat_jax.config.VARIANTS` has it (`available_rows`).
+#: networks). A row runs only when `hafmat_jax.config.VARIANTS` has it (`plan_rows`).
 STUDY_ROWS = ("full", "wo_guid", "wo_pguid", "wo_maffm", "wo_dino", "wo_hm", "wo_afhr",
               "eq8_residual", "wo_mprior")  # fmt: skip
 #: Rows trained with every `--seeds` seed by default (issue 14: their seed spread is reported).
@@ -246,11 +246,6 @@ class StudyRow(NamedTuple):
     label: str
     seed: int
     skip: str | None
-
-
-def available_rows() -> tuple[str, ...]:
-    """The study rows this build can train: STUDY_ROWS that `config.VARIANTS` defines."""
-    return tuple(name for name in STUDY_ROWS if name in config_lib.VARIANTS)
 
 
 def parse_list(text: str, flag: str, kind=str) -> tuple:

@@ -103,20 +103,6 @@ def material_loss(
     return sum(terms.values()), terms
 
 
-def relit_image(m: bsdf.Materials, lights: bsdf.PointLights, mask: jax.Array) -> jax.Array:
-    """R(materials, light) of eq. 11: the masked sRGB render under the given lights (summed).
-
-    Args:
-        m: bsdf.Materials, leaves [B, H, W, C].
-        lights: the lights (their contributions are summed).
-        mask: [B, H, W, 1].
-
-    Returns:
-        [B, H, W, 3] sRGB in [0, 1], zero outside the mask.
-    """
-    return bsdf.linear_to_srgb(bsdf.render(m, lights)) * mask
-
-
 def relit_l1(
     predicted: bsdf.Materials, target: bsdf.Materials, mask: jax.Array, rig: bsdf.PointLights
 ) -> jax.Array:
