@@ -363,6 +363,8 @@ def _eval(args: argparse.Namespace) -> int:
         name = f"HAFMat {meta.get('preset') or cfg.name}" + (
             f" ({meta['ablation']})" if meta.get("ablation") else ""
         )
+        if cfg.prior_head != "paper":  # a deviation from the paper: said in every table
+            name += f", {cfg.prior_head} head"
         for steps in refine_steps:
             label = name if not steps else f"{name} + refine {steps}"
             figures = figure_writers[steps]
