@@ -212,10 +212,11 @@ def table1_section(table1: dict | None, paper_head: dict | None = None) -> list[
     for label, row in (paper_head or {}).get("rows", {}).items():
         ours[f"{label}, paper head"] = row
     rows = []
+    models = [label for label in ours if label.startswith("HAFMat")]
     for label, row in ours.items():
         rows.append([f"{label} (ours)", *(_number(row.get(c)) for c in COLUMNS)])
         paper = evaluate.PAPER_PRIOR_ROWS.get(label)
-        if paper is None and label.startswith("HAFMat"):
+        if paper is None and models and label == models[-1]:  # the paper's row once, after ours
             paper = PAPER_TABLE2["full"]
         if paper is not None:
             # The paper's HAFMat row is its own model (paper preset, 512², its data), whatever
