@@ -294,7 +294,9 @@ def table2_section(table2: dict | None, title: str = "Table 2 (ablations, test s
         lines += [
             f"Rows without material priors in their guidance ({', '.join(no_base)}) have no "
             "base to correct and keep the paper head in this study too; w/o material priors "
-            "corrects P-Nor for its normal map and keeps the paper head for the others.",
+            "corrects P-Nor for its normal map and keeps the paper head for the others. Rows "
+            f"marked{SHARED_MARK} are the paper-head study's runs: with no base, both studies "
+            "train the same model.",
             "",
         ]
     ours, paper_rows, diff_rows = [], [], []
@@ -573,11 +575,38 @@ def _study_intro(table2: dict) -> list[str]:
     return lines
 
 
+SHARED_MARK = " *"
+"""Marks a residual-study row taken from the paper-head study (`with_shared_rows`)."""
+
+
+def with_shared_rows(residual: dict | None, paper: dict | None) -> dict | None:
+    """The residual study with the no-base rows it lacks taken from the paper-head study.
+
+    A row whose guidance holds no material prior has no base, so it trains the same model in
+    both studies (bit for bit: same config, seed and data); the residual study may leave it to
+    the paper-head one. Such rows are labelled with SHARED_MARK.
+    """
+    if residual is None or paper is None:
+        return residual
+    have = {(row["name"], row["seed"]) for row in residual["rows"]}
+    extra = [
+        {**row, "label": row["label"] + SHARED_MARK}
+        for row in paper["rows"]
+        if row["name"] in NO_BASE_ROWS and (row["name"], row["seed"]) not in have
+    ]
+    if not extra:
+        return residual
+    from train.experiments import summarise_study
+
+    return {**residual, **summarise_study([*residual["rows"], *extra], residual["skipped"])}
+
+
 def build(folder) -> str:
     """docs/results.md's text from the JSON in `folder`."""
     folder = pathlib.Path(folder)
     table1 = _load(folder, "table1.json")
     studies = {name: _load(folder / name, "table2.json") for name in STUDIES}
+    studies["residual"] = with_shared_rows(studies["residual"], studies["paper"])
     lines = [HEADER, "", "# Results: Table 1, Table 2 and Fig. 5 on the synthetic benchmark", ""]
     lines += table1_section(table1, _load(folder, "table1_paper_head.json"))
     for name, title in STUDIES.items():
