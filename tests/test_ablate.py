@@ -418,3 +418,25 @@ def test_the_machine_record_names_the_devices_the_rows_trained_on():
     kind = jax.devices()[0].device_kind
     assert experiments.machine(1)["devices"] == f"1 x {kind}"
     assert experiments.machine()["devices"] == f"{jax.local_device_count()} x {kind}"
+
+
+def test_the_residual_study_takes_its_no_base_rows_from_the_paper_head_study():
+    from train import evaluate, results
+
+    def row(name, label, total):
+        return {"name": name, "label": label, "seed": 0, "steps": 10, "train_wall_s": 1.0,
+                "eval_wall_s": 1.0, "convergence": None,
+                "columns": dict.fromkeys(evaluate.COLUMNS, total)}  # fmt: skip
+
+    residual = experiments.summarise_study([row("full", "HAFMat (full)", 30.0)])
+    paper = experiments.summarise_study(
+        [
+            row("full", "HAFMat (full)", 25.0),
+            row("wo_pguid", "w/o P-Guid", 20.0),
+            row("wo_maffm", "w/o MAFFM", 21.0),
+        ]  # fmt: skip
+    )
+    merged = results.with_shared_rows(residual, paper)
+    assert list(merged["table"]) == ["HAFMat (full)", "w/o P-Guid" + results.SHARED_MARK]
+    assert merged["difference"]["w/o P-Guid" + results.SHARED_MARK]["Total"] == -10.0
+    assert results.with_shared_rows(residual, None) is residual
