@@ -434,7 +434,7 @@ def test_the_residual_study_takes_its_no_base_rows_from_the_paper_head_study():
             row("full", "HAFMat (full)", 25.0),
             row("wo_pguid", "w/o P-Guid", 20.0),
             row("wo_maffm", "w/o MAFFM", 21.0),
-        ]  # fmt: skip
+        ]
     )
     merged = results.with_shared_rows(residual, paper)
     assert list(merged["table"]) == ["HAFMat (full)", "w/o P-Guid" + results.SHARED_MARK]
