@@ -5,6 +5,10 @@ under the 37-light training rig (point lights) and under K environment lights (d
 importance-sampled from a vendored HDRI), forward and forward + backward (the gradient of a masked
 L1 loss against a target image with respect to all five maps).
 
+Two JAX rows: `jax` is `bsdf.render` as shipped (its own derivative rule, bsdf/render.py), `jax
+autodiff` the same forward differentiated by JAX's autodiff of the scan (`_render_autodiff`, the
+rule's reference); `bwd/fwd` is (forward + backward - forward) / forward of each row's own forward.
+
 Peers implement the DESIGN §4 formulas here, independently of `bsdf/`, once, over an array namespace
 (`NumpyOps`, `TorchOps`), summing lights in chunks. NumPy has no autodiff: its forward + backward
 runs the same formulas on forward-mode dual numbers (`Dual`, `DualOps`: one tangent per material
@@ -17,13 +21,17 @@ Run from the repository root:
 
     .venv/bin/python -m bench.bsdf                      # 512², 5 repeats (~40 min on 2 cores)
     .venv/bin/python -m bench.bsdf --size 128 --repeats 2 --json /tmp/bsdf.json   # quick
+    .venv/bin/python -m bench.bsdf --size 512 --cases rig37 --no-numpy --no-torch  # JAX rows only
 """
 
 import argparse
 import functools
+import importlib
 import math
 import pathlib
+import statistics
 import sys
+import time
 
 # `python bench/bsdf.py` would put bench/ first on sys.path, and this file would shadow the `bsdf`
 # package: run from the repository root instead.
@@ -138,12 +146,16 @@ def make_lights(num_env_lights, envmap=DEFAULT_ENVMAP):
 # ------------------------------------------------------------------------------------ JAX (bsdf)
 
 
-def jax_functions(kind):
-    """Jitted (forward, forward+backward) of bsdf.render for a light kind."""
+def jax_functions(kind, autodiff=False):
+    """Jitted (forward, forward+backward) of bsdf.render for a light kind.
+
+    `autodiff`: differentiate by JAX's autodiff of the scan instead of render's own rule.
+    """
     light_type = bsdf.PointLights if kind == "point" else bsdf.DirectionalLights
+    function = importlib.import_module("bsdf.render")._render_autodiff if autodiff else bsdf.render
 
     def render(maps, first, second):
-        return bsdf.render(bsdf.Materials(**maps), light_type(first, second))
+        return function(bsdf.Materials(**maps), light_type(first, second))
 
     def loss(maps, first, second, mask, target):
         return jnp.sum(jnp.abs(render(maps, first, second) - target) * mask) / jnp.sum(mask)
@@ -458,6 +470,38 @@ def block_call(function, *args):
     return jax.block_until_ready(function(*args))
 
 
+def time_interleaved(functions, repeats, warmup=1):
+    """`_common.time_call` of several callables, one call of each per round (the same minutes).
+
+    Args:
+        functions: dict name -> no-argument callable that blocks until done.
+        repeats: timed rounds; warmup: untimed rounds first.
+
+    Returns:
+        dict name -> `_common.time_call`'s dict (median/min/max wall ms, samples, median CPU ms).
+    """
+    for _ in range(warmup):
+        for function in functions.values():
+            function()
+    samples = {name: ([], []) for name in functions}
+    for _ in range(max(1, repeats)):
+        for name, function in functions.items():
+            start, cpu_start = time.perf_counter(), time.process_time()
+            function()
+            samples[name][0].append((time.perf_counter() - start) * 1e3)
+            samples[name][1].append((time.process_time() - cpu_start) * 1e3)
+    return {
+        name: {
+            "median_ms": statistics.median(wall),
+            "min_ms": min(wall),
+            "max_ms": max(wall),
+            "samples_ms": wall,
+            "cpu_median_ms": statistics.median(cpu),
+        }
+        for name, (wall, cpu) in samples.items()
+    }
+
+
 # ------------------------------------------------------------------------------------------ main
 
 
@@ -470,6 +514,7 @@ def parse_args(argv):
     parser.add_argument("--chunk", type=int, default=8, help="lights per chunk, all impls (8)")
     parser.add_argument("--cases", default="rig37,env", help="comma list of rig37, env (both)")
     parser.add_argument("--no-torch", action="store_true", help="skip torch even if installed")
+    parser.add_argument("--no-numpy", action="store_true", help="skip the NumPy peer (slow)")
     parser.add_argument(
         "--torch-threads", type=int, default=None, help="torch intra-op threads (the core count)"
     )
@@ -523,31 +568,50 @@ def main(argv=None):
         evaluations = args.size * args.size * num_lights
         flops = flops_per_pixel_light(kind == "point") * evaluations
         forward, forward_backward = jax_functions(kind)
+        autodiff_forward, autodiff_forward_backward = jax_functions(kind, autodiff=True)
         light_args = (jnp.asarray(first), jnp.asarray(second))
         reference = np.asarray(forward(jax_maps, *light_args))
         reference_loss, reference_grads = forward_backward(
             jax_maps, *light_args, jax_mask, jax_target
         )
-
-        numpy_forward = functools.partial(
-            peer_render, NumpyOps, maps, positions, kind, first, second, args.chunk
-        )
         check = {"case": case, "jax_max": float(np.abs(reference).max())}
-        check["numpy_fwd_max_abs_diff"] = float(np.abs(numpy_forward() - reference).max())
-        timings = {
+        autodiff_image = np.asarray(autodiff_forward(jax_maps, *light_args))
+        check["autodiff_fwd_max_abs_diff"] = float(np.abs(autodiff_image - reference).max())
+        autodiff_loss, autodiff_grads = autodiff_forward_backward(
+            jax_maps, *light_args, jax_mask, jax_target
+        )
+        check["autodiff_loss_abs_diff"] = abs(float(autodiff_loss) - float(reference_loss))
+        check["autodiff_grad_max_rel_diff"] = _max_relative_difference(
+            reference_grads, autodiff_grads
+        )
+        jax_timings = {
             ("jax", "fwd"): functools.partial(block_call, forward, jax_maps, *light_args),
             ("jax", "fwd+bwd"): functools.partial(
                 block_call, forward_backward, jax_maps, *light_args, jax_mask, jax_target
             ),
-            ("numpy", "fwd"): numpy_forward,
-            ("numpy", "fwd+bwd"): functools.partial(
+            ("jax autodiff", "fwd"): functools.partial(
+                block_call, autodiff_forward, jax_maps, *light_args
+            ),
+            ("jax autodiff", "fwd+bwd"): functools.partial(
+                block_call, autodiff_forward_backward, jax_maps, *light_args, jax_mask, jax_target
+            ),
+        }
+        timings = {}
+        if not args.no_numpy:
+            numpy_forward = functools.partial(
+                peer_render, NumpyOps, maps, positions, kind, first, second, args.chunk
+            )
+            check["numpy_fwd_max_abs_diff"] = float(np.abs(numpy_forward() - reference).max())
+            timings[("numpy", "fwd")] = numpy_forward
+            timings[("numpy", "fwd+bwd")] = functools.partial(
                 numpy_forward_backward,
                 maps, positions, kind, first, second, args.chunk, mask, target,
-            ),
-        }  # fmt: skip
-        numpy_loss, numpy_grads = timings[("numpy", "fwd+bwd")]()
-        check["numpy_loss_abs_diff"] = abs(float(numpy_loss) - float(reference_loss))
-        check["numpy_grad_max_rel_diff"] = _max_relative_difference(numpy_grads, reference_grads)
+            )  # fmt: skip
+            numpy_loss, numpy_grads = timings[("numpy", "fwd+bwd")]()
+            check["numpy_loss_abs_diff"] = abs(float(numpy_loss) - float(reference_loss))
+            check["numpy_grad_max_rel_diff"] = _max_relative_difference(
+                numpy_grads, reference_grads
+            )
         if torch_ops is not None:
             lights = (torch_ops.asarray(first), torch_ops.asarray(second))
             timings[("torch", "fwd")] = functools.partial(
@@ -571,14 +635,18 @@ def main(argv=None):
             flush=True,
         )
 
-        measured = {}
+        # The JAX rows alternate call by call (the same minutes on a shared machine); JAX's first
+        # call compiles. Peers warm caches; the 1024-light NumPy/torch cells are slow, so they
+        # take fewer repeats.
+        measured = time_interleaved(jax_timings, repeats=args.repeats, warmup=1)
+        for (impl, mode), timing in measured.items():
+            print(
+                f"  {case} {impl} {mode}: {timing['median_ms']:.1f} ms "
+                f"(cpu {timing['cpu_median_ms']:.1f} ms)",
+                flush=True,
+            )
         for (impl, mode), function in timings.items():
-            if function is None:
-                measured[(impl, mode)] = None
-                continue
-            # JAX's first call compiles; peers warm caches. The 1024-light NumPy/torch cells are
-            # slow, so they take fewer repeats.
-            repeats = args.repeats if impl == "jax" or num_lights < 100 else min(args.repeats, 3)
+            repeats = args.repeats if num_lights < 100 else min(args.repeats, 3)
             measured[(impl, mode)] = _common.time_call(function, repeats=repeats, warmup=1)
             timing = measured[(impl, mode)]
             print(
@@ -597,6 +665,13 @@ def main(argv=None):
                     if timing is None or peer_timing is None
                     else peer_timing["median_ms"] / timing["median_ms"]
                 )
+            forward_timing = measured.get((impl, "fwd"))
+            if mode == "fwd+bwd" and timing is not None and forward_timing is not None:
+                for key, unit in (
+                    ("bwd_over_fwd", "median_ms"),
+                    ("cpu_bwd_over_fwd", "cpu_median_ms"),
+                ):
+                    row[key] = (timing[unit] - forward_timing[unit]) / forward_timing[unit]
             if timing is not None:
                 seconds = timing["median_ms"] * 1e-3
                 useful = flops * (FWD_BWD_FLOP_FACTOR if mode == "fwd+bwd" else 1.0)
@@ -607,13 +682,15 @@ def main(argv=None):
 
     columns = [
         ("case", "case"), ("mode", "mode"), ("impl", "impl"), ("ms", "ms"), ("cpu_ms", "cpu ms"),
+        ("bwd_over_fwd", "bwd/fwd"), ("cpu_bwd_over_fwd", "cpu bwd/fwd"),
         ("evals_per_s", "pixel-light evals/s"), ("x_jax", "vs jax"), ("x_numpy", "vs numpy"),
         ("x_torch", "vs torch"), ("gflops", "GFLOP/s"), ("bound_fraction", "of matmul bound"),
     ]  # fmt: skip
     print()
     print(
         f"size {args.size}x{args.size}, median of {args.repeats} after warm-up "
-        f"(1024-light peers: up to 3); 'vs X' = X's ms / this ms (> 1: faster than X)"
+        f"(1024-light peers: up to 3); 'vs X' = X's ms / this ms (> 1: faster than X); "
+        f"bwd/fwd = (fwd+bwd - fwd) / fwd of the row's impl (wall, and process CPU time)"
     )
     print(_common.format_table(rows, columns))
     if args.json:
