@@ -466,9 +466,11 @@ def _ablate(args: argparse.Namespace) -> int:
         for field in dataclasses.fields(TrainConfig)
         if hasattr(args, field.name) and field.name not in ("data", "out", "steps", "preset")
     }
+    steps = None if args.epochs is not None else args.steps
+    # Bad flags fail here, before any worker process is started or this one is pinned.
+    TrainConfig(data=args.data, out=args.out, steps=steps, preset=args.preset, **options)
     worker_argv = shlex.split(_command_line("ablate", args))[1:]
     workers = experiments.start_workers(args.workers, worker_argv, args.out)
-    steps = None if args.epochs is not None else args.steps
     json_path = args.json or f"{args.out}/table2.json"
     study = experiments.ablate(
         args.data, args.out, steps=steps, preset=args.preset,
