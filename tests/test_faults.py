@@ -310,13 +310,7 @@ def test_check_data_passes_a_clean_dataset(synth_dataset, capsys):
     assert "all" in captured.out and captured.err == ""
 
 
-def test_second_signal_aborts_at_once():
-    with loop._StopRequest() as stop:
-        os.kill(os.getpid(), signal.SIGTERM)
-        assert stop.signal == signal.SIGTERM
-        with pytest.raises(KeyboardInterrupt):
-            os.kill(os.getpid(), signal.SIGINT)
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+# A second signal, and a signal before the first step: tests/test_interrupts.py (subprocesses).
 
 
 # --- the bad-input sweep --------------------------------------------------------------------------

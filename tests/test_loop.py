@@ -7,6 +7,7 @@ samples, so 4 steps an epoch at batch 1), so they reuse the step other files com
 import dataclasses
 import json
 import os
+import shlex
 import signal
 
 import jax
@@ -199,8 +200,12 @@ def test_ctrl_c_saves_and_exits(tiny_run_data, init_file, tmp_path, monkeypatch,
 
     _patch_batches(monkeypatch, 2, interrupt)
     out = tmp_path / "interrupted"
-    assert cli.main(_args(tiny_run_data, out, init_file, "--steps", "5")) == 130
-    assert "stopped by SIGINT: saved step 2" in capsys.readouterr().err
+    argv = _args(tiny_run_data, out, init_file, "--steps", "5")
+    assert cli.main(argv) == 130
+    err = capsys.readouterr().err
+    assert "SIGINT: finishing the step in flight, saving and stopping" in err
+    resume = shlex.join(["hafmat", *argv, "--resume"])
+    assert f"stopped by SIGINT: saved step 2 to {out}" in err and f"continue with: {resume}" in err
     meta = checkpoint.read_meta(checkpoint.latest_checkpoint(out))
     assert meta["step"] == 2
 

@@ -754,9 +754,18 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of `hafmat`; returns the exit code (0 ok, 2 bad input, 1 internal fault)."""
+    """Entry point of `hafmat`; returns the exit code (0 ok, 2 bad input, 1 internal fault).
+
+    SIGINT (Ctrl-C) and SIGTERM end the process at once with one `stopped by SIGINT` line (exit
+    130 / 143), also while XLA compiles, except in a training loop with a step to save
+    (`hafmat_jax.interrupts`, `train.loop`).
+    """
+    from hafmat_jax import interrupts
+
     argv = list(sys.argv[1:] if argv is None else argv)
     selected = next((a for a in argv if not a.startswith("-")), None)
+    installed = interrupts.install()
+    interrupts.set_command(["hafmat", *argv])
     try:
         parser = build_parser(selected)
         args = parser.parse_args(argv)
@@ -771,9 +780,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         # A path the user gave that the OS refused: still bad input, still one line.
         print(f"error: {e.filename}: {e.strerror}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # only where the watcher could not be installed (not the main thread)
         print("error: interrupted", file=sys.stderr)
         return 130
+    finally:
+        interrupts.set_command(None)
+        if installed:
+            interrupts.uninstall()
 
 
 if __name__ == "__main__":

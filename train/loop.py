@@ -10,9 +10,11 @@ evaluation) and ``checkpoints/`` (see `train.checkpoint`). With ``resume=True`` 
 optimiser state, PRNG key and the position in the data order are restored, so the resumed run is
 bit-identical to one that never stopped. A NaN/inf loss stops the run (exit code 1) with a message
 naming the step, leaving the last good checkpoint in place; SIGINT (Ctrl-C) or SIGTERM (cluster
-preemption) finishes the step in flight, saves and stops (exit code 130 or 143); a file that fails
-to decode stops the run after saving the last finished step (exit code 2); a checkpoint that
-cannot be written (a full disk) stops it with exit code 3, the previous checkpoint intact.
+preemption) finishes the step in flight, saves and stops (exit code 130 or 143), naming the
+command that continues the run; before the first step has finished (start-up, XLA compiling the
+step) there is nothing to save and it ends the process at once (`hafmat_jax.interrupts`); a file
+that fails to decode stops the run after saving the last finished step (exit code 2); a checkpoint
+that cannot be written (a full disk) stops it with exit code 3, the previous checkpoint intact.
 """
 
 from __future__ import annotations
@@ -23,11 +25,13 @@ import errno
 import json
 import math
 import pathlib
+import shlex
 import signal
 import sys
 import time
 from typing import Any, NamedTuple
 
+from hafmat_jax import interrupts
 from hafmat_jax.errors import InputError
 from train import checkpoint as ckpt
 from train.config import PAPER_EPOCHS, TrainConfig, flag
@@ -630,39 +634,71 @@ def evaluate_held_out(session: Session) -> dict[str, float]:
     return result
 
 
-class _StopRequest:
-    """Turns the first SIGINT or SIGTERM into a flag the loop checks between steps.
+def resume_hint(run_dir) -> str:
+    """How to continue a stopped run, in the terms of the command that started it."""
+    argv = interrupts.command()
+    if argv and len(argv) > 1 and argv[1] == "train":
+        return "continue with: " + shlex.join(argv if "--resume" in argv else [*argv, "--resume"])
+    if argv and len(argv) > 1 and argv[1] in ("ablate", "demo"):
+        return "continue by running the same command again (it resumes): " + shlex.join(argv)
+    return f"continue with train.run(config.replace(resume=True)) (run folder {run_dir})"
 
-    A second signal (of either kind) raises KeyboardInterrupt at once; the atomic checkpoint
-    writes make that safe at any point.
+
+def _saved_state(run_dir) -> str:
+    """The latest checkpoint of a run folder, in words."""
+    latest = ckpt.latest_checkpoint(run_dir)
+    return f"the latest checkpoint is {latest}" if latest else "no checkpoint was written yet"
+
+
+class _StopRequest:
+    """The run's SIGINT and SIGTERM (`hafmat_jax.interrupts`).
+
+    Until `arm()` (the loop calls it once a step has finished: there is work to save) a signal
+    ends the process at once, saying there was nothing to save; this is what stops a run while
+    XLA compiles its first step, which does not return to Python for tens of seconds. Once armed,
+    the first signal is a flag the loop checks between steps (it saves and stops); a second
+    ends the process at once, the last checkpoint intact (checkpoints are written atomically).
     """
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = interrupts.SIGNALS
 
-    def __init__(self):
-        self.signal: int | None = None
-        self._previous: dict[int, Any] = {}
+    def __init__(self, run_dir=None, first_step: int = 1):
+        self._run_dir = run_dir
+        self._first_step = first_step
+        self._deferral = interrupts.Deferral(note=self._abort_note)
+        self._stack = contextlib.ExitStack()
+
+    @property
+    def signal(self) -> int | None:
+        return self._deferral.signal
 
     @property
     def requested(self) -> bool:
-        return self.signal is not None
+        """Whether a signal asked the loop to stop (after the watcher has seen every signal)."""
+        interrupts.settle()
+        return self._deferral.requested
+
+    def arm(self) -> None:
+        self._deferral.armed = True
+
+    def _start_up_note(self) -> str:
+        return (
+            f"before step {self._first_step} finished, nothing to save; "
+            f"{_saved_state(self._run_dir)}; {resume_hint(self._run_dir)}"
+        )
+
+    def _abort_note(self) -> str:
+        return f"the step in flight is lost; {_saved_state(self._run_dir)}; " + resume_hint(
+            self._run_dir
+        )
 
     def __enter__(self):
-        import threading
-
-        if threading.current_thread() is threading.main_thread():
-            for signum in self.SIGNALS:
-                self._previous[signum] = signal.signal(signum, self._handle)
+        self._stack.enter_context(interrupts.deferring(self._deferral))
+        self._stack.enter_context(interrupts.noting(self._start_up_note))
         return self
 
-    def _handle(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
-        self.signal = signum  # no printing here: the handler may interrupt a write to stderr
-
     def __exit__(self, *exc_info):
-        for signum, previous in self._previous.items():
-            signal.signal(signum, previous)
+        self._stack.close()
 
 
 def train_steps(session: Session) -> RunResult:
@@ -717,7 +753,7 @@ def train_steps(session: Session) -> RunResult:
         return str(ckpt.latest_checkpoint(run_dir))
 
     try:
-        with _StopRequest() as stop:
+        with _StopRequest(run_dir, start + 1) as stop:
             while current < session.total_steps:
                 try:
                     epoch, position, batch = next(batches)
@@ -734,6 +770,7 @@ def train_steps(session: Session) -> RunResult:
                 loss = float(ckpt.to_host(metrics["loss"]))
                 current += 1
                 window_steps += 1
+                stop.arm()  # from here on there is a step to save
                 if not math.isfinite(loss):
                     kept = ckpt.latest_checkpoint(run_dir)
                     print(
@@ -766,7 +803,11 @@ def train_steps(session: Session) -> RunResult:
                 if stop.requested:
                     saved = save_unsaved()
                     name = signal.Signals(stop.signal).name
-                    print(f"stopped by {name}: saved step {current} to {saved}", file=sys.stderr)
+                    print(
+                        f"stopped by {name}: saved step {current} to {saved}; "
+                        + resume_hint(run_dir),
+                        file=sys.stderr,
+                    )
                     return result(current, _EXIT_FOR_SIGNAL[stop.signal])
     except ckpt.CheckpointWriteError as e:
         print(f"error: {e}; stopping at step {current}", file=sys.stderr)
