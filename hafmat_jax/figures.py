@@ -191,6 +191,45 @@ def relit_cell(name: str, srgb) -> tuple[np.ndarray, str]:
     return np.asarray(srgb), f"relit {name}"
 
 
+#: The longest and shortest side a sheet shows a cell at (`display_size`): a 4000 x 3000 photo's
+#: cells are shrunk, a 20 x 20 one's enlarged so its labels and pixels can be read.
+MAX_CELL_SIDE = 512
+MIN_CELL_SIDE = 128
+
+
+def display_size(
+    height: int, width: int, min_side: int = MIN_CELL_SIDE, max_side: int = MAX_CELL_SIDE
+) -> tuple[int, int]:
+    """The size a [height, width] image is shown at on a sheet: its own when its longer side is
+    within [min_side, max_side], else scaled (aspect kept) so the longer side is the nearer bound
+    (an enlargement by a whole factor, so every pixel stays a sharp square)."""
+    longer = max(height, width)
+    if longer > max_side:
+        factor = max_side / longer
+        return max(1, round(height * factor)), max(1, round(width * factor))
+    if longer < min_side:
+        factor = -(-min_side // longer)
+        return height * factor, width * factor
+    return height, width
+
+
+def fit_cell(image, size: tuple[int, int]) -> np.ndarray:
+    """`image` [h, w(, C)] resized to `size`: area-smoothed when shrunk, pixel-repeated (nearest)
+    when enlarged. [H, W, C] float32."""
+    from skimage.transform import resize
+
+    image = np.asarray(image, np.float32)
+    if image.ndim == 2:
+        image = image[..., None]
+    if image.shape[:2] == tuple(size):
+        return image
+    enlarge = size[0] >= image.shape[0] and size[1] >= image.shape[1]
+    return resize(
+        image, (*size, image.shape[-1]), order=0 if enlarge else 1, anti_aliasing=not enlarge,
+        preserve_range=True,
+    ).astype(np.float32)  # fmt: skip
+
+
 def letterbox(image, height: int, width: int, background: float = 0.0) -> np.ndarray:
     """`image` [h, w, C] resized to fit [height, width] keeping its aspect, centred on a border."""
     from skimage.transform import resize
@@ -236,6 +275,21 @@ def _cell_image(cell) -> np.ndarray:
     return as_rgb(cell)
 
 
+def wrap_label(text: str, width: int, scale: int = 1) -> list[str]:
+    """`text` broken at spaces into lines no wider than `width` pixels at `scale` (a word
+    longer than the width is cut into pieces that fit)."""
+    most = max(1, (width + scale) // (6 * scale))  # a glyph is 5 wide plus 1 of spacing
+    lines: list[str] = []
+    for word in text.split(" "):
+        pieces = [word[i : i + most] for i in range(0, len(word), most)] or [""]
+        for piece in pieces:
+            if lines and len(lines[-1]) + 1 + len(piece) <= most and piece is pieces[0]:
+                lines[-1] += " " + piece
+            else:
+                lines.append(piece)
+    return lines or [""]
+
+
 def contact_sheet(
     rows: Sequence[Sequence[np.ndarray | ScalarMap | None]],
     column_labels: Sequence[str] = (),
@@ -243,34 +297,42 @@ def contact_sheet(
     *,
     gap: int = 4,
     background: float = 0.12,
+    cell_size: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """Tile images into a labelled grid.
 
     Args:
       rows: rows of cells: images ([H, W, C] in [0, 1]), `ScalarMap`s (drawn in viridis with a
         colour bar stating their range below the cell), or None (an empty cell). All cells take
-        the size of the first one.
-      column_labels: text above each column.
+        the size of the first one, or `cell_size`.
+      column_labels: text above each column, broken into lines where it is wider than a cell.
       row_labels: text left of each row.
       gap: pixels between cells.
       background: grey level of the canvas.
+      cell_size: (H, W) every cell is shown at (`fit_cell`; e.g. `display_size` of the first).
 
     Returns:
       [H', W', 3] float32 in [0, 1].
     """
     first = next(img for row in rows for img in row if img is not None)
     cell_h, cell_w = np.asarray(first[0] if isinstance(first, ScalarMap) else first).shape[:2]
+    if cell_size is not None:
+        cell_h, cell_w = cell_size
     scale = max(1, cell_h // 96)
     bars = bar_height(scale)
     row_h = [cell_h + (bars if any(isinstance(c, ScalarMap) for c in row) else 0) for row in rows]
-    label_h = (GLYPH_HEIGHT + 4) * scale if column_labels else 0
+    label_lines = [wrap_label(label, cell_w + gap - scale, scale) for label in column_labels]
+    lines = max((len(wrapped) for wrapped in label_lines), default=0)
+    label_h = ((GLYPH_HEIGHT + 2) * lines + 2) * scale if column_labels else 0
     label_w = (max((len(s) for s in row_labels), default=0) * 6 + 4) * scale if row_labels else 0
     n_cols = max(len(row) for row in rows)
     height = label_h + sum(row_h) + len(rows) * gap + gap
     width = label_w + n_cols * (cell_w + gap) + gap
     canvas = np.full((height, width, 3), background, np.float32)
-    for j, label in enumerate(column_labels):
-        draw_text(canvas, label, 2 * scale, label_w + gap + j * (cell_w + gap), scale)
+    for j, wrapped in enumerate(label_lines):
+        for k, line in enumerate(wrapped):
+            top = (2 + k * (GLYPH_HEIGHT + 2)) * scale
+            draw_text(canvas, line, top, label_w + gap + j * (cell_w + gap), scale)
     for i, row in enumerate(rows):
         top = label_h + gap + sum(row_h[:i]) + i * gap
         if i < len(row_labels):
@@ -281,9 +343,7 @@ def contact_sheet(
             left = label_w + gap + j * (cell_w + gap)
             tile = _cell_image(image)
             if tile.shape[:2] != (cell_h, cell_w):
-                from skimage.transform import resize
-
-                tile = resize(tile, (cell_h, cell_w), order=1, anti_aliasing=True)
+                tile = fit_cell(tile, (cell_h, cell_w))
             canvas[top : top + cell_h, left : left + cell_w] = tile
             if isinstance(image, ScalarMap):
                 bar = colour_bar(cell_w, scale, image.low, image.high, background)
@@ -291,16 +351,25 @@ def contact_sheet(
     return canvas
 
 
-def labelled_grid(rows: Sequence[Sequence[tuple]], *, background: float = 0.12) -> np.ndarray:
+def labelled_grid(
+    rows: Sequence[Sequence[tuple]],
+    *,
+    background: float = 0.12,
+    cell_size: tuple[int, int] | None = None,
+) -> np.ndarray:
     """A grid whose every cell has its own label: rows of (cell, label) pairs (cells as in
-    `contact_sheet`), each row a `contact_sheet` with its labels above it, stacked.
+    `contact_sheet`, shown at `cell_size` when given), each row a `contact_sheet` with its labels
+    above it, stacked.
 
     Returns:
       [H', W', 3] float32 in [0, 1].
     """
     sheets = [
         contact_sheet(
-            [[cell for cell, _ in row]], [label for _, label in row], background=background
+            [[cell for cell, _ in row]],
+            [label for _, label in row],
+            background=background,
+            cell_size=cell_size,
         )
         for row in rows
     ]
@@ -312,9 +381,25 @@ def labelled_grid(rows: Sequence[Sequence[tuple]], *, background: float = 0.12) 
     return np.concatenate(padded, axis=0)
 
 
+def _text_band(lines: Sequence[str], width: int, scale: int, background: float) -> np.ndarray:
+    """[h, width, 3]: `lines` of text, each broken to fit `width`, on a band of `background`."""
+    wrapped = [piece for line in lines for piece in wrap_label(line, width - 8 * scale, scale)]
+    band = np.full((((GLYPH_HEIGHT + 3) * len(wrapped) + 4) * scale, width, 3), background)
+    for k, line in enumerate(wrapped):
+        draw_text(band, line, (3 + k * (GLYPH_HEIGHT + 3)) * scale, 4 * scale, scale)
+    return band.astype(np.float32)
+
+
 def titled(sheet: np.ndarray, title: str, background: float = 0.12) -> np.ndarray:
-    """`sheet` [H, W, 3] with a line of text above it."""
+    """`sheet` [H, W, 3] with a line of text above it (broken into lines where it is wider)."""
     scale = max(1, sheet.shape[0] // 400)
-    band = np.full(((GLYPH_HEIGHT + 6) * scale, sheet.shape[1], 3), background, np.float32)
-    draw_text(band, title, 3 * scale, 4 * scale, scale)
+    band = _text_band([title], sheet.shape[1], scale, background)
     return np.concatenate([band, sheet], axis=0)
+
+
+def footnoted(sheet: np.ndarray, notes: Sequence[str], background: float = 0.12) -> np.ndarray:
+    """`sheet` [H, W, 3] with `notes` (what its labels mean), one per line, below it."""
+    if not notes:
+        return sheet
+    scale = max(1, min(sheet.shape[0] // 400, sheet.shape[1] // 600))
+    return np.concatenate([sheet, _text_band(notes, sheet.shape[1], scale, background)], axis=0)

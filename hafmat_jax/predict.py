@@ -1,8 +1,11 @@
 """Inference on real photos: fit a photo of any size to the model, predict, map back, write.
 
 A photo is resized so its longer side is the model resolution, padded (centred, mask 0) to
-multiples of 128, run through the network, and the five maps are cropped and resized back to the
-photo's own size.
+multiples of 128 and run through the network; the five maps are cropped out at the model's
+resolution (`output_size="model"`, the default) or resampled to the photo's own size
+(`output_size="original"`: bilinear, so they hold no more detail than the model's). Resampling
+goes through Pillow one channel at a time (`resample`), so a 24-megapixel photo costs little more
+memory than its own pixels.
 
 An output folder holds one consistent result: `write_prediction` writes every file of a run (maps,
 mask, sheet and, when given, the fitted light) into a temporary sibling folder and swaps it in
@@ -25,14 +28,16 @@ from collections.abc import Mapping
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from PIL import Image
 from skimage.transform import resize
 
 import bsdf
 from hafmat_jax import config as config_lib
-from hafmat_jax import figures, guidance, io, model, refine, schema
+from hafmat_jax import figures, guidance, interrupts, io, model, schema
 from hafmat_jax.errors import InputError
-from hafmat_jax.relight import render_srgb
+from hafmat_jax.relight import point_lights, render_frames, srgb_frames
 
 MULTIPLE = 128
 MIN_SIZE = 16
@@ -45,6 +50,8 @@ REFINED_DIR = "refined"
 REFINED_RERENDER = "rerender_refined.png"
 SHEET = "sheet.png"
 MASK_THRESHOLD = 0.5
+OUTPUT_SIZES = ("model", "original")
+"""`predict_photo`'s output sizes: the model's resolution for the photo, or the photo's own."""
 
 
 class Layout(NamedTuple):
@@ -91,25 +98,74 @@ def plan_layout(height: int, width: int, resolution: int, multiple: int = MULTIP
     )  # fmt: skip
 
 
+def model_size(layout: Layout) -> tuple[int, int]:
+    """(H, W) of the photo inside the model's canvas: the size of the maps at the model's
+    resolution (`predict_photo(..., output_size="model")`)."""
+    return layout.scaled_height, layout.scaled_width
+
+
+def resample(image: np.ndarray, size: tuple[int, int], order: int = 1) -> np.ndarray:
+    """[H, W, C] -> [size, C] float32: bilinear (`order=1`; area-weighted when shrinking) or
+    nearest (`order=0`), one channel at a time through Pillow's float mode, so the only memory it
+    takes is one channel's copy and the result."""
+    image = np.asarray(image)
+    height, width = size
+    if image.shape[:2] == (height, width):
+        return np.asarray(image, np.float32)
+    method = Image.Resampling.BILINEAR if order else Image.Resampling.NEAREST
+    out = np.empty((height, width, image.shape[-1]), np.float32)
+    for c in range(image.shape[-1]):
+        channel = Image.fromarray(np.ascontiguousarray(image[..., c], np.float32))
+        out[..., c] = np.asarray(channel.resize((width, height), method))
+    return out
+
+
 def to_canvas(image: np.ndarray, layout: Layout, order: int = 1) -> np.ndarray:
     """[H, W, C] at the photo's size -> [canvas_h, canvas_w, C], zero padded."""
-    scaled = resize(
-        image, (layout.scaled_height, layout.scaled_width), order=order,
-        anti_aliasing=order > 0, preserve_range=True,
-    )  # fmt: skip
+    scaled = resample(image, model_size(layout), order)
     canvas = np.zeros((layout.canvas_height, layout.canvas_width, image.shape[-1]), np.float32)
     canvas[layout.top : layout.top + layout.scaled_height,
            layout.left : layout.left + layout.scaled_width] = scaled  # fmt: skip
     return canvas
 
 
-def from_canvas(canvas: np.ndarray, layout: Layout, order: int = 1) -> np.ndarray:
-    """[canvas_h, canvas_w, C] -> [H, W, C] at the photo's size."""
+def from_canvas(
+    canvas: np.ndarray, layout: Layout, order: int = 1, output_size: str = "original"
+) -> np.ndarray:
+    """[canvas_h, canvas_w, C] -> [H, W, C]: the photo's crop, at the photo's size ("original")
+    or at the model's resolution ("model", `model_size`)."""
     crop = canvas[layout.top : layout.top + layout.scaled_height,
                   layout.left : layout.left + layout.scaled_width]  # fmt: skip
-    return resize(
-        crop, (layout.height, layout.width), order=order, anti_aliasing=False, preserve_range=True
-    ).astype(np.float32)
+    if output_size == "model":
+        return np.array(crop, np.float32)
+    return resample(crop, (layout.height, layout.width), order)
+
+
+def size_note(layout: Layout, map_size: tuple[int, int]) -> str:
+    """What the written maps' size is, against the photo's and the model's (said by `hafmat
+    predict` and recorded in prediction.json)."""
+    photo, inner = (layout.height, layout.width), model_size(layout)
+    spell = lambda size: f"{size[0]}x{size[1]}"  # noqa: E731
+    if tuple(map_size) == inner and inner == photo:
+        return f"maps at {spell(inner)}, the photo's size and the model's resolution"
+    if tuple(map_size) == inner:
+        return (
+            f"maps at {spell(inner)}, the model's resolution for this {spell(photo)} photo "
+            "(--output-size original resamples them to the photo's size)"
+        )
+    factor = map_size[0] / inner[0]
+    if factor > 1:
+        return (
+            f"maps upsampled {factor:.3g}x (bilinear) from the model's {spell(inner)} to the "
+            f"photo's {spell(map_size)}: they hold no detail finer than {spell(inner)}"
+        )
+    return f"maps downsampled from the model's {spell(inner)} to the photo's {spell(map_size)}"
+
+
+def at_size(image: np.ndarray, mask: np.ndarray, size: tuple[int, int]):
+    """The photo (bilinear) and its mask (nearest, as the model gets it) resampled to `size`:
+    what is shown and written beside maps of that size."""
+    return resample(image, size), resample(mask, size, order=0)
 
 
 def photo_and_mask(image_path, mask_path=None, warn=None) -> tuple[np.ndarray, np.ndarray]:
@@ -121,16 +177,19 @@ def photo_and_mask(image_path, mask_path=None, warn=None) -> tuple[np.ndarray, n
       (image [H, W, 3] sRGB in [0, 1], mask [H, W, 1] in {0, 1}).
     """
     raw = io.read_image(image_path)
-    if raw.shape[-1] not in (1, 3, 4):
+    if raw.shape[-1] not in (1, 2, 3, 4):
         raise InputError(
-            f"{image_path}: expected a grey, RGB or RGBA image, got {raw.shape[-1]} channels"
+            f"{image_path}: expected a grey, grey + alpha, RGB or RGBA image, got "
+            f"{raw.shape[-1]} channels"
         )
     if min(raw.shape[:2]) < MIN_SIZE:
         raise InputError(
             f"{image_path}: image is {raw.shape[0]}x{raw.shape[1]}; "
             f"at least {MIN_SIZE}x{MIN_SIZE} is needed"
         )
-    image = np.repeat(raw, 3, axis=-1) if raw.shape[-1] == 1 else raw[..., :3]
+    has_alpha = raw.shape[-1] in (2, 4)
+    colour = raw[..., :-1] if has_alpha else raw
+    image = np.repeat(colour, 3, axis=-1) if colour.shape[-1] == 1 else colour
     if mask_path is not None:
         mask = io.read_mask(mask_path)
         if mask.shape[:2] != image.shape[:2]:
@@ -138,15 +197,16 @@ def photo_and_mask(image_path, mask_path=None, warn=None) -> tuple[np.ndarray, n
                 f"{mask_path}: mask is {mask.shape[0]}x{mask.shape[1]} but the image is "
                 f"{image.shape[0]}x{image.shape[1]}"
             )
-    elif raw.shape[-1] == 4:
-        mask = (raw[..., 3:4] > 0.5).astype(np.float32)
+    elif has_alpha:
+        mask = (raw[..., -1:] > 0.5).astype(np.float32)
     else:
         message = f"{image_path}: no --mask and no alpha channel; the whole frame is the person"
         (warn or functools.partial(warnings.warn, stacklevel=2))(message)
         mask = np.ones((*image.shape[:2], 1), np.float32)
-    if mask.sum() == 0:
+    if not mask.any():
         raise InputError(f"{mask_path or image_path}: the mask is empty")
-    return image.astype(np.float32), mask.astype(np.float32)
+    # No copy when the file was RGB: a 24-megapixel photo is 288 MB as float32.
+    return np.asarray(image, np.float32), np.asarray(mask, np.float32)
 
 
 def find_guidance_file(folder: pathlib.Path, name: str) -> pathlib.Path | None:
@@ -240,8 +300,9 @@ def predict_photo(
     mask: np.ndarray,
     guidance_maps: Mapping[str, np.ndarray] | None = None,
     resolution: int | None = None,
+    output_size: str = "model",
 ) -> dict[str, np.ndarray]:
-    """The five maps (stored encodings) of one photo, at the photo's size.
+    """The five maps (stored encodings) of one photo, at the model's resolution or the photo's.
 
     Args:
       params: the network's params.
@@ -250,10 +311,15 @@ def predict_photo(
       mask: [H, W, 1] foreground mask.
       guidance_maps: {component: [H, W, C]} for the components `cfg` needs besides the photo.
       resolution: the longer side inside the model (a multiple of 128; default cfg.resolution).
+      output_size: "model": the maps as the network made them, `model_size(plan_layout(...))`
+        (the photo scaled so its longer side is `resolution`); "original": resampled (bilinear) to
+        the photo's H x W.
 
     Returns:
-      {"normal": [H, W, 3], "diffuse": [H, W, 3], "roughness": [H, W, 1], ...} in [0, 1].
+      {"normal": [h, w, 3], "diffuse": [h, w, 3], "roughness": [h, w, 1], ...} in [0, 1].
     """
+    if output_size not in OUTPUT_SIZES:
+        raise InputError(f"--output-size {output_size}: use {' or '.join(OUTPUT_SIZES)}")
     layout = plan_layout(image.shape[0], image.shape[1], resolution or cfg.resolution)
     inputs = {
         schema.IMAGE: to_canvas(image, layout)[None],
@@ -262,24 +328,45 @@ def predict_photo(
     for name, array in (guidance_maps or {}).items():
         inputs[name] = to_canvas(array, layout, order=0 if name == "densepose" else 1)[None]
     maps = jax.device_get(_apply(params, inputs, cfg))
-    result = {name: from_canvas(np.asarray(maps[name][0]), layout) for name in schema.MAP_NAMES}
-    # Resampling shortens normals: re-normalise.
-    result["normal"] = np.asarray(schema.encode_normal(schema.decode_normal(result["normal"])))
+    result = {
+        name: from_canvas(np.asarray(maps[name][0]), layout, output_size=output_size)
+        for name in schema.MAP_NAMES
+    }
+    result["normal"] = unit_normals(result["normal"])
     return {name: np.clip(result[name], 0.0, 1.0) for name in schema.MAP_NAMES}
 
 
+def unit_normals(stored: np.ndarray) -> np.ndarray:
+    """Stored normals `(n + 1) / 2` re-normalised to unit n (resampling shortens them)."""
+    return np.asarray(schema.encode_normal(schema.decode_normal(stored)), np.float32)
+
+
+_materials_from_maps = jax.jit(schema.materials_from_maps)
+
+
 def materials_of(maps: Mapping[str, np.ndarray]) -> bsdf.Materials:
-    """Stored-encoding maps ([..., H, W, C]) -> shader-ready Materials."""
-    return schema.materials_from_maps(
-        {k: np.asarray(maps[k], np.float32) for k in schema.MAP_NAMES}
-    )
+    """Stored-encoding maps ([..., H, W, C]) -> shader-ready Materials (one compiled kernel, not
+    one per operation)."""
+    return _materials_from_maps({k: np.asarray(maps[k], np.float32) for k in schema.MAP_NAMES})
 
 
 def preview_relit(maps: Mapping[str, np.ndarray], mask: np.ndarray, lights=None) -> np.ndarray:
-    """An sRGB [H, W, 3] render of the maps under `lights` (default: the Table 1 point light)."""
-    lights = bsdf.eval_point_light() if lights is None else lights
-    batch = {name: np.asarray(maps[name])[None] for name in schema.MAP_NAMES}
-    return np.asarray(render_srgb(materials_of(batch), np.asarray(mask)[None], lights))[0]
+    """An sRGB [H, W, 3] render of the maps under `lights` (default: the Table 1 point light),
+    shaded in tiles (`relight.render_frames`), so any size takes bounded memory."""
+    lights = point_lights() if lights is None else lights
+    framed = type(lights)(*(jnp.asarray(leaf)[None] for leaf in lights))
+    return srgb_frames(render_frames(materials_of(maps), mask, framed)[0])
+
+
+def linear_map(name: str, stored: np.ndarray) -> np.ndarray:
+    """One map's stored encoding -> its float form for EXR (see `linear_maps`)."""
+    stored = np.asarray(stored, np.float32)
+    if name == "normal":
+        unit = np.asarray(schema.encode_normal(schema.decode_normal(stored)))
+        return np.where(stored.any(axis=-1, keepdims=True), unit, 0.0).astype(np.float32)
+    if name == "diffuse":
+        return np.asarray(bsdf.srgb_to_linear(stored), np.float32)
+    return stored
 
 
 def linear_maps(maps: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -289,12 +376,7 @@ def linear_maps(maps: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     negative pixels, DESIGN §3), re-normalised to unit length. A pixel whose stored normal is zero
     (outside the mask) stays zero.
     """
-    linear = {name: np.asarray(maps[name], np.float32) for name in schema.MAP_NAMES}
-    normal = linear["normal"]
-    unit = np.asarray(schema.encode_normal(schema.decode_normal(normal)))
-    linear["normal"] = np.where(normal.any(axis=-1, keepdims=True), unit, 0.0).astype(np.float32)
-    linear["diffuse"] = np.asarray(bsdf.srgb_to_linear(linear["diffuse"]), np.float32)
-    return linear
+    return {name: linear_map(name, maps[name]) for name in schema.MAP_NAMES}
 
 
 def binary_mask(mask: np.ndarray) -> np.ndarray:
@@ -422,30 +504,63 @@ def sheet_cells(image, mask, maps, relit, light_fit=None, extra_rows=None) -> tu
     return cells, labels
 
 
-def _write_files(out, image, mask, maps, extra_rows, light_fit) -> list[pathlib.Path]:
-    """Every file of one prediction, written into the (new, empty) folder `out`."""
+def sheet_notes(labels) -> list[str]:
+    """The lines under a prediction's sheet that say what its less obvious labels mean."""
+    notes = {
+        "rerender": "rerender: the maps under the light fitted to the photo",
+        "light (max=1)": "light (max=1): the fitted light as an equirect map, peak white",
+        "rerender refined": "rerender refined: the same after test-time refinement (refined/)",
+    }
+    relit_label = figures.relit_cell("point", np.zeros((1, 1, 3)))[1]
+    notes[relit_label] = (
+        f"{relit_label}: the maps under the Table 1 point light, shown at "
+        f"{figures.POINT_LIGHT_EXPOSURE:g}x its exposure ({schema.relit_name('point')}.png: 1x)"
+    )
+    return [notes[label] for label in labels if label in notes]
+
+
+def prediction_sheet(image, mask, maps, relit, light_fit=None, extra_rows=None) -> np.ndarray:
+    """The sheet of one prediction: `sheet_cells` shown at `figures.display_size` (at most
+    `figures.MAX_CELL_SIDE`, at least `figures.MIN_CELL_SIDE` on the longer side), with
+    `sheet_notes` below. [H', W', 3] float32."""
+    size = figures.display_size(*np.shape(mask)[:2])
+    shrink = lambda array: figures.fit_cell(array, size)  # noqa: E731
+    small_maps = {name: shrink(maps[name]) for name in schema.MAP_NAMES}
+    small_mask = (shrink(mask) > MASK_THRESHOLD).astype(np.float32)
+    cells, labels = sheet_cells(
+        shrink(image), small_mask, small_maps, shrink(relit), light_fit, extra_rows
+    )
+    sheet = figures.contact_sheet([cells], labels, cell_size=size)
+    return figures.footnoted(sheet, sheet_notes(labels))
+
+
+def _write_files(out, image, mask, maps, extra_rows, light_fit, record) -> list[pathlib.Path]:
+    """Every file of one prediction, written into the (new, empty) folder `out`; `record` is
+    added to prediction.json."""
     inside = binary_mask(mask)
-    maps = masked_maps(maps, inside)
     written = []
-    for name in schema.MAP_NAMES:
-        io.write_png(out / f"{name}.png", maps[name])
-        written.append(out / f"{name}.png")
-    for name, array in linear_maps(maps).items():
-        io.write_exr(out / f"{name}.exr", array)
-        written.append(out / f"{name}.exr")
+    for name in schema.MAP_NAMES:  # one map at a time: large maps are hundreds of MB each
+        masked = (np.asarray(maps[name]) * inside).astype(np.float32)
+        io.write_png(out / f"{name}.png", masked)
+        io.write_exr(out / f"{name}.exr", linear_map(name, masked))
+        written += [out / f"{name}.png", out / f"{name}.exr"]
+        del masked
     io.write_png(out / f"{schema.MASK}.png", inside)
     written.append(out / f"{schema.MASK}.png")
     relit = preview_relit(maps, inside)
     relit_path = out / f"{schema.relit_name('point')}.png"
     io.write_png(relit_path, relit)
     written.append(relit_path)
-    cells, labels = sheet_cells(image, inside, maps, relit, light_fit, extra_rows)
-    io.write_png(out / SHEET, figures.contact_sheet([cells], labels))
+    shown = {name: np.asarray(maps[name]) * inside for name in schema.MAP_NAMES}
+    sheet = prediction_sheet(image, inside, shown, relit, light_fit, extra_rows)
+    del shown
+    io.write_png(out / SHEET, sheet)
     written.append(out / SHEET)
     if light_fit is not None:
         written += _write_light_files(out, inside, light_fit)
     record = {
         "format": PREDICTION_FORMAT,
+        **record,
         "files": sorted(str(path.relative_to(out)) for path in written),
     }
     (out / PREDICTION_FILE).write_text(json.dumps(record, indent=1) + "\n")
@@ -461,25 +576,29 @@ def write_prediction(
     *,
     light_fit: LightFit | None = None,
     overwrite: bool = False,
+    layout: Layout | None = None,
 ) -> list[pathlib.Path]:
     """Write one prediction as a folder holding nothing else, swapped in when complete.
 
     Files: the five maps as PNG (stored encodings) and EXR (float, linear albedo), all zero outside
-    the mask; `mask.png` ({0, 1}); `relit_point.png`; `sheet.png` (`sheet_cells`: photo,
-    [re-render, fitted light,] mask, maps with colour bars, point-lit preview); `prediction.json`
-    (the list of files); and with `light_fit` (from `fit_light`) `light.json`, `light.exr`,
-    `rerender.png` and, after refinement, `refined/` (maps and mask) and `rerender_refined.png`.
-    Everything is written into a temporary sibling folder first, so `out_dir` holds either the old
-    result or the whole new one, never a mixture.
+    the mask; `mask.png` ({0, 1}); `relit_point.png`; `sheet.png` (`prediction_sheet`: photo,
+    [re-render, fitted light,] mask, maps with colour bars, point-lit preview, at most
+    `figures.MAX_CELL_SIDE` a cell); `prediction.json` (the list of files and the sizes); and with
+    `light_fit` (from `fit_light`) `light.json`, `light.exr`, `rerender.png` and, after
+    refinement, `refined/` (maps and mask) and `rerender_refined.png`. Everything is written into
+    a temporary sibling folder first, so `out_dir` holds either the old result or the whole new
+    one, never a mixture.
 
     Args:
         out_dir: the output folder: new, empty, or (with `overwrite`) a previous prediction.
-        image: [H, W, 3] sRGB photo.
-        mask: [H, W, 1] foreground mask (thresholded at 0.5).
-        maps: the five maps [H, W, C] in stored encodings.
+        image: [H, W, 3] sRGB photo (resampled to the maps' size when it has another, `at_size`).
+        mask: [H, W, 1] foreground mask (thresholded at 0.5; resampled as the photo).
+        maps: the five maps [h, w, C] in stored encodings: their size is the folder's.
         extra_rows: more labelled tiles for the sheet.
         light_fit: the photo's fitted light (and refinement) to write beside the maps.
         overwrite: replace a previous prediction in `out_dir`.
+        layout: the photo's `plan_layout`; prediction.json then records the photo's, the
+            model's and the maps' sizes ("sizes", H x W) and `size_note` ("size_note").
 
     Returns:
         The paths written (at their final place).
@@ -488,16 +607,32 @@ def write_prediction(
         InputError: as `check_output_folder`; nothing is written then.
     """
     out = check_output_folder(out_dir, overwrite)
+    size = tuple(np.shape(maps["normal"])[:2])
+    if tuple(np.shape(image)[:2]) != size or tuple(np.shape(mask)[:2]) != size:
+        image, mask = at_size(image, mask, size)
+    record = {"sizes": {"maps": list(size)}}
+    if layout is not None:
+        record = {
+            "sizes": {
+                "photo": [layout.height, layout.width],
+                "model": list(model_size(layout)),
+                "maps": list(size),
+            },
+            "size_note": size_note(layout, size),
+        }
     out.parent.mkdir(parents=True, exist_ok=True)
     # mkdir (not mkdtemp, which makes it private) so the folder gets the usual permissions.
     staging = out.parent / f".{out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
     staging.mkdir()
-    try:
-        written = _write_files(staging, image, mask, maps, extra_rows, light_fit)
-        _swap_in(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+    # A signal that ends the process removes the half-written folder; none lands mid-swap.
+    with interrupts.cleanup(lambda: shutil.rmtree(staging, ignore_errors=True)):
+        try:
+            written = _write_files(staging, image, mask, maps, extra_rows, light_fit, record)
+            with interrupts.critical():
+                _swap_in(staging, out)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
     return [out / path.relative_to(staging) for path in written]
 
 
@@ -581,7 +716,7 @@ def fit_light(
     Returns:
       LightFit(estimate, refinement or None, refined maps [H, W, C] in stored encodings or None).
     """
-    from hafmat_jax import lighting
+    from hafmat_jax import lighting, refine
 
     scale = fit_size / max(image.shape[:2])
     size = (max(8, round(image.shape[0] * scale)), max(8, round(image.shape[1] * scale)))
@@ -595,13 +730,22 @@ def fit_light(
     if not refine_steps:
         return LightFit(estimate, None, None)
     refinement = refine.refine(small_maps, small_image, small_mask, estimate, steps=refine_steps)
+    return LightFit(estimate, refinement, refined_maps(maps, refinement))
+
+
+def refined_maps(maps: Mapping[str, np.ndarray], refinement) -> dict[str, np.ndarray]:
+    """The maps (stored encodings, any size) with a refinement's corrections applied: smooth
+    fields over normalised image coordinates, so they apply at any size (`fit_light` fits them on
+    a shrunk copy)."""
+    from hafmat_jax import refine
+
     full = refine.apply_corrections(materials_of(maps), refinement.corrections)
     # The corrections leave the normal alone: keep the stored one rather than re-encode it.
     refined = {
         name: np.asarray(value) for name, value in schema.encoded_from_materials(full).items()
     }
     refined["normal"] = np.asarray(maps["normal"])
-    return LightFit(estimate, refinement, refined)
+    return refined
 
 
 def light_report(light_fit: LightFit) -> dict:

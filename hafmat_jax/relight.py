@@ -3,6 +3,12 @@
 One place builds the lights of a dataset's `meta.json` (DESIGN §6) and renders shader-ready
 materials to sRGB, so the generator's stored relit images, the evaluation of Table 1 and
 `hafmat relight` all render the same way.
+
+`render_frames` renders one set of maps under several sets of lights (the frames of a turntable)
+with one compiled program: only the pixels inside the mask, in tiles small enough to stay in the
+CPU's cache while every light of every frame passes over them (`bsdf.render` on each tile, so the
+values are `render_linear`'s). Whole large images do not fit in the cache and shade several times
+slower per pixel (bench/README.md, "relight").
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from collections.abc import Mapping
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 import bsdf
 from hafmat_jax import io, schema
@@ -50,6 +57,39 @@ def environment_lights(
     """
     env = jnp.asarray(env, jnp.float32) * exposure
     return sample_envmap(env, samples, jax.random.key(seed), math.radians(yaw_deg))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _envmap_frames(env, num, seed, yaws_deg, exposure):
+    key = jax.random.key(seed)
+    return jax.vmap(lambda yaw: bsdf.envmap_lights(env * exposure, num, key, yaw))(
+        jnp.radians(yaws_deg)
+    )
+
+
+def environment_frames(
+    env: np.ndarray,
+    yaws_deg,
+    *,
+    samples: int = DEFAULT_ENV_SAMPLES,
+    seed: int = 0,
+    exposure: float = 1.0,
+) -> bsdf.DirectionalLights:
+    """`environment_lights` at each of several yaws, in one compiled program.
+
+    Args:
+      env: [H, 2H, 3] linear radiance.
+      yaws_deg: F rotations of the map about +y, degrees.
+      samples: lights K per yaw.
+      seed: the key of the stratified sampling (the same for every yaw, so the frames differ
+        only by the turn).
+      exposure: a scale applied to the radiance.
+
+    Returns:
+      DirectionalLights with [F, K, 3] leaves.
+    """
+    yaws = np.asarray(yaws_deg, np.float32).reshape(-1)
+    return _envmap_frames(np.asarray(env, np.float32), samples, seed, yaws, np.float32(exposure))
 
 
 def point_light_from_meta(entry: Mapping) -> bsdf.PointLights:
@@ -116,6 +156,93 @@ def render_srgb(materials: bsdf.Materials, mask: jnp.ndarray, lights, brdf=bsdf.
     return bsdf.linear_to_srgb(render_linear(materials, mask, lights, brdf))
 
 
+#: Pixels `render_frames` shades together: a tile's maps and sums (about 60 bytes a pixel) stay in
+#: the CPU's cache while every light passes over them.
+TILE_PIXELS = 4096
+#: Most tiles one call of the compiled program shades (bounds its memory for any image size).
+TILES_PER_CALL = 64
+
+
+@functools.partial(jax.jit, static_argnames=("brdf",))
+def _render_tiles(tiles, positions, lights, brdf):
+    """Materials [N, 1, T, C] (positions [N, 1, T, 3] or None) under lights with [F, K, 3] leaves:
+    [N, F, 1, T, 3], tile by tile and frame by frame, each a `bsdf.render`."""
+    kind = type(lights)
+
+    def one_tile(tile_and_points):
+        tile, points = tile_and_points
+        return lax.map(
+            lambda light: bsdf.render(tile, kind(*light), positions=points, brdf=brdf),
+            tuple(lights),
+        )
+
+    return lax.map(one_tile, (tiles, positions))
+
+
+def render_frames(materials: bsdf.Materials, mask, lights, brdf=bsdf.hafmat_bsdf) -> np.ndarray:
+    """Render one set of maps under F sets of lights: masked linear radiance [F, H, W, 3].
+
+    Frame f equals `render_linear(materials, mask, lights[f])` (the same `bsdf.render`, on tiles
+    of `TILE_PIXELS` pixels): only pixels where the mask is non-zero are shaded, every frame and
+    light of a tile in one compiled program, at most `TILES_PER_CALL` tiles per call.
+
+    Args:
+      materials: Materials with [H, W, C] (or [1, H, W, C]) leaves: unit normals, linear albedo.
+      mask: [H, W, 1] (or [1, H, W, 1]); the result is multiplied by it.
+      lights: PointLights or DirectionalLights with [F, K, 3] leaves.
+      brdf: the BSDF (as in `bsdf.render`).
+
+    Returns:
+      [F, H, W, 3] float32 numpy array.
+    """
+    leaves = [np.asarray(leaf, np.float32) for leaf in materials]
+    height, width = leaves[0].shape[-3:-1]
+    flat = [leaf.reshape(height * width, leaf.shape[-1]) for leaf in leaves]
+    weight = np.asarray(mask, np.float32).reshape(height * width)
+    inside = np.flatnonzero(weight)
+    frames = np.asarray(lights[0]).shape[0]
+    out = np.zeros((frames, height * width, 3), np.float32)
+    if inside.size == 0:
+        return out.reshape(frames, height, width, 3)
+    positions = None
+    if isinstance(lights, bsdf.PointLights):
+        positions = np.asarray(bsdf.pixel_positions(height, width), np.float32).reshape(-1, 3)
+    tile = min(TILE_PIXELS, inside.size)
+    tiles = -(-inside.size // tile)
+    calls = -(-tiles // TILES_PER_CALL)
+    per_call = -(-tiles // calls) * tile  # every call the same shape: one compile
+    for start in range(0, inside.size, per_call):
+        index = inside[start : start + per_call]
+        padded = np.pad(index, (0, per_call - index.size), mode="edge")
+
+        def gather(array, padded=padded):
+            return jnp.asarray(array[padded].reshape(-1, 1, tile, array.shape[-1]))
+
+        shaded = _render_tiles(
+            bsdf.Materials(*(gather(a) for a in flat)),
+            None if positions is None else gather(positions),
+            lights,
+            brdf,
+        )
+        shaded = np.asarray(shaded).transpose(1, 0, 2, 3, 4).reshape(frames, per_call, 3)
+        out[:, index] = shaded[:, : index.size] * weight[index, None]
+    return out.reshape(frames, height, width, 3)
+
+
+_linear_to_srgb = jax.jit(bsdf.linear_to_srgb)
+
+
+def srgb_frames(linear: np.ndarray) -> np.ndarray:
+    """Linear frames [..., 3] -> sRGB in [0, 1] (one compiled kernel), float32 numpy."""
+    return np.asarray(_linear_to_srgb(jnp.asarray(linear)), np.float32)
+
+
+def point_lights(exposure: float = 1.0) -> bsdf.PointLights:
+    """Table 1's point light (`bsdf.eval_point_light`) with its intensity times `exposure`."""
+    light = bsdf.eval_point_light()
+    return bsdf.PointLights(light.position, light.intensity * exposure)
+
+
 def relight_files(
     materials: bsdf.Materials,
     mask: np.ndarray,
@@ -130,6 +257,9 @@ def relight_files(
 ) -> list[pathlib.Path]:
     """Relight materials and write sRGB PNG + linear EXR (one pair, or one per turntable frame).
 
+    Every frame is rendered by one `render_frames` call (one compiled program, the frames' lights
+    sampled together by `environment_frames`).
+
     Args:
       materials: Materials with [1, H, W, C] leaves.
       mask: [H, W, 1].
@@ -137,7 +267,7 @@ def relight_files(
         OUT_NNN.png / .exr, the strip OUT_strip.png and the animation OUT.gif.
       envmap: an equirect .exr, or None for the Table 1 point light.
       yaw: environment rotation in degrees (the first frame of a turntable).
-      exposure: environment radiance scale.
+      exposure: radiance scale of the environment (or intensity scale of the point light).
       samples: environment light samples.
       seed: sampling key.
       turntable: number of frames turning the environment through 360 degrees (0: one image).
@@ -148,34 +278,62 @@ def relight_files(
     out = pathlib.Path(out)
     if out.suffix.lower() != ".png":
         raise InputError(f"--out {out}: must be a .png path (an .exr is written beside it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
     env = None if envmap is None else io.read_exr(envmap)[..., :3]
     if env is not None and env.shape[1] != 2 * env.shape[0]:
         raise InputError(f"{envmap}: an equirect map is H x 2H, got {env.shape[0]}x{env.shape[1]}")
+    from hafmat_jax import figures
+
+    out.parent.mkdir(parents=True, exist_ok=True)
     frames = max(turntable, 1)
-    mask = jnp.asarray(mask, jnp.float32)[None]
-    written, images, angles = [], [], []
-    for frame in range(frames):
-        angle = yaw + 360.0 * frame / frames
-        if env is None:
-            lights = bsdf.eval_point_light()
-        else:
-            lights = environment_lights(
-                env, samples=samples, seed=seed, yaw_deg=angle, exposure=exposure
-            )
-        linear = np.asarray(render_linear(materials, mask, lights))[0]
-        path = out if not turntable else turntable_paths(out, frames)["frames"][frame]
-        images.append(np.asarray(bsdf.linear_to_srgb(linear)))
-        angles.append(angle)
-        io.write_png(path, images[-1])
-        io.write_exr(path.with_suffix(".exr"), linear)
-        written.append(path)
+    angles = [yaw + 360.0 * frame / frames for frame in range(frames)]
+    if env is None:
+        lights = bsdf.PointLights(*(leaf[None] for leaf in point_lights(exposure)))
+    else:
+        lights = environment_frames(env, angles, samples=samples, seed=seed, exposure=exposure)
+    paths = turntable_paths(out, frames)["frames"] if turntable else [out]
+    height, width = np.shape(mask)[-3:-1]
+    shown = figures.display_size(height, width)
+    previews = []  # the frames at display size, for the strip and the GIF
+    for first, count in frame_batches(frames, height * width):
+        batch = type(lights)(*(np.asarray(leaf)[first : first + count] for leaf in lights))
+        linear = render_frames(materials, mask, _pad_frames(batch, count))
+        for offset, radiance in enumerate(linear[: frames - first]):
+            image = srgb_frames(radiance)
+            io.write_png(paths[first + offset], image)
+            io.write_exr(paths[first + offset].with_suffix(".exr"), radiance)
+            if turntable:
+                previews.append(figures.fit_cell(image, shown))
+    written = list(paths)
     if turntable:
-        paths = turntable_paths(out, frames)
-        write_turntable_strip(paths["strip"], images, angles)
-        write_gif(paths["gif"], images)
-        written += [paths["strip"], paths["gif"]]
+        extra = turntable_paths(out, frames)
+        write_turntable_strip(extra["strip"], previews, angles)
+        write_gif(extra["gif"], previews)
+        written += [extra["strip"], extra["gif"]]
     return written
+
+
+#: Most bytes of rendered frames `relight_files` holds at once (a long turntable of large maps is
+#: rendered in batches of equal size, so one compiled program serves every batch).
+FRAME_BATCH_BYTES = 1 << 29
+
+
+def frame_batches(frames: int, pixels: int) -> list[tuple[int, int]]:
+    """(first frame, batch size) of each batch: as few equal batches as keep each one's linear
+    RGB float32 output within `FRAME_BATCH_BYTES` (the last may run past `frames`: padding)."""
+    most = max(1, FRAME_BATCH_BYTES // (pixels * 3 * 4))
+    batches = -(-frames // most)
+    size = -(-frames // batches)
+    return [(first, size) for first in range(0, frames, size)]
+
+
+def _pad_frames(lights, count: int):
+    """Lights with [F, K, 3] leaves padded to `count` frames by repeating the last one."""
+    missing = count - np.shape(lights[0])[0]
+    if missing <= 0:
+        return lights
+    return type(lights)(
+        *(np.concatenate([leaf, np.repeat(leaf[-1:], missing, axis=0)]) for leaf in lights)
+    )
 
 
 #: Frames per row of a turntable strip.
@@ -200,24 +358,43 @@ def turntable_paths(out, frames: int) -> dict:
 
 
 def write_turntable_strip(path, images, angles) -> pathlib.Path:
-    """Every frame [H, W, 3] sRGB in rows of `STRIP_COLUMNS`, each labelled with its yaw."""
+    """Every frame [H, W, 3] sRGB in rows of `STRIP_COLUMNS`, each labelled with its yaw, at
+    `figures.display_size` (large frames shrunk, tiny ones enlarged)."""
     from hafmat_jax import figures
 
     columns = min(len(images), STRIP_COLUMNS)
     cells = [(image, f"yaw {angle % 360:.0f}") for image, angle in zip(images, angles)]
     rows = [cells[i : i + columns] for i in range(0, len(cells), columns)]
-    sheet = figures.labelled_grid(rows)
+    size = figures.display_size(*np.shape(images[0])[:2])
+    sheet = figures.labelled_grid(rows, cell_size=size)
     io.write_png(path, sheet)
     return pathlib.Path(path)
 
 
 def write_gif(path, images, seconds_per_frame: float = GIF_FRAME_SECONDS) -> pathlib.Path:
-    """The frames [H, W, 3] sRGB in [0, 1] as a looping animated GIF."""
-    import imageio.v3
+    """The frames [H, W, 3] sRGB in [0, 1] as a looping animated GIF, frames larger than
+    `figures.MAX_CELL_SIDE` shrunk to it; each frame gets its own 256-colour palette (Pillow's
+    fast octree quantiser: 30x faster than median cut, within 0.06 of the frame everywhere)."""
+    import io as bytes_io
 
-    frames = np.stack([np.round(np.clip(image, 0, 1) * 255) for image in images]).astype(np.uint8)
-    encoded = imageio.v3.imwrite(
-        "<bytes>", frames, extension=".gif", duration=seconds_per_frame * 1000, loop=0
-    )
-    atomic_write(path, encoded)
+    from PIL import Image
+
+    from hafmat_jax import figures
+
+    height, width = np.shape(images[0])[:2]
+    size = figures.display_size(height, width, min_side=1)
+    frames = []
+    for image in images:
+        pixels = np.round(np.clip(figures.fit_cell(image, size), 0, 1) * 255).astype(np.uint8)
+        frames.append(
+            Image.fromarray(pixels).quantize(
+                256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE
+            )
+        )
+    encoded = bytes_io.BytesIO()
+    frames[0].save(
+        encoded, format="GIF", save_all=True, append_images=frames[1:], loop=0,
+        duration=round(seconds_per_frame * 1000),
+    )  # fmt: skip
+    atomic_write(path, encoded.getvalue())
     return pathlib.Path(path)

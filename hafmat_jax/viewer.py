@@ -27,13 +27,36 @@ from skimage.transform import resize
 import bsdf
 from hafmat_jax import io, relight
 from hafmat_jax.errors import InputError
-from hafmat_jax.predict import read_material_maps
+from hafmat_jax.predict import read_material_maps, resample, unit_normals
 from hafmat_jax.schema import DATASET_FORMAT, ENVMAP_NAMES, IMAGE, MAP_NAMES, META_FILE
 from hafmat_jax.weights import atomic_write
 
 TEMPLATE = "viewer.html"
 DATA_TOKEN = "/*VIEWER_DATA*/"
 PREVIEW_HEIGHT = 64  # environment previews in the panel: [64, 128] sRGB
+MAX_PAGE_SIDE = 1024
+"""The longest side of the maps `write_viewer` embeds: larger maps are shrunk to it (bilinear,
+kept at 8 bits), so a 4000 x 3000 folder's page is a few MB, not 40."""
+
+
+def page_size(height: int, width: int) -> tuple[int, int]:
+    """The size `write_viewer` embeds maps of `height` x `width` at (aspect kept)."""
+    longer = max(height, width)
+    if longer <= MAX_PAGE_SIDE:
+        return height, width
+    factor = MAX_PAGE_SIDE / longer
+    return max(1, round(height * factor)), max(1, round(width * factor))
+
+
+def _shrunk(maps: Mapping[str, np.ndarray], mask: np.ndarray, size: tuple[int, int]):
+    """The maps (bilinear, re-quantised to 8 bits as their PNGs are; normals re-normalised) and
+    the mask (nearest) at `size`."""
+    eight_bit = lambda array: np.round(np.clip(array, 0.0, 1.0) * 255) / np.float32(255)  # noqa: E731
+    small = {name: resample(array, size) for name, array in maps.items()}
+    small["normal"] = unit_normals(small["normal"])
+    small_mask = resample(mask, size, order=0)
+    small = {name: eight_bit(array) * small_mask for name, array in small.items()}
+    return {name: array.astype(np.float32) for name, array in small.items()}, small_mask
 
 
 class Environment(NamedTuple):
@@ -261,6 +284,9 @@ def write_viewer(
         point: the starting point light position; default the Table 1 light.
         samples: lights per environment when the default environments are loaded.
 
+    Maps larger than `MAX_PAGE_SIDE` on their longer side are embedded shrunk to it
+    (`page_size`).
+
     Returns:
         The path written.
 
@@ -269,7 +295,9 @@ def write_viewer(
     """
     materials_dir = pathlib.Path(materials_dir)
     maps, mask = read_material_maps(materials_dir)
-    size = mask.shape[:2]
+    size = page_size(*mask.shape[:2])
+    if size != mask.shape[:2]:
+        maps, mask = _shrunk(maps, mask, size)
     if photo is None and (materials_dir / f"{IMAGE}.png").is_file():
         photo = materials_dir / f"{IMAGE}.png"
     photo_image = None if photo is None else _photo(photo, size)

@@ -98,6 +98,10 @@ def test_eval_command_prints_table_1_and_writes_json(synth_dataset, checkpoint, 
     assert out.with_suffix(".csv").is_file()
 
 
+#: The model-side size of PHOTO_SIZE for the tiny preset (its longer side scaled to 128).
+MODEL_SIZE = (128, 107)
+
+
 @pytest.mark.slow
 def test_predict_and_relight_the_astronaut(checkpoint, photo, tmp_path, capsys):
     out = tmp_path / "pred"
@@ -106,14 +110,33 @@ def test_predict_and_relight_the_astronaut(checkpoint, photo, tmp_path, capsys):
     captured = capsys.readouterr()
     assert "whole frame" in captured.err  # no mask given: the warning says so
     assert "self-consistency PSNR" in captured.out and "refinement steps" in captured.out
+    assert "maps at 128x107, the model's resolution for this 96x80 photo" in captured.out
     light = io.read_exr(out / "light.exr")
     assert light.shape[1] == 2 * light.shape[0] and np.isfinite(light).all()
     assert json.loads((out / "light.json").read_text())
     assert (out / "refined" / "diffuse.png").is_file() and (out / "rerender.png").is_file()
+    record = json.loads((out / "prediction.json").read_text())
+    assert record["sizes"] == {"photo": [96, 80], "model": [128, 107], "maps": [128, 107]}
+    assert record["size_note"] in captured.out
+    # By default everything is at the model's resolution for the photo, the mask too.
+    for name, channels in MAP_CHANNELS.items():
+        assert io.read_image(out / f"{name}.png").shape == (*MODEL_SIZE, channels)
+    assert io.read_image(out / "mask.png").shape == (*MODEL_SIZE, 1)
+    assert io.read_image(out / "refined" / "sss.png").shape == (*MODEL_SIZE, 1)
+    sheet = io.read_image(out / "sheet.png")
+    assert sheet.shape[1] > 7 * MODEL_SIZE[1] and sheet.shape[0] > MODEL_SIZE[0]
+
+    # --output-size original: the maps (and the refined ones) resampled to the photo's size.
+    assert cli.main([*argv, "--estimate-light", "--refine", "2", "--output-size", "original",
+                     "--overwrite"]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    assert "maps downsampled from the model's 128x107 to the photo's 96x80" in printed
     for name, channels in MAP_CHANNELS.items():
         png = io.read_image(out / f"{name}.png")
         assert png.shape == (*PHOTO_SIZE, channels)
         assert io.read_exr(out / f"{name}.exr").shape == (*PHOTO_SIZE, channels)
+        assert io.read_image(out / "refined" / f"{name}.png").shape == (*PHOTO_SIZE, channels)
+    assert json.loads((out / "prediction.json").read_text())["sizes"]["maps"] == [96, 80]
     normal = io.read_exr(out / "normal.exr") * 2 - 1
     np.testing.assert_allclose(np.linalg.norm(normal, axis=-1), 1.0, atol=1e-3)
     assert io.read_image(out / "sheet.png").shape[1] > 7 * PHOTO_SIZE[1]

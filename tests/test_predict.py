@@ -187,3 +187,61 @@ def test_a_failed_write_keeps_the_previous_prediction(tmp_path, monkeypatch):
         predict.write_prediction(out, image, mask, other_maps, overwrite=True)
     assert {name: (out / name).read_bytes() for name in _files(out)} == before
     assert _siblings(out) == ["pred"]
+
+
+def _random_prediction(size, seed=0):
+    """A photo, a mask and five maps in stored encodings at `size`, zero outside the mask."""
+    rng = np.random.default_rng(seed)
+    image = rng.random((*size, 3)).astype(np.float32)
+    mask = np.zeros((*size, 1), np.float32)
+    mask[size[0] // 8 : -size[0] // 8, size[1] // 8 : -size[1] // 8] = 1.0
+    maps = {"normal": np.broadcast_to(np.float32([0.5, 0.5, 1.0]), (*size, 3)).copy()}
+    for name, channels in schema.MAP_CHANNELS.items():
+        if name != "normal":
+            maps[name] = rng.uniform(0.2, 0.9, (*size, channels)).astype(np.float32)
+    return image, mask, maps
+
+
+@pytest.mark.parametrize(
+    ("size", "cell"), [((20, 20), (140, 140)), ((96, 128), (96, 128)), ((750, 1000), (384, 512))]
+)
+def test_sheet_cells_are_enlarged_for_tiny_photos_and_shrunk_for_large_ones(tmp_path, size, cell):
+    from hafmat_jax import figures
+
+    assert figures.display_size(*size) == cell
+    image, mask, maps = _random_prediction(size)
+    predict.write_prediction(tmp_path / "pred", image, mask, maps)
+    sheet = io.read_image(tmp_path / "pred" / predict.SHEET)
+    columns = 8  # input, mask, N, D, R, S, SSS, relit point
+    assert columns * cell[1] < sheet.shape[1] <= columns * (cell[1] + 4) + 4
+    assert cell[0] < sheet.shape[0] < cell[0] + 120  # labels, colour bars and the notes
+    assert io.read_image(tmp_path / "pred" / "normal.png").shape == (*size, 3)
+
+
+def test_the_photo_is_brought_to_the_maps_size_and_the_sizes_are_recorded(tmp_path):
+    image, mask, _ = _random_prediction((300, 400))
+    _, _, maps = _random_prediction((96, 128))
+    layout = predict.plan_layout(300, 400, resolution=128)
+    assert predict.model_size(layout) == (96, 128)
+    predict.write_prediction(tmp_path / "pred", image, mask, maps, layout=layout)
+    assert io.read_image(tmp_path / "pred" / "mask.png").shape == (96, 128, 1)
+    record = json.loads((tmp_path / "pred" / predict.PREDICTION_FILE).read_text())
+    assert record["sizes"] == {"photo": [300, 400], "model": [96, 128], "maps": [96, 128]}
+    assert record["size_note"] == predict.size_note(layout, (96, 128))
+    assert "96x128, the model's resolution for this 300x400 photo" in record["size_note"]
+    upsampled = predict.size_note(layout, (300, 400))
+    assert upsampled.startswith("maps upsampled 3.12x (bilinear) from the model's 96x128")
+
+
+def test_resample_keeps_range_and_values_one_channel_at_a_time():
+    rng = np.random.default_rng(3)
+    image = rng.random((60, 90, 4)).astype(np.float32)
+    small = predict.resample(image, (20, 30))
+    assert small.shape == (20, 30, 4) and small.dtype == np.float32
+    assert 0 <= small.min() and small.max() <= 1
+    # Shrinking by 3 averages 3 x 3 blocks (Pillow's bilinear filter, widened when shrinking).
+    blocks = image.reshape(20, 3, 30, 3, 4).mean(axis=(1, 3))
+    np.testing.assert_allclose(small[5:-5, 5:-5].mean(), blocks[5:-5, 5:-5].mean(), atol=0.01)
+    labels = rng.integers(0, 5, (60, 90, 1)).astype(np.float32)
+    assert set(np.unique(predict.resample(labels, (25, 41), order=0))) <= set(range(5))
+    np.testing.assert_array_equal(predict.resample(image, (60, 90)), image)

@@ -186,6 +186,29 @@ def test_a_folder_outside_a_dataset_gets_the_environments_it_is_given(tmp_path, 
     assert len(base64.b64decode(data["environments"]["syn"]["radiance"])) == 8 * 3 * 4
 
 
+def test_maps_larger_than_the_page_limit_are_embedded_shrunk(tmp_path, capsys):
+    from train import cli
+
+    size = (1200, 1600)
+    folder = tmp_path / "big"
+    folder.mkdir()
+    normal = np.zeros((*size, 3), np.float32)
+    normal[..., 2] = 1.0
+    io.write_png(folder / "normal.png", (normal + 1) / 2)
+    ramp = np.linspace(0.1, 0.9, size[1], dtype=np.float32)[None, :, None]  # compresses well
+    for name, channels in (("diffuse", 3), ("roughness", 1), ("specular", 1), ("sss", 1)):
+        io.write_png(folder / f"{name}.png", np.broadcast_to(ramp, (*size, channels)))
+    assert viewer.page_size(*size) == (768, 1024) and viewer.page_size(512, 300) == (512, 300)
+    page = viewer.write_viewer(folder, tmp_path / "big.html")
+    data = embedded_data(page)
+    assert (data["height"], data["width"]) == (768, 1024)
+    assert all(entry["dtype"] == "uint8" for entry in data["maps"].values())  # still 8-bit
+    assert page.stat().st_size < 5e6
+    assert cli.main(["view", str(folder), "--out", str(tmp_path / "v.html")]) == 0
+    said = capsys.readouterr().out
+    assert "the page shows the maps at 768x1024 (the folder's are 1200x1600" in said
+
+
 # -------------------------------------------------------------------------------------------------
 # the page in headless Chromium
 

@@ -519,6 +519,11 @@ def _predict_args(p: argparse.ArgumentParser) -> None:
         help="model-side size, a multiple of 128 (default: the checkpoint's training size)",
     )  # fmt: skip
     p.add_argument(
+        "--output-size", default="model", choices=("model", "original"),
+        help="size of the written maps: the model's resolution for the photo, or the photo's own "
+        "(bilinear upsampling: no detail beyond the model's)",
+    )  # fmt: skip
+    p.add_argument(
         "--estimate-light", action="store_true",
         help="fit the photo's lighting to the prediction; write light.json/.exr and a re-render",
     )  # fmt: skip
@@ -535,6 +540,25 @@ def _predict_args(p: argparse.ArgumentParser) -> None:
 
 
 def _predict(args: argparse.Namespace) -> int:
+    import pathlib
+    import time
+
+    from hafmat_jax import interrupts
+    from hafmat_jax.predict import PREDICTION_FILE
+
+    started = time.time()
+
+    def note() -> str:  # what a signal leaves: the folder is swapped in whole or not at all
+        record = pathlib.Path(args.out) / PREDICTION_FILE
+        if record.is_file() and record.stat().st_mtime >= started:
+            return f"{args.out} holds the new prediction"
+        return f"nothing was written to {args.out}"
+
+    with interrupts.noting(note):
+        return _predict_photo(args)
+
+
+def _predict_photo(args: argparse.Namespace) -> int:
     from hafmat_jax import predict
     from train import experiments
 
@@ -550,16 +574,31 @@ def _predict(args: argparse.Namespace) -> int:
     guidance_maps = predict.load_guidance(args.guidance, cfg, image.shape[:2])
     if predict.dino_is_random(cfg, meta):  # said once the inputs are known to be good
         experiments.print_warning(predict.DINO_RANDOM_AT_INFERENCE)
-    maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, args.resolution)
+    resolution = args.resolution or cfg.resolution
+    layout = predict.plan_layout(*image.shape[:2], resolution)
+    maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, resolution)
+    del guidance_maps
+    # Everything runs at the model's resolution; --output-size original resamples at the end.
+    small_image, small_mask = predict.at_size(image, mask, predict.model_size(layout))
     light_fit = None
     if args.estimate_light:
         light_fit = predict.fit_light(
-            maps, image, mask, refine_steps=args.refine, model=args.light_model,
+            maps, small_image, small_mask, refine_steps=args.refine, model=args.light_model,
             light_steps=args.light_steps,
         )  # fmt: skip
+    if args.output_size == "model":
+        image, mask = small_image, small_mask  # the full-size photo is not needed any more
+    else:
+        maps = {name: predict.resample(array, image.shape[:2]) for name, array in maps.items()}
+        maps["normal"] = predict.unit_normals(maps["normal"])
+        if light_fit is not None and light_fit.refinement is not None:
+            refined = predict.refined_maps(maps, light_fit.refinement)
+            light_fit = light_fit._replace(refined=refined)
+    del small_image, small_mask
     written = predict.write_prediction(
-        args.out, image, mask, maps, light_fit=light_fit, overwrite=args.overwrite
+        args.out, image, mask, maps, light_fit=light_fit, overwrite=args.overwrite, layout=layout
     )
+    print(predict.size_note(layout, maps["normal"].shape[:2]))
     print(f"wrote {len(written)} files to {args.out} (sheet: {args.out}/sheet.png)")
     print(f"relight it interactively: hafmat view {args.out}")
     if light_fit is not None:
@@ -583,7 +622,11 @@ def _relight_args(p: argparse.ArgumentParser) -> None:
     light.add_argument("--envmap", default=None, help="equirect environment map (.exr)")
     light.add_argument("--point", action="store_true", help="the Table 1 point light")
     p.add_argument("--yaw", type=float, default=0.0, help="environment rotation, degrees")
-    p.add_argument("--exposure", type=float, default=1.0, help="environment radiance scale")
+    p.add_argument(
+        "--exposure", type=float, default=1.0,
+        help="radiance scale of the environment (or the point light's intensity): the vendored "
+        "HDRIs want 2-4, a fitted light.exr 1",
+    )  # fmt: skip
     p.add_argument("--samples", type=_POSITIVE, default=1024, help="environment light samples")
     p.add_argument(
         "--turntable", type=_NON_NEGATIVE, default=0, metavar="N",
@@ -655,7 +698,7 @@ def _view(args: argparse.Namespace) -> int:
     import pathlib
     import tempfile
 
-    from hafmat_jax import viewer
+    from hafmat_jax import io, viewer
     from train import synth
 
     if args.samples is not None and args.samples < 1:
@@ -672,6 +715,14 @@ def _view(args: argparse.Namespace) -> int:
         environments = viewer.load_environments(root, meta, samples=args.samples)
         written = viewer.write_viewer(
             args.materials, out, photo=args.photo, environments=environments
+        )
+    header = io.read_header(pathlib.Path(args.materials) / "normal.png")
+    height, width = header.height, header.width
+    shown = viewer.page_size(height, width)
+    if shown != (height, width):
+        print(
+            f"the page shows the maps at {shown[0]}x{shown[1]} (the folder's are {height}x{width}; "
+            f"a page embeds at most {viewer.MAX_PAGE_SIDE} px a side)"
         )
     print(f"wrote {written}; open it in a browser: {written.resolve().as_uri()}")
     return 0

@@ -18,7 +18,7 @@ import numpy as np
 
 from hafmat_jax import figures, io, predict
 from hafmat_jax.errors import InputError
-from hafmat_jax.relight import environment_lights, render_srgb
+from hafmat_jax.relight import environment_frames, render_frames, srgb_frames
 from train import checkpoint, evaluate, experiments, synth
 from train.config import TrainConfig
 from train.experiments import print_warning
@@ -64,18 +64,17 @@ def demo(
         written["data_preview"] = synth.preview_sheet(data_dir, out / "data_preview.png", count=4)
         print(f"[demo] wrote {written['data_preview']}", file=sys.stderr)
 
-    with experiments.timed(
-        f"training the small preset (w/o P-Guid) for {steps} steps -> {run_dir}"
-    ):
+    label = evaluate.model_label(config.preset, config.ablation)
+    with experiments.timed(f"training {label} for {steps} steps -> {run_dir}"):
         experiments.train_or_raise(config)
     params, cfg, _ = experiments.load_model(run_dir)
 
     with experiments.timed("evaluating on the test split (Table 1)"):
         row = experiments.evaluate_model(params, cfg, data_dir, progress=progress)
-        table = evaluate.format_table({"HAFMat small, w/o P-Guid": row}, "Table 1 (synthetic test)")
+        table = evaluate.format_table({label: row}, f"Table 1: {split_title(data_dir)}")
         print(table)
         written["table1"] = out / "table1.json"
-        evaluate.write_results(written["table1"], {"HAFMat small, w/o P-Guid": row})
+        evaluate.write_results(written["table1"], {label: row})
 
     with experiments.timed("predicting the materials of the astronaut photo"):
         from skimage import data as skimage_data
@@ -83,19 +82,24 @@ def demo(
         photo_path = out / "astronaut.png"
         io.write_png(photo_path, skimage_data.astronaut() / 255.0)
         image, mask = predict.photo_and_mask(photo_path, warn=print_warning)
+        layout = predict.plan_layout(*image.shape[:2], resolution)
         maps = predict.predict_photo(params, cfg, image, mask, resolution=resolution)
-        predict.write_prediction(out / "astronaut", image, mask, maps, overwrite=True)
+        image, mask = predict.at_size(image, mask, predict.model_size(layout))
+        predict.write_prediction(
+            out / "astronaut", image, mask, maps, overwrite=True, layout=layout
+        )
         written["astronaut"] = out / "astronaut"
+        print(f"[demo] {predict.size_note(layout, maps['normal'].shape[:2])}", file=sys.stderr)
 
     with experiments.timed("relighting the astronaut under two vendored HDRIs"):
         relit = {}
-        materials = predict.materials_of({k: v[None] for k, v in maps.items()})
+        materials = predict.materials_of(maps)
         for relative in RELIGHT_HDRIS:
             env = io.read_exr(ASSETS / relative)[..., :3]
             env = env / max(float(np.mean(env)), 1e-6) * 0.6  # a comparable exposure for both
-            lights = environment_lights(env, samples=512, seed=seed)
+            lights = environment_frames(env, [0.0], samples=512, seed=seed)
             name = pathlib.Path(relative).stem
-            relit[name] = np.asarray(render_srgb(materials, mask[None], lights))[0]
+            relit[name] = srgb_frames(render_frames(materials, mask, lights)[0])
             written[f"relit_{name}"] = out / f"astronaut_relit_{name}.png"
             io.write_png(written[f"relit_{name}"], relit[name])
 
@@ -114,14 +118,38 @@ def demo(
     return written
 
 
+#: The headings of demo.png's two halves.
+FIGURE_TITLES = (
+    "a real photo (scikit-image astronaut): its predicted maps and relit images",
+    "the synthetic training data (data_preview.png): photo, mask, true maps, guidance, relit",
+)
+
+
+def split_title(data_dir) -> str:
+    """`DATA, split test: N samples (M subjects)`: what a Table 1 of the demo was scored on."""
+    from train import data
+
+    with data.Dataset(data_dir, "test", validate=False) as dataset:
+        samples = len(dataset)
+        subjects = len(dataset.meta.get("splits", {}).get("test", ()))
+    return (
+        f"{data_dir}, split test: {samples} sample{'s' * (samples != 1)} "
+        f"({subjects} subject{'s' * (subjects != 1)})"
+    )
+
+
 def demo_figure(image, maps, relit, preview_path, mask=None) -> np.ndarray:
     """The astronaut, its five maps (scalar maps in viridis with their colour bars, black outside
-    `mask` [H, W, 1] when given) and relit images, above the data preview."""
+    `mask` [H, W, 1] when given) and relit images, above the data preview; each half under its
+    heading (`FIGURE_TITLES`)."""
+    size = figures.display_size(*np.shape(image)[:2])
     top = figures.contact_sheet(
         [[image, *figures.map_cells(maps, mask), *relit.values()]],
         ["astronaut", *figures.MAP_LABELS.values(), *(f"relit {n}" for n in relit)],
+        cell_size=size,
     )
-    preview = io.read_image(preview_path)
+    preview = io.read_image(preview_path)[..., :3]
     width = max(top.shape[1], preview.shape[1])
     pad = lambda a: np.pad(a, ((0, 0), (0, width - a.shape[1]), (0, 0)), constant_values=0.12)  # noqa: E731
-    return np.concatenate([pad(top), pad(preview[..., :3])], axis=0)
+    halves = zip((top, preview), FIGURE_TITLES)
+    return np.concatenate([figures.titled(pad(half), title) for half, title in halves], axis=0)

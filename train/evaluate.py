@@ -131,6 +131,11 @@ def evaluate(
     return summarise(per_image), per_image
 
 
+def model_label(preset: str, ablation: str | None = None) -> str:
+    """A trained model's Table 1 row name: `HAFMat small (wo_pguid)`, `HAFMat paper`."""
+    return f"HAFMat {preset}" + (f" ({ablation})" if ablation else "")
+
+
 def format_table(rows: Mapping[str, Mapping[str, float]], title: str = "Table 1") -> str:
     """An aligned text table like the paper's: one row per method, PSNR (dB) with 2 decimals."""
     name_width = max([len("Method"), *(len(name) for name in rows)])
