@@ -82,6 +82,26 @@ def view_visibility(built, camera, fragments, mask, environments, point_light):
     return environment, point
 
 
+def view_camera(
+    posed: np.ndarray, seed: int, subject_index: int, view_index: int
+) -> tuple[np.random.Generator, float, subjects.Camera]:
+    """The framing of one view: the body's yaw and the camera (what a view's truth needs).
+
+    Args:
+        posed: [V, 3] the subject's posed vertices (`SubjectBody.posed`).
+        seed: the dataset seed.
+        subject_index: `Subject.index`.
+        view_index: which view of the subject.
+
+    Returns:
+        (rng, body yaw in degrees, camera): rng is the view's stream 1, which goes on to draw the
+        photo's lighting (`make_view`).
+    """
+    rng = np.random.default_rng([seed, 1, subject_index, view_index])
+    body_yaw = float(rng.uniform(-45, 45))
+    return rng, body_yaw, subjects.frame_camera(posed, body_yaw, rng)
+
+
 def make_view(
     subject: subjects.Subject,
     built: SubjectBody,
@@ -105,10 +125,7 @@ def make_view(
         without suffix, guidance under "guidance/"); info a JSON-able dict.
     """
     assets = body.load_assets()
-    rng = np.random.default_rng([seed, 1, subject.index, view_index])
-
-    body_yaw = float(rng.uniform(-45, 45))
-    camera = subjects.frame_camera(built.posed, body_yaw, rng)
+    rng, body_yaw, camera = view_camera(built.posed, seed, subject.index, view_index)
     normals = camera.directions(body.vertex_normals(built.posed, assets.triangles))
     fragments = raster.rasterize(camera.points(built.posed), assets.triangles, size, size)
     mask = fragments.triangle >= 0
