@@ -209,32 +209,28 @@ def critical() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def noting(note: Callable[[], str]) -> Iterator[None]:
-    """While inside, a signal's `stopped by SIGINT` line ends with `note()` (what is saved)."""
+def _registered(kind: str, item) -> Iterator[None]:
+    """`item` on the installed watcher's list `kind` while inside (nothing when not installed)."""
     if _watcher is None:
         yield
         return
-    watcher = _watcher
-    watcher.notes.append(note)
+    entries = getattr(_watcher, kind)
+    entries.append(item)
     try:
         yield
     finally:
-        watcher.notes.remove(note)
+        entries.remove(item)
 
 
-@contextlib.contextmanager
-def cleanup(callback: Callable[[], object]) -> Iterator[None]:
+def noting(note: Callable[[], str]):
+    """While inside, a signal's `stopped by SIGINT` line ends with `note()` (what is saved)."""
+    return _registered("notes", note)
+
+
+def cleanup(callback: Callable[[], object]):
     """While inside, a signal that ends the process calls `callback()` first (e.g. to remove a
     temporary folder)."""
-    if _watcher is None:
-        yield
-        return
-    watcher = _watcher
-    watcher.cleanups.append(callback)
-    try:
-        yield
-    finally:
-        watcher.cleanups.remove(callback)
+    return _registered("cleanups", callback)
 
 
 @contextlib.contextmanager
@@ -243,14 +239,10 @@ def deferring(deferral: Deferral) -> Iterator[Deferral]:
     ending the process; installs the watcher for the duration when it is not installed yet (a
     library user's `train.run`)."""
     installed_here = install()
-    watcher = _watcher
-    if watcher is not None:
-        watcher.deferrals.append(deferral)
     try:
-        yield deferral
+        with _registered("deferrals", deferral):
+            yield deferral
     finally:
-        if watcher is not None:
-            watcher.deferrals.remove(deferral)
         if installed_here:
             uninstall()
 

@@ -292,8 +292,8 @@ def relight_files(
         lights = environment_frames(env, angles, samples=samples, seed=seed, exposure=exposure)
     paths = turntable_paths(out, frames)["frames"] if turntable else [out]
     height, width = np.shape(mask)[-3:-1]
-    shown = figures.display_size(height, width)
-    previews = []  # the frames at display size, for the strip and the GIF
+    shown = figures.display_size(height, width, min_side=1)  # large frames shrunk, small kept
+    previews = []  # the frames for the strip and the GIF
     for first, count in frame_batches(frames, height * width):
         batch = type(lights)(*(np.asarray(leaf)[first : first + count] for leaf in lights))
         linear = render_frames(materials, mask, _pad_frames(batch, count))

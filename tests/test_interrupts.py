@@ -145,12 +145,14 @@ def test_sigterm_while_train_compiles_its_first_step_ends_it_at_once(synth_datas
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )  # fmt: skip
     _read_until(process, "off:")  # the last line of the start summary: the first step is next
+    time.sleep(3)  # its notes are printed, the step compiles (20-40 s on a 2-core CPU)
     process.send_signal(signal.SIGTERM)
     printed = _finish(process, timeout=60)
     assert process.returncode == 143, printed
     last = printed.strip().splitlines()[-1]
-    assert last.startswith("stopped by SIGTERM: before step 1 finished, nothing to save; "), last
-    assert "no checkpoint was written yet" in last
+    # Into the compile, or (on a machine slowed to a crawl) still setting up: nothing to save.
+    when = ("stopped by SIGTERM: before step 1 finished", "stopped by SIGTERM: during set-up")
+    assert last.startswith(when) and ", nothing to save; no checkpoint was written yet" in last
     assert last.endswith(f"continue with: hafmat {' '.join(flags)} --resume"), last
     assert "Traceback" not in printed
     assert checkpoint.latest_checkpoint(out) is None

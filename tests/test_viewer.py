@@ -197,7 +197,7 @@ def test_maps_larger_than_the_page_limit_are_embedded_shrunk(tmp_path, capsys):
     io.write_png(folder / "normal.png", (normal + 1) / 2)
     ramp = np.linspace(0.1, 0.9, size[1], dtype=np.float32)[None, :, None]  # compresses well
     for name, channels in (("diffuse", 3), ("roughness", 1), ("specular", 1), ("sss", 1)):
-        io.write_png(folder / f"{name}.png", np.broadcast_to(ramp, (*size, channels)))
+        io.write_png(folder / f"{name}.png", np.repeat(np.repeat(ramp, size[0], 0), channels, 2))
     assert viewer.page_size(*size) == (768, 1024) and viewer.page_size(512, 300) == (512, 300)
     page = viewer.write_viewer(folder, tmp_path / "big.html")
     data = embedded_data(page)

@@ -642,6 +642,8 @@ def _relight(args: argparse.Namespace) -> int:
         raise InputError("--turntable must be >= 0 and --samples >= 1")
     if args.turntable and args.point:
         raise InputError("--turntable turns an --envmap; it has no meaning with --point")
+    if not 0 < args.exposure < float("inf"):
+        raise InputError(f"--exposure must be a positive number, got {args.exposure}")
     maps, mask = predict.read_material_maps(args.materials)
     written = relight_files(
         predict.materials_of({k: v[None] for k, v in maps.items()}), mask, args.out,

@@ -218,8 +218,13 @@ def run(config: TrainConfig) -> RunResult:
     """
     from train import devices
 
-    devices.start_jax(config.devices, config.coordinator, config.num_processes, config.process_id)
-    return train_steps(init_or_resume(config))
+    # A signal during set-up (data, model, state) ends the process at once, saying so.
+    with interrupts.noting(lambda: _nothing_saved("during set-up", config.out)):
+        devices.start_jax(
+            config.devices, config.coordinator, config.num_processes, config.process_id
+        )
+        session = init_or_resume(config)
+    return train_steps(session)
 
 
 def model_config_for(config: TrainConfig):
@@ -650,6 +655,11 @@ def _saved_state(run_dir) -> str:
     return f"the latest checkpoint is {latest}" if latest else "no checkpoint was written yet"
 
 
+def _nothing_saved(when: str, run_dir) -> str:
+    """What a signal that ends a run with no unsaved step says after `stopped by SIGTERM: `."""
+    return f"{when}, nothing to save; {_saved_state(run_dir)}; {resume_hint(run_dir)}"
+
+
 class _StopRequest:
     """The run's SIGINT and SIGTERM (`hafmat_jax.interrupts`).
 
@@ -682,10 +692,7 @@ class _StopRequest:
         self._deferral.armed = True
 
     def _start_up_note(self) -> str:
-        return (
-            f"before step {self._first_step} finished, nothing to save; "
-            f"{_saved_state(self._run_dir)}; {resume_hint(self._run_dir)}"
-        )
+        return _nothing_saved(f"before step {self._first_step} finished", self._run_dir)
 
     def _abort_note(self) -> str:
         return f"the step in flight is lost; {_saved_state(self._run_dir)}; " + resume_hint(
