@@ -168,13 +168,14 @@ def at_size(image: np.ndarray, mask: np.ndarray, size: tuple[int, int]):
     return resample(image, size), resample(mask, size, order=0)
 
 
-def photo_and_mask(image_path, mask_path=None, warn=None) -> tuple[np.ndarray, np.ndarray]:
-    """Read a photo (PNG/JPEG) and its mask: `mask_path`, else the alpha channel, else all ones.
-
-    `warn(message)` is told when the whole frame is used (default: `warnings.warn`).
+def read_photo(image_path, mask_path=None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read a photo (PNG/JPEG/...) and its mask: `mask_path`, else the alpha channel, else None.
 
     Returns:
-      (image [H, W, 3] sRGB in [0, 1], mask [H, W, 1] in {0, 1}).
+      (image [H, W, 3] sRGB in [0, 1], mask [H, W, 1] in {0, 1} or None).
+
+    Raises:
+      InputError: an unreadable or too small image, a mask of another size, an empty mask.
     """
     raw = io.read_image(image_path)
     if raw.shape[-1] not in (1, 2, 3, 4):
@@ -190,6 +191,7 @@ def photo_and_mask(image_path, mask_path=None, warn=None) -> tuple[np.ndarray, n
     has_alpha = raw.shape[-1] in (2, 4)
     colour = raw[..., :-1] if has_alpha else raw
     image = np.repeat(colour, 3, axis=-1) if colour.shape[-1] == 1 else colour
+    mask = None
     if mask_path is not None:
         mask = io.read_mask(mask_path)
         if mask.shape[:2] != image.shape[:2]:
@@ -199,14 +201,41 @@ def photo_and_mask(image_path, mask_path=None, warn=None) -> tuple[np.ndarray, n
             )
     elif has_alpha:
         mask = (raw[..., -1:] > 0.5).astype(np.float32)
-    else:
+    if mask is not None and not mask.any():
+        raise InputError(f"{mask_path or image_path}: the mask is empty")
+    # No copy when the file was RGB: a 24-megapixel photo is 288 MB as float32.
+    image = np.asarray(image, np.float32)
+    return image, None if mask is None else np.asarray(mask, np.float32)
+
+
+def photo_and_mask(image_path, mask_path=None, warn=None) -> tuple[np.ndarray, np.ndarray]:
+    """`read_photo`, with the whole frame as the mask when there is none.
+
+    `warn(message)` is told when the whole frame is used (default: `warnings.warn`).
+
+    Returns:
+      (image [H, W, 3] sRGB in [0, 1], mask [H, W, 1] in {0, 1}).
+    """
+    image, mask = read_photo(image_path, mask_path)
+    if mask is None:
         message = f"{image_path}: no --mask and no alpha channel; the whole frame is the person"
         (warn or functools.partial(warnings.warn, stacklevel=2))(message)
         mask = np.ones((*image.shape[:2], 1), np.float32)
-    if not mask.any():
-        raise InputError(f"{mask_path or image_path}: the mask is empty")
-    # No copy when the file was RGB: a 24-megapixel photo is 288 MB as float32.
-    return np.asarray(image, np.float32), np.asarray(mask, np.float32)
+    return image, mask
+
+
+def model_note(cfg: config_lib.ModelConfig, checkpoint, default: bool = False) -> str:
+    """What `hafmat predict` says about the model it runs: name, head, where it is from."""
+    head = "residual head" if cfg.prior_head == "residual" else "paper heads"
+    components = [name for name in guidance.components_for(cfg) if name != schema.IMAGE]
+    needs = ", ".join(components) if components else "no guidance"
+    where = f"the repository's model ({checkpoint})" if default else str(checkpoint)
+    return f"{cfg.name}, {head}, {cfg.resolution} px, guidance: {needs}; {where}"
+
+
+def model_record(checkpoint, meta: Mapping) -> dict:
+    """prediction.json's note of the model: its folder and step (a run's or a packaged one's)."""
+    return {"checkpoint": str(checkpoint), "step": meta.get("step"), "run": meta.get("run")}
 
 
 def find_guidance_file(folder: pathlib.Path, name: str) -> pathlib.Path | None:
@@ -228,10 +257,33 @@ def ablations_without(cfg: config_lib.ModelConfig, available: set[str]) -> list[
     return names
 
 
+def guidance_mask(folder, size: tuple[int, int], model_size: tuple[int, int]) -> np.ndarray | None:
+    """`folder/mask.png` (a dataset view's or a prediction's) at the photo's `size`, or None when
+    there is none; a mask at the photo's `model_size` is resampled (nearest) to `size`.
+
+    Raises:
+      InputError: the mask has another size or is empty.
+    """
+    path = pathlib.Path(folder) / f"{schema.MASK}.png"
+    if not path.is_file():
+        return None
+    mask = io.read_mask(path)
+    if mask.shape[:2] not in (tuple(size), tuple(model_size)):
+        raise InputError(
+            f"{path}: mask is {mask.shape[0]}x{mask.shape[1]}, the image {size[0]}x{size[1]} "
+            f"(or {model_size[0]}x{model_size[1]})"
+        )
+    if not mask.any():
+        raise InputError(f"{path}: the mask is empty")
+    return resample(mask, size, order=0)
+
+
 def load_guidance(
-    folder, cfg: config_lib.ModelConfig, size: tuple[int, int]
+    folder, cfg: config_lib.ModelConfig, size: tuple[int, int], model_size: tuple | None = None
 ) -> dict[str, np.ndarray]:
-    """The guidance maps `cfg` needs (other than the photo) from `folder`, at the photo's size.
+    """The guidance maps `cfg` needs (other than the photo) from `folder`, at the photo's size
+    `size` or (when given) at its size in the model `model_size` (as `hafmat predict` writes
+    them beside its maps).
 
     Raises:
       InputError: components are missing; the message names them and the ablations without them.
@@ -250,7 +302,7 @@ def load_guidance(
     if missing:
         available = {name for name, path in found.items() if path is not None}
         options = ablations_without(cfg, available) or ["wo_guid"]
-        where = f"--guidance {folder}" if folder is not None else "no --guidance folder"
+        where = f"--guidance {folder}" if folder is not None else "--guidance none"
         raise InputError(
             f"{where}: the checkpoint needs guidance {', '.join(missing)}; "
             f"configs that do without them: {', '.join(options)} (see docs/predict.md)"
@@ -263,10 +315,11 @@ def load_guidance(
             raise InputError(
                 f"{path}: guidance {name} needs {want} channels, got {array.shape[-1]}"
             )
-        if array.shape[:2] != size:
+        if array.shape[:2] not in (tuple(size), tuple(model_size or size)):
+            also = f" (or {model_size[0]}x{model_size[1]})" if model_size else ""
             raise InputError(
                 f"{path}: guidance is {array.shape[0]}x{array.shape[1]}, "
-                f"the image {size[0]}x{size[1]}"
+                f"the image {size[0]}x{size[1]}{also}"
             )
         maps[name] = array
     return maps
@@ -309,7 +362,8 @@ def predict_photo(
       cfg: its ModelConfig.
       image: [H, W, 3] sRGB photo in [0, 1].
       mask: [H, W, 1] foreground mask.
-      guidance_maps: {component: [H, W, C]} for the components `cfg` needs besides the photo.
+      guidance_maps: {component: [H, W, C]} for the components `cfg` needs besides the photo,
+        at the photo's size or at `model_size(plan_layout(H, W, resolution))`.
       resolution: the longer side inside the model (a multiple of 128; default cfg.resolution).
       output_size: "model": the maps as the network made them, `model_size(plan_layout(...))`
         (the photo scaled so its longer side is `resolution`); "original": resampled (bilinear) to
@@ -534,11 +588,34 @@ def prediction_sheet(image, mask, maps, relit, light_fit=None, extra_rows=None) 
     return figures.footnoted(sheet, sheet_notes(labels))
 
 
-def _write_files(out, image, mask, maps, extra_rows, light_fit, record) -> list[pathlib.Path]:
+GUIDANCE_LABELS = {"pnor": "p-nor (guidance)", "densepose": "densepose (guidance)"}
+"""Sheet labels of the guidance maps written beside a prediction."""
+
+
+def _write_guidance(out, guidance_maps, size) -> tuple[list, dict]:
+    """Guidance maps as `out/guidance/NAME.png` (as a dataset view keeps them, at their own
+    size), and their sheet tiles at the maps' `size`."""
+    written, tiles = [], {}
+    for name, array in guidance_maps.items():
+        path = out / guidance.path_in_view(name)
+        path.parent.mkdir(exist_ok=True)
+        io.write_png(path, np.asarray(array, np.float32))
+        written.append(path)
+        tiles[GUIDANCE_LABELS.get(name, name)] = resample(array, size, order=0)
+    return written, tiles
+
+
+def _write_files(
+    out, image, mask, maps, extra_rows, light_fit, record, guidance_maps
+) -> list[pathlib.Path]:
     """Every file of one prediction, written into the (new, empty) folder `out`; `record` is
     added to prediction.json."""
     inside = binary_mask(mask)
-    written = []
+    io.write_png(out / f"{schema.IMAGE}.png", image)  # the photo, for the viewer and the sheet
+    written = [out / f"{schema.IMAGE}.png"]
+    guidance_files, guidance_tiles = _write_guidance(out, guidance_maps or {}, inside.shape[:2])
+    written += guidance_files
+    extra_rows = {**guidance_tiles, **(extra_rows or {})}
     for name in schema.MAP_NAMES:  # one map at a time: large maps are hundreds of MB each
         masked = (np.asarray(maps[name]) * inside).astype(np.float32)
         io.write_png(out / f"{name}.png", masked)
@@ -577,11 +654,15 @@ def write_prediction(
     light_fit: LightFit | None = None,
     overwrite: bool = False,
     layout: Layout | None = None,
+    guidance_maps: Mapping[str, np.ndarray] | None = None,
+    record: Mapping | None = None,
 ) -> list[pathlib.Path]:
     """Write one prediction as a folder holding nothing else, swapped in when complete.
 
     Files: the five maps as PNG (stored encodings) and EXR (float, linear albedo), all zero outside
-    the mask; `mask.png` ({0, 1}); `relit_point.png`; `sheet.png` (`prediction_sheet`: photo,
+    the mask; `image.png` (the photo at the maps' size); `mask.png` ({0, 1}); with
+    `guidance_maps`, `guidance/NAME.png` (as a dataset view holds them, so `hafmat predict
+    --guidance OUT` reads them back); `relit_point.png`; `sheet.png` (`prediction_sheet`: photo,
     [re-render, fitted light,] mask, maps with colour bars, point-lit preview, at most
     `figures.MAX_CELL_SIDE` a cell); `prediction.json` (the list of files and the sizes); and with
     `light_fit` (from `fit_light`) `light.json`, `light.exr`, `rerender.png` and, after
@@ -599,6 +680,9 @@ def write_prediction(
         overwrite: replace a previous prediction in `out_dir`.
         layout: the photo's `plan_layout`; prediction.json then records the photo's, the
             model's and the maps' sizes ("sizes", H x W) and `size_note` ("size_note").
+        guidance_maps: {component: [h, w, C]} guidance the model was given, written beside the
+            maps and shown on the sheet.
+        record: more JSON-serialisable entries for prediction.json (e.g. what made the mask).
 
     Returns:
         The paths written (at their final place).
@@ -610,6 +694,7 @@ def write_prediction(
     size = tuple(np.shape(maps["normal"])[:2])
     if tuple(np.shape(image)[:2]) != size or tuple(np.shape(mask)[:2]) != size:
         image, mask = at_size(image, mask, size)
+    extra_record = dict(record or {})
     record = {"sizes": {"maps": list(size)}}
     if layout is not None:
         record = {
@@ -620,6 +705,7 @@ def write_prediction(
             },
             "size_note": size_note(layout, size),
         }
+    record.update(extra_record)
     out.parent.mkdir(parents=True, exist_ok=True)
     # mkdir (not mkdtemp, which makes it private) so the folder gets the usual permissions.
     staging = out.parent / f".{out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
@@ -627,7 +713,9 @@ def write_prediction(
     # A signal that ends the process removes the half-written folder; none lands mid-swap.
     with interrupts.cleanup(lambda: shutil.rmtree(staging, ignore_errors=True)):
         try:
-            written = _write_files(staging, image, mask, maps, extra_rows, light_fit, record)
+            written = _write_files(
+                staging, image, mask, maps, extra_rows, light_fit, record, guidance_maps
+            )
             with interrupts.critical():
                 _swap_in(staging, out)
         except BaseException:

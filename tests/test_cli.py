@@ -282,14 +282,15 @@ def test_a_light_fit_out_of_steps_says_so_in_the_users_terms(sphere_fit):
 def test_predict_passes_light_steps_to_the_solver(sphere_fit, tmp_path, monkeypatch, capsys):
     import numpy as np
 
-    from hafmat_jax import io, lighting, predict, schema
+    from hafmat_jax import config, io, lighting, predict, schema
     from train import experiments
 
     materials, sphere_photo, mask = sphere_fit
     maps = {k: np.asarray(v) for k, v in schema.encoded_from_materials(materials).items()}
     photo = tmp_path / "photo.png"
     io.write_png(photo, np.concatenate([np.asarray(sphere_photo), np.asarray(mask)], -1))
-    monkeypatch.setattr(experiments, "load_model", lambda path: ({}, None, {}))
+    model_config = config.preset("tiny")  # predict reads the model's resolution from it
+    monkeypatch.setattr(experiments, "load_model", lambda path: ({}, model_config, {}))
     monkeypatch.setattr(predict, "dino_is_random", lambda cfg, meta: False)
     monkeypatch.setattr(predict, "load_guidance", lambda *args: {})
     monkeypatch.setattr(predict, "predict_photo", lambda *args: maps)
@@ -303,7 +304,7 @@ def test_predict_passes_light_steps_to_the_solver(sphere_fit, tmp_path, monkeypa
 
     monkeypatch.setattr(lighting, "estimate", estimate)
     argv = ["predict", str(photo), "--checkpoint", "RUN", "--out", str(tmp_path / "out"),
-            "--estimate-light", "--light-steps", "1"]  # fmt: skip
+            "--estimate-light", "--light-steps", "1", "--guidance", "none"]  # fmt: skip
     assert cli.main(argv) == 0
     assert steps_asked == [1]
     err = capsys.readouterr().err

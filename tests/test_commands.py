@@ -105,7 +105,8 @@ MODEL_SIZE = (128, 107)
 @pytest.mark.slow
 def test_predict_and_relight_the_astronaut(checkpoint, photo, tmp_path, capsys):
     out = tmp_path / "pred"
-    argv = ["predict", str(photo), "--checkpoint", str(checkpoint), "--out", str(out)]
+    argv = ["predict", str(photo), "--checkpoint", str(checkpoint), "--out", str(out),
+            "--guidance", "none"]  # fmt: skip
     assert cli.main([*argv, "--estimate-light", "--refine", "2"]) == 0
     captured = capsys.readouterr()
     assert "whole frame" in captured.err  # no mask given: the warning says so
@@ -212,7 +213,19 @@ def test_every_bad_input_is_exit_2_and_one_error_line(tmp_path, checkpoint, phot
 def test_corrupt_envmap_is_named(tmp_path, checkpoint, photo, capsys):
     out = tmp_path / "pred"
     assert (
-        cli.main(["predict", str(photo), "--checkpoint", str(checkpoint), "--out", str(out)]) == 0
+        cli.main(
+            [
+                "predict",
+                str(photo),
+                "--checkpoint",
+                str(checkpoint),
+                "--out",
+                str(out),
+                "--guidance",
+                "none",
+            ]
+        )
+        == 0
     )
     capsys.readouterr()
     corrupt = tmp_path / "corrupt.exr"

@@ -95,7 +95,10 @@ def test_every_python_block_of_the_readme_runs_as_written(demo_root):
     assert (demo_root / checkpoint / "params.safetensors").is_file()
     # Library: the relit astronaut, and the network applied to the photo.
     relit = io.read_image(demo_root / "demo_out" / "astronaut_sunset.png")
-    assert relit.shape == (96, 80, 3) and relit.max() > 0.0
+    # predict writes its maps at the model's size (the photo's longer side scaled to 128).
+    maps_size = io.read_image(demo_root / "demo_out" / "astronaut" / "normal.png").shape[:2]
+    assert maps_size == (128, 107)
+    assert relit.shape == (*maps_size, 3) and relit.max() > 0.0
     assert "tiny+wo_pguid step 0 guidance: ('image',)" in out  # the untrained stand-in
     assert "'normal': (1, 128, 128, 3)" in out
 

@@ -510,10 +510,23 @@ def _light_fit_warning(estimate, light_steps: int) -> str:
 
 def _predict_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("image", help="a photo (PNG or JPEG, any size)")
-    p.add_argument("--checkpoint", required=True, help="run folder (or one checkpoint folder)")
+    p.add_argument(
+        "--checkpoint", default=None,
+        help="run folder, checkpoint folder or packaged model (default: the model the "
+        "repository ships, assets/models/hafmat_small_body)",
+    )  # fmt: skip
     p.add_argument("--out", required=True, help="folder for the maps, EXRs and the sheet")
-    p.add_argument("--mask", default=None, help="foreground mask (else alpha, else whole frame)")
-    p.add_argument("--guidance", default=None, help="folder of guidance maps (NAME.png)")
+    p.add_argument(
+        "--mask", default=None,
+        help="foreground mask (default: the photo's alpha, else the person found in the photo; "
+        "with --guidance DIR: DIR/mask.png, else the whole frame)",
+    )  # fmt: skip
+    p.add_argument(
+        "--guidance", default="auto", metavar="auto|none|DIR",
+        help="auto (default): find the person and fit the body to make the mask, P-Nor and "
+        "DensePose; DIR: a folder of guidance maps (NAME.png, e.g. a dataset view); none: make "
+        "nothing (a model that needs no guidance maps; mediapipe not needed)",
+    )  # fmt: skip
     p.add_argument(
         "--resolution", type=_POSITIVE, default=None,
         help="model-side size, a multiple of 128 (default: the checkpoint's training size)",
@@ -559,7 +572,9 @@ def _predict(args: argparse.Namespace) -> int:
 
 
 def _predict_photo(args: argparse.Namespace) -> int:
-    from hafmat_jax import predict
+    import numpy as np
+
+    from hafmat_jax import guidance, packaged, photo_guidance, predict
     from train import experiments
 
     if args.refine < 0:
@@ -569,15 +584,47 @@ def _predict_photo(args: argparse.Namespace) -> int:
     if args.light_steps < 1:
         raise InputError(f"--light-steps must be >= 1, got {args.light_steps}")
     predict.check_output_folder(args.out, args.overwrite)  # refuse before the slow work
-    params, cfg, meta = experiments.load_model(args.checkpoint)
-    image, mask = predict.photo_and_mask(args.image, args.mask, warn=experiments.print_warning)
-    guidance_maps = predict.load_guidance(args.guidance, cfg, image.shape[:2])
+    checkpoint = args.checkpoint or packaged.DEFAULT_MODEL
+    params, cfg, meta = experiments.load_model(checkpoint)
+    print(f"model: {predict.model_note(cfg, checkpoint, default=args.checkpoint is None)}")
+    resolution = args.resolution or cfg.resolution
+    if args.guidance == "auto":
+        photo_guidance.check_components(guidance.components_for(cfg))  # before reading
+    image, mask = predict.read_photo(args.image, args.mask)
+    layout = predict.plan_layout(*image.shape[:2], resolution)
+    record = {"model": predict.model_record(checkpoint, meta)}
+    if args.guidance == "auto":
+        made = photo_guidance.make_guidance(
+            image, guidance.components_for(cfg), predict.model_size(layout), mask,
+            name=args.image,
+        )  # fmt: skip
+        mask, guidance_maps = made.mask, made.maps
+        for line in made.notes:
+            print(line)
+        for line in made.warnings:
+            experiments.print_warning(line)
+        record["guidance"] = {"source": "auto", **made.record}
+    else:
+        folder = None if args.guidance == "none" else args.guidance
+        if mask is None and folder is not None:
+            mask = predict.guidance_mask(folder, image.shape[:2], predict.model_size(layout))
+        if mask is None:
+            experiments.print_warning(
+                f"{args.image}: no --mask and no alpha channel; the whole frame is the person"
+            )
+            mask = np.ones((*image.shape[:2], 1), np.float32)
+        guidance_maps = predict.load_guidance(
+            folder, cfg, image.shape[:2], predict.model_size(layout)
+        )
+        record["guidance"] = {"source": str(args.guidance), "components": sorted(guidance_maps)}
     if predict.dino_is_random(cfg, meta):  # said once the inputs are known to be good
         experiments.print_warning(predict.DINO_RANDOM_AT_INFERENCE)
-    resolution = args.resolution or cfg.resolution
-    layout = predict.plan_layout(*image.shape[:2], resolution)
     maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, resolution)
-    del guidance_maps
+    # Guidance is written beside the maps at the model's size (what the model saw).
+    guidance_maps = {
+        name: predict.resample(array, predict.model_size(layout), order=0)
+        for name, array in guidance_maps.items()
+    }
     # Everything runs at the model's resolution; --output-size original resamples at the end.
     small_image, small_mask = predict.at_size(image, mask, predict.model_size(layout))
     light_fit = None
@@ -596,8 +643,9 @@ def _predict_photo(args: argparse.Namespace) -> int:
             light_fit = light_fit._replace(refined=refined)
     del small_image, small_mask
     written = predict.write_prediction(
-        args.out, image, mask, maps, light_fit=light_fit, overwrite=args.overwrite, layout=layout
-    )
+        args.out, image, mask, maps, light_fit=light_fit, overwrite=args.overwrite,
+        layout=layout, guidance_maps=guidance_maps, record=record,
+    )  # fmt: skip
     print(predict.size_note(layout, maps["normal"].shape[:2]))
     print(f"wrote {len(written)} files to {args.out} (sheet: {args.out}/sheet.png)")
     print(f"relight it interactively: hafmat view {args.out}")

@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 from hafmat_jax import config as config_lib
-from hafmat_jax import guidance, model, schema
+from hafmat_jax import guidance, model, packaged, schema
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import lights_from_meta
 from hafmat_jax.schema import MAP_NAMES
@@ -38,14 +38,20 @@ ABLATION_LABELS = config_lib.ABLATION_LABELS
 
 
 def load_model(path) -> tuple[dict, config_lib.ModelConfig, dict]:
-    """Params, config and metadata of a run folder's latest checkpoint (or a checkpoint folder).
+    """Params, config and metadata of a run folder's latest checkpoint, a checkpoint folder or a
+    packaged model folder (`hafmat_jax.packaged`; its metadata is model.json's record).
 
     Raises:
-      InputError: no checkpoint there, or its files do not match its config.
+      InputError: no checkpoint or model there, or its files do not match its config.
     """
+    if packaged.is_model_folder(path):
+        return packaged.load_model(path)
     found = checkpoint.latest_checkpoint(path)
     if found is None:
-        raise InputError(f"--checkpoint {path}: no checkpoint found (expected RUN/checkpoints/)")
+        raise InputError(
+            f"--checkpoint {path}: no checkpoint found (expected RUN/checkpoints/ or a packaged "
+            f"model's {packaged.MODEL_FILE})"
+        )
     cfg = config_lib.from_dict(checkpoint.read_meta(found)["config"])
     template = jax.eval_shape(lambda key: model.init_params(key, cfg), jax.random.key(0))
     params, _, meta = checkpoint.load_checkpoint(found, template)
