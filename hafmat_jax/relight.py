@@ -163,8 +163,7 @@ TILE_PIXELS = 4096
 TILES_PER_CALL = 64
 
 
-@functools.partial(jax.jit, static_argnames=("brdf",))
-def _render_tiles(tiles, positions, lights, brdf):
+def _shade_tiles(tiles, positions, lights, brdf):
     """Materials [N, 1, T, C] (positions [N, 1, T, 3] or None) under lights with [F, K, 3] leaves:
     [N, F, 1, T, 3], tile by tile and frame by frame, each a `bsdf.render`."""
     kind = type(lights)
@@ -179,12 +178,35 @@ def _render_tiles(tiles, positions, lights, brdf):
     return lax.map(one_tile, (tiles, positions))
 
 
+@functools.lru_cache(maxsize=8)
+def _tile_renderer(devices: tuple):
+    """`_shade_tiles`, compiled, with the tiles split evenly between `devices` (XLA runs one
+    program per device at a time, so this is what puts several CPU cores to work)."""
+    if len(devices) == 1:
+        return jax.jit(_shade_tiles, static_argnames="brdf")
+    mesh = jax.sharding.Mesh(np.array(devices), ("tiles",))
+    split = jax.sharding.PartitionSpec("tiles")
+
+    @functools.partial(jax.jit, static_argnames="brdf")
+    def render(tiles, positions, lights, brdf):
+        # check_vma=False: bsdf.render's scan starts its sums from constants (not per device).
+        per_device = jax.shard_map(
+            functools.partial(_shade_tiles, brdf=brdf), mesh=mesh,
+            in_specs=(split, split, jax.sharding.PartitionSpec()), out_specs=split,
+            check_vma=False,
+        )  # fmt: skip
+        return per_device(tiles, positions, lights)
+
+    return render
+
+
 def render_frames(materials: bsdf.Materials, mask, lights, brdf=bsdf.hafmat_bsdf) -> np.ndarray:
     """Render one set of maps under F sets of lights: masked linear radiance [F, H, W, 3].
 
     Frame f equals `render_linear(materials, mask, lights[f])` (the same `bsdf.render`, on tiles
     of `TILE_PIXELS` pixels): only pixels where the mask is non-zero are shaded, every frame and
-    light of a tile in one compiled program, at most `TILES_PER_CALL` tiles per call.
+    light of a tile in one compiled program, at most `TILES_PER_CALL` tiles per call, the tiles
+    split between the local devices (`hafmat relight` asks for one CPU device per core).
 
     Args:
       materials: Materials with [H, W, C] (or [1, H, W, C]) leaves: unit normals, linear albedo.
@@ -209,16 +231,19 @@ def render_frames(materials: bsdf.Materials, mask, lights, brdf=bsdf.hafmat_bsdf
         positions = np.asarray(bsdf.pixel_positions(height, width), np.float32).reshape(-1, 3)
     tile = min(TILE_PIXELS, inside.size)
     tiles = -(-inside.size // tile)
+    devices = tuple(jax.local_devices()[: min(tiles, len(jax.local_devices()))])
     calls = -(-tiles // TILES_PER_CALL)
-    per_call = -(-tiles // calls) * tile  # every call the same shape: one compile
+    per_device = -(-tiles // (calls * len(devices)))
+    per_call = per_device * len(devices) * tile  # every call the same shape: one compile
+    render = _tile_renderer(devices)
     for start in range(0, inside.size, per_call):
         index = inside[start : start + per_call]
         padded = np.pad(index, (0, per_call - index.size), mode="edge")
 
         def gather(array, padded=padded):
-            return jnp.asarray(array[padded].reshape(-1, 1, tile, array.shape[-1]))
+            return array[padded].reshape(-1, 1, tile, array.shape[-1])
 
-        shaded = _render_tiles(
+        shaded = render(
             bsdf.Materials(*(gather(a) for a in flat)),
             None if positions is None else gather(positions),
             lights,

@@ -683,6 +683,13 @@ def _relight_args(p: argparse.ArgumentParser) -> None:
 
 
 def _relight(args: argparse.Namespace) -> int:
+    import os
+
+    from train import devices
+
+    # One CPU device per core before JAX starts: relight.render_frames splits its tiles between
+    # them (one XLA program runs on one core at a time).
+    devices.start_jax(len(os.sched_getaffinity(0)))
     from hafmat_jax import predict
     from hafmat_jax.relight import relight_files
 
