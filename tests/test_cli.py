@@ -304,7 +304,7 @@ def test_predict_passes_light_steps_to_the_solver(sphere_fit, tmp_path, monkeypa
 
     monkeypatch.setattr(lighting, "estimate", estimate)
     argv = ["predict", str(photo), "--checkpoint", "RUN", "--out", str(tmp_path / "out"),
-            "--estimate-light", "--light-steps", "1", "--guidance", "none"]  # fmt: skip
+            "--guidance", "none", "--estimate-light", "--light-steps", "1"]  # fmt: skip
     assert cli.main(argv) == 0
     assert steps_asked == [1]
     err = capsys.readouterr().err

@@ -588,9 +588,9 @@ def _predict_photo(args: argparse.Namespace) -> int:
     params, cfg, meta = experiments.load_model(checkpoint)
     print(f"model: {predict.model_note(cfg, checkpoint, default=args.checkpoint is None)}")
     resolution = args.resolution or cfg.resolution
-    if args.guidance == "auto":
-        photo_guidance.check_components(guidance.components_for(cfg))  # before reading
     image, mask = predict.read_photo(args.image, args.mask)
+    if args.guidance == "auto":
+        photo_guidance.check_components(guidance.components_for(cfg))  # before the slow work
     layout = predict.plan_layout(*image.shape[:2], resolution)
     record = {"model": predict.model_record(checkpoint, meta)}
     if args.guidance == "auto":
