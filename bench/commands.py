@@ -21,11 +21,7 @@ import subprocess
 import sys
 import time
 
-_BENCH_DIR = pathlib.Path(__file__).resolve().parent
-if sys.path and pathlib.Path(sys.path[0] or ".").resolve() == _BENCH_DIR:
-    sys.path[0] = str(_BENCH_DIR.parent)
-
-from bench import _common  # noqa: E402
+from bench import _common
 
 _CLI = "import sys; from train.cli import main; sys.exit(main())"
 

@@ -12,11 +12,14 @@ calls after a warm-up):
 - `optimiser`: the AdamW update applied to a gradient-shaped tree;
 - `step`: the whole jitted training step (`train.step.make_train_step`), which fuses across these.
 
-It only uses APIs that existed before issue 12, so the same file profiles an older checkout:
-run it as a file from that checkout's root (its packages are imported, not this tree's):
+It only uses APIs that existed before issue 12, so the same module profiles an older checkout:
+run it from that checkout's root with this tree on PYTHONPATH. The working directory comes first
+on sys.path, so the checkout's packages are imported, not this tree's; this tree's `bench` (a
+package) wins over a checkout's `bench/` that has no `__init__.py` (one before issue 27):
 
-    .venv/bin/python bench/profile_step.py --size 256 --lights 37 --json after.json
-    cd /tmp/c48f042 && $REPO/.venv/bin/python $REPO/bench/profile_step.py --json before.json
+    .venv/bin/python -m bench.profile_step --size 256 --lights 37 --json after.json
+    cd /tmp/c48f042 && PYTHONPATH=$REPO $REPO/.venv/bin/python -m bench.profile_step \\
+        --json before.json
 """
 
 import argparse
@@ -25,9 +28,6 @@ import pathlib
 import platform
 import sys
 import time
-
-if __package__ in (None, ""):  # run as a file: import the checkout in the working directory
-    sys.path[0] = str(pathlib.Path.cwd())
 
 import jax
 import jax.numpy as jnp

@@ -35,23 +35,18 @@ import argparse
 import dataclasses
 import gc
 import os
-import pathlib
 import sys
 import time
 
-_BENCH_DIR = pathlib.Path(__file__).resolve().parent
-if sys.path and pathlib.Path(sys.path[0] or ".").resolve() == _BENCH_DIR:
-    sys.path[0] = str(_BENCH_DIR.parent)
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from bench import _common  # noqa: E402
-from hafmat_jax import config, model  # noqa: E402
-from hafmat_jax.errors import InputError  # noqa: E402
-from hafmat_jax.schema import GUIDANCE_COMPONENTS, MAP_CHANNELS  # noqa: E402
-from train import losses, step  # noqa: E402
+from bench import _common
+from hafmat_jax import config, model
+from hafmat_jax.errors import InputError
+from hafmat_jax.schema import GUIDANCE_COMPONENTS, MAP_CHANNELS
+from train import losses, step
 
 DEFAULT_CASES = ("small:256:1", "paper:512:1")
 SCALING_CASES = tuple(f"small:{size}:{batch}" for size in (128, 256, 512) for batch in (1, 2, 4))

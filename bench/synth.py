@@ -17,21 +17,16 @@ Run from the repository root:
 import argparse
 import os
 import pathlib
-import sys
 import tempfile
 import time
 
-_BENCH_DIR = pathlib.Path(__file__).resolve().parent
-if sys.path and pathlib.Path(sys.path[0] or ".").resolve() == _BENCH_DIR:
-    sys.path[0] = str(_BENCH_DIR.parent)
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from bench import _common  # noqa: E402
-from hafmat_jax import body, body_guidance, raster, relight  # noqa: E402
-from hafmat_jax.schema import ENVMAP_NAMES, IMAGE, MAP_NAMES  # noqa: E402
-from train import synth  # noqa: E402
-from train.synth import (  # noqa: E402
+from bench import _common
+from hafmat_jax import body, body_guidance, raster, relight
+from hafmat_jax.schema import ENVMAP_NAMES, IMAGE, MAP_NAMES
+from train import synth
+from train.synth import (
     envmaps,
     maps,
     priors,

@@ -1,7 +1,8 @@
 """The house rules of the import graph, read from the source (function-local imports included).
 
 train -> hafmat_jax -> bsdf, the command line on top: `bsdf` imports nothing of the project,
-`hafmat_jax` nothing of `train`, and nothing imports `train.cli` except `train/__main__.py`.
+`hafmat_jax` nothing of `train`, none of the three `bench` or `tools` (they are not shipped), and
+nothing imports `train.cli` except `train/__main__.py`.
 """
 
 import ast
@@ -48,6 +49,7 @@ def _files(package: str) -> list[pathlib.Path]:
     [
         ("bsdf", ("hafmat_jax", "train", "bench", "tools")),
         ("hafmat_jax", ("train", "bench", "tools")),
+        ("train", ("bench", "tools")),  # the shipped packages need nothing that is not shipped
     ],
 )
 def test_lower_layers_import_nothing_above_them(package, forbidden):

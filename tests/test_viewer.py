@@ -2,7 +2,7 @@
 
 The page is opened in headless Chromium (Debian's `chromium`, WebGL2 through SwiftShader): once
 from the command line exactly as docs/viewer.md says (`--screenshot`), and through the DevTools
-protocol (hafmat_jax.headless) to drive its controls with real mouse events. Every comparison is
+protocol (tools.headless) to drive its controls with real mouse events. Every comparison is
 against `bsdf.render` of the same maps and lights, sRGB-encoded by `bsdf.linear_to_srgb`.
 """
 
@@ -20,10 +20,11 @@ import numpy as np
 import pytest
 
 import bsdf
-from hafmat_jax import headless, io, relight, viewer
+from hafmat_jax import io, relight, viewer
 from hafmat_jax.errors import InputError
 from hafmat_jax.predict import read_material_maps
 from hafmat_jax.schema import MAP_NAMES
+from tools import headless
 
 CHROMIUM = headless.find_chromium()
 needs_chromium = pytest.mark.skipif(

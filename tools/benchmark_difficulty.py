@@ -1,6 +1,6 @@
 """How hard is the synthetic benchmark: prior rows, learning-free combinations, the renderer gap.
 
-    python tools/benchmark_difficulty.py DATA [--split test] [--json docs/results/benchmark_R.json]
+    python -m tools.benchmark_difficulty DATA [--split test] [--json docs/results/benchmark_R.json]
         [--figure docs/images/benchmark.png] [--docs docs/data.md]
 
 Measures on a dataset split (made by `hafmat synth`):
@@ -29,13 +29,12 @@ import sys
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from hafmat_jax import figures, io, schema
+from hafmat_jax.errors import InputError
+from hafmat_jax.relight import lights_from_meta
+from train import blend, data, evaluate, experiments
 
-from hafmat_jax import figures, io, schema  # noqa: E402
-from hafmat_jax.errors import InputError  # noqa: E402
-from hafmat_jax.relight import lights_from_meta  # noqa: E402
-from train import blend, data, evaluate, experiments  # noqa: E402
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def markers(tag: str = "") -> tuple[str, str]:

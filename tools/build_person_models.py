@@ -1,7 +1,7 @@
 """Build the vendored person model in `assets/models/` from Google's mediapipe 0.10.21 wheel.
 
-    python tools/build_person_models.py --venv /tmp/mp21      # makes that venv, runs in it
-    /tmp/mp21/bin/python tools/build_person_models.py         # the same, venv already made
+    python -m tools.build_person_models --venv /tmp/mp21   # makes that venv, runs in it
+    /tmp/mp21/bin/python -m tools.build_person_models      # the same, venv already made
 
 `hafmat_jax.person` runs on the current mediapipe (the `[photo]` extra), whose Tasks API ships no
 models. The last release whose wheel ships BlazePose is 0.10.21. It pins numpy<2 and

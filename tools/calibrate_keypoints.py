@@ -1,6 +1,6 @@
 """Where mediapipe puts each BlazePose keypoint on the MakeHuman body: the fit's anchors.
 
-    python tools/calibrate_keypoints.py DATA [--split train] [--radius 1.5] [--json FILE]
+    python -m tools.calibrate_keypoints DATA [--split train] [--radius 1.5] [--json FILE]
 
 On every view of a split of a `hafmat synth` dataset the true posed body and camera are rebuilt
 from meta.json's seed (`train.synth.view.view_camera`), and `find_person` runs on the photo. For
@@ -22,12 +22,11 @@ import sys
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from hafmat_jax import body, body_fit, io
+from hafmat_jax.person import KEYPOINT_NAMES, VISIBLE, find_person
+from train.synth import subjects, view
 
-from hafmat_jax import body, body_fit, io  # noqa: E402
-from hafmat_jax.person import KEYPOINT_NAMES, VISIBLE, find_person  # noqa: E402
-from train.synth import subjects, view  # noqa: E402
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 CAP_PX = 10.0
 

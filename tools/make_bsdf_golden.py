@@ -4,7 +4,7 @@ The reference here is an independent, scalar, pure-Python transcription of DESIG
 `bsdf` import): the half vector is normalised explicitly, every term is written out as printed.
 tests/test_bsdf.py compares `bsdf.hafmat_bsdf` / `bsdf.disney_bsdf` against it to 1e-10.
 
-Usage: python tools/make_bsdf_golden.py [OUT.json]
+Usage: python -m tools.make_bsdf_golden [OUT.json]
 """
 
 import json

@@ -2,7 +2,7 @@
 
 Run from the repository root (needs the optional ``parity`` extra: torch, transformers)::
 
-    .venv/bin/python tools/make_fixtures.py
+    .venv/bin/python -m tools.make_fixtures
 
 It writes into tests/fixtures/:
 

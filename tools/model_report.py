@@ -5,7 +5,7 @@ Everything is measured, nothing is estimated: parameter counts from the param tr
 forward pass and memory from its `memory_analysis()`. Compiling the paper preset at 512² takes
 minutes on a small CPU machine; run this once, in the background:
 
-    .venv/bin/python tools/model_report.py [--out docs/model.md] [--skip-compile] [--grad]
+    .venv/bin/python -m tools.model_report [--out docs/model.md] [--skip-compile] [--grad]
 
 `--grad` also compiles a training-style value-and-grad of the paper preset with and without remat
 (slower still).
@@ -17,13 +17,10 @@ import datetime
 import functools
 import os
 import pathlib
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # bench/ is not installed
 import numpy as np
 
 from bench._common import cpu_model

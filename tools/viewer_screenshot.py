@@ -1,11 +1,11 @@
 """The viewer's screenshot (docs/images/viewer.png) and its frame times (docs/viewer.md).
 
-    python tools/viewer_screenshot.py [--out docs/images/viewer.png] [--resolution 256]
+    python -m tools.viewer_screenshot [--out docs/images/viewer.png] [--resolution 256]
                                       [--timing-resolution 512] [--frames 5]
 
 Makes a one-subject synthetic dataset (train.synth, seed 3) at each resolution, writes the viewer
 for its view with `hafmat_jax.viewer.write_viewer`, and opens the page in headless Chromium
-(WebGL2 through SwiftShader, `hafmat_jax.headless`): a screenshot of the whole window at
+(WebGL2 through SwiftShader, `tools.headless`): a screenshot of the whole window at
 `--resolution`, then, at `--timing-resolution`, the milliseconds per whole frame (every light) and
 per progressive pass (what a drag redraws) for the point light and each environment, as a
 Markdown table. Nothing here is edited by hand afterwards.
@@ -18,19 +18,18 @@ import os
 import pathlib
 import shutil
 import statistics
-import sys
 import tempfile
 import time
 
 import imageio.v3
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from hafmat_jax import viewer
+from hafmat_jax.predict import read_material_maps
+from hafmat_jax.schema import MAP_NAMES
+from tools import headless
+from train import synth
 
-from hafmat_jax import headless, viewer  # noqa: E402
-from hafmat_jax.predict import read_material_maps  # noqa: E402
-from hafmat_jax.schema import MAP_NAMES  # noqa: E402
-from train import synth  # noqa: E402
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 PANEL = 290  # the control panel's width plus a margin
 PANEL_HEIGHT = 440

@@ -19,9 +19,9 @@ loss and gradients are compared with JAX and the max differences printed.
 
 Run from the repository root:
 
-    .venv/bin/python -m bench.bsdf                      # 512², 5 repeats (~40 min on 2 cores)
-    .venv/bin/python -m bench.bsdf --size 128 --repeats 2 --json /tmp/bsdf.json   # quick
-    .venv/bin/python -m bench.bsdf --size 512 --cases rig37 --no-numpy --no-torch  # JAX rows only
+    .venv/bin/python -m bench.shader                    # 512², 5 repeats (~40 min on 2 cores)
+    .venv/bin/python -m bench.shader --size 128 --repeats 2 --json /tmp/bsdf.json   # quick
+    .venv/bin/python -m bench.shader --size 512 --cases rig37 --no-numpy --no-torch  # JAX rows only
 """
 
 import argparse
@@ -30,24 +30,17 @@ import importlib
 import math
 import pathlib
 import statistics
-import sys
 import time
 
-# `python bench/bsdf.py` would put bench/ first on sys.path, and this file would shadow the `bsdf`
-# package: run from the repository root instead.
-_BENCH_DIR = pathlib.Path(__file__).resolve().parent
-if sys.path and pathlib.Path(sys.path[0] or ".").resolve() == _BENCH_DIR:
-    sys.path[0] = str(_BENCH_DIR.parent)
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import bsdf
+from bench import _common
+from hafmat_jax import io
 
-import bsdf  # noqa: E402
-from bench import _common  # noqa: E402
-from hafmat_jax import io  # noqa: E402
-
-REPO = _BENCH_DIR.parent
+REPO = pathlib.Path(__file__).resolve().parents[1]
 MAP_NAMES = bsdf.MAP_NAMES
 DEFAULT_ENVMAP = REPO / "assets" / "hdri" / "blender" / "courtyard.exr"
 

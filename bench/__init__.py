@@ -1,0 +1,1 @@
+"""Benchmarks (not shipped): run them from the repository root as `python -m bench.NAME`."""
