@@ -21,13 +21,14 @@ Residuals (each a robust Cauchy term, so a wrong keypoint or a stray mask blob c
 body): the visible keypoints in 2D (shoulders to feet, nose, eyes, ears), the 3D directions of
 the limbs and of the shoulder and hip lines from mediapipe's world keypoints (they settle the
 depth a 2D fit cannot), the silhouette (a fixed subset of the mesh's vertices must project inside
-the person's mask: a distance transform of the mask, sampled bilinearly), a coverage term (mask
-pixels must lie near a projected vertex: the silhouette term alone would let the body shrink),
-L2 priors on the pose and shape, and hinge limits on elbows and knees. Two Levenberg-Marquardt
-stages (`optimistix.least_squares`): the pose from the keypoints, then everything with the
-silhouette. Keypoints that are not visible or lie outside the frame are dropped by weight, and the
-photo is resampled into a fixed square grid, so every photo runs the same compiled program (one
-compile per process). docs/predict.md, "Guidance from a photo", has the measurements.
+the person's mask: a distance transform of the mask, sampled bilinearly), a coverage term (pixels
+of the mask's outline must lie near a projected vertex: the silhouette term alone would let the
+body shrink), L2 priors on the pose and shape (stiffer for a limb whose far keypoint is not seen),
+and hinge limits on elbows and knees. Two Levenberg-Marquardt stages (`optimistix.least_squares`):
+the pose from the keypoints, then everything with the silhouette. Keypoints that are not visible
+or lie outside the frame are dropped by weight, and the photo is resampled into a fixed square
+grid, so every photo runs the same compiled program (one compile per process). docs/predict.md,
+"Guidance from a photo", has the measurements.
 """
 
 from __future__ import annotations
@@ -131,7 +132,8 @@ FIT_GRID = 256
 SILHOUETTE_POINTS = 1536
 """Vertices whose projections the silhouette term keeps inside the mask (a fixed subset)."""
 COVERAGE_POINTS = 384
-"""Mask pixels the coverage term asks a projected vertex to lie near (a fixed count, weighted)."""
+"""Outline pixels of the mask the coverage term asks a projected vertex to lie near (a fixed count,
+weighted)."""
 DEFAULT_STEPS = 40
 """Levenberg-Marquardt step limit of each of the two stages (pose, then silhouette)."""
 
@@ -151,8 +153,20 @@ STAGES = (
     (1.0, 1.0, 0.0, 0.0, 1.0, 30.0),
     (0.7, 0.7, 4.0, 2.0, 1.0, 1.0),
 )
-# A vertex pixel this far from a mask pixel (grid pixels) is where the coverage term starts.
-_COVERAGE_SLACK = 1.0
+# An outline pixel this far from a projected vertex (grid pixels) is where the coverage term
+# starts: about the spacing of the subset's projected vertices, so a covered pixel costs nothing.
+_COVERAGE_SLACK = 2.0
+HIDDEN_LIMB_STIFFNESS = 9.0
+"""A limb whose far keypoint is not seen keeps near the rest pose: its prior's residuals are scaled
+by 1 + this (10 x) at weight 0, less as the keypoint's weight rises (`_stiffness`); else the
+silhouette terms may swing a leg that is out of the frame into the picture."""
+_LIMB_SHOWN_BY = {
+    "shoulder": ("left_elbow", "right_elbow"),
+    "elbow": ("left_wrist", "right_wrist"),
+    "hip": ("left_knee", "right_knee"),
+    "knee": ("left_ankle", "right_ankle"),
+}
+"""The keypoints (left, right) that show each limb joint's rotation."""
 
 
 class BodyFit(NamedTuple):
@@ -510,7 +524,7 @@ def residuals(params, args):
     beyond = jnp.maximum(_sample(data["distance"], grid[:SILHOUETTE_POINTS]) - 0.5, 0.0)
     outside = beyond[:, None] / SILHOUETTE_SIGMA
     silhouette = robust(outside) / math.sqrt(SILHOUETTE_POINTS / 100)
-    # Coverage: each sampled mask pixel's distance to the nearest projected vertex. Which vertex
+    # Coverage: each sampled outline pixel's distance to the nearest projected vertex. Which vertex
     # is nearest is found without derivatives (the same value and gradient as a min, almost
     # everywhere), so the Jacobian's tangents only flow through one vertex per pixel.
     vertices = grid[:SILHOUETTE_POINTS]
@@ -519,7 +533,10 @@ def residuals(params, args):
     distance = vec.safe_sqrt(jnp.sum((data["mask_pixels"] - nearest) ** 2, axis=-1))
     uncovered = jnp.maximum(distance - _COVERAGE_SLACK, 0.0)[:, None] / COVERAGE_SIGMA
     coverage = robust(uncovered) * jnp.sqrt(data["mask_weight"])[:, None]
-    pose = [params[name].reshape(-1) / sigma for name, sigma in POSE_SIGMA.items()]
+    pose = [
+        (params[name] * data["stiffness"][name]).reshape(-1) / sigma
+        for name, sigma in POSE_SIGMA.items()
+    ]
     hinges = []
     for name in ("elbow", "knee"):
         low, high = (math.radians(d) for d in HINGE_RANGE_DEG[name])
@@ -586,8 +603,10 @@ def _photo_data(person, height, width):
     length = np.linalg.norm(span, axis=1, keepdims=True)
     directions = np.where(length > 1e-9, span / np.maximum(length, 1e-9), 0.0)
     direction_weight = np.minimum(weight[a], weight[b]) * (length[:, 0] > 1e-9)
-    # Coverage targets: mask pixels on a fixed lattice, COVERAGE_POINTS of them (weights pad).
-    rows, columns = np.nonzero(small)
+    # Coverage targets: COVERAGE_POINTS pixels of the mask's outline, spread over it (not where
+    # the mask meets the frame's edge: the body goes on beyond it).
+    outline = small & ~scipy.ndimage.binary_erosion(small, border_value=1)
+    rows, columns = np.nonzero(outline if outline.any() else small)
     pick = np.linspace(0, len(rows) - 1, COVERAGE_POINTS).round().astype(np.int64)
     mask_pixels = np.stack([columns[pick] + 0.5, rows[pick] + 0.5], axis=1)
     return {
@@ -598,9 +617,22 @@ def _photo_data(person, height, width):
         "distance": distance,
         "mask_pixels": mask_pixels.astype(np.float32),
         "mask_weight": np.full(COVERAGE_POINTS, 1.0 / math.sqrt(COVERAGE_POINTS / 100), np.float32),
+        "stiffness": _stiffness(weight),
         "scale": np.float32(1.0),
         "offset": np.zeros(2, np.float32),
     }
+
+
+def _stiffness(weight):
+    """Per pose unknown, how much stiffer its prior is: 1, up to 1 + HIDDEN_LIMB_STIFFNESS for a
+    limb whose far keypoint has weight 0 (`_LIMB_SHOWN_BY`). Dict of float32 arrays."""
+    index = {name: i for i, name in enumerate(KEYPOINT_NAMES)}
+    out = {name: np.ones(np.shape(value), np.float32) for name, value in _zero_params().items()}
+    for joint, shown_by in _LIMB_SHOWN_BY.items():
+        seen = np.asarray([weight[index[name]] for name in shown_by], np.float32)
+        hidden = 1.0 + HIDDEN_LIMB_STIFFNESS * (1.0 - seen)
+        out[joint] = (out[joint].T * hidden).T  # rows are (left, right)
+    return {name: out[name] for name in POSE_SIGMA}
 
 
 def _zero_params():

@@ -16,11 +16,13 @@ from hafmat_jax.predict import find_guidance_file
 from hafmat_jax.schema import decode_normal
 
 # Two fixed views of the session dataset (128², seed 3) and what the fit must reach on them
-# (measured 2026-12-18: fitted-silhouette IoU 0.85 / 0.84, P-Nor error 33° / 35°; see
-# docs/predict.md "Guidance from a photo" for the 256² numbers).
+# (measured 2026-12-18 on a 2-core Xeon: fitted-silhouette IoU 0.925 / 0.919, P-Nor error vs the
+# generator's 20.9° / 26.0°, keypoints' median distance 0.7 / 1.2 px; the margins allow for another
+# CPU's float32 rounding; docs/predict.md "Guidance from a photo" has the 256² numbers).
 VIEWS = ("test/subject_0000/view_00", "train/subject_0002/view_01")
-MIN_FIT_IOU = 0.75
-MAX_PNOR_DEG = 45.0
+MIN_FIT_IOU = 0.88
+MAX_PNOR_DEG = 31.0
+MAX_KEYPOINT_PX = 2.5
 
 
 def _random_pose(rng, scale=0.4):
@@ -178,7 +180,7 @@ def test_fit_matches_synthetic_views(fitted):
         error = _pnor_error(maps["pnor"], pnor, both)
         assert iou > MIN_FIT_IOU, (folder.name, iou)
         assert error < MAX_PNOR_DEG, (folder.name, error)
-        assert np.nanmedian(fit.keypoint_error_px) < 4.0
+        assert np.nanmedian(fit.keypoint_error_px) < MAX_KEYPOINT_PX
 
 
 @pytest.mark.slow
