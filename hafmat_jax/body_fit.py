@@ -18,18 +18,17 @@ skinning of the whole vendored rig (`pose_points`; every unposed bone follows it
 so the 163 bones' weights collapse exactly to 12 groups).
 
 Residuals (each a robust Cauchy term, so a wrong keypoint or a stray mask blob cannot drag the
-body): the visible keypoints in 2D (shoulders to feet, nose, eyes, ears), the 3D directions of
-the limbs and of the shoulder and hip lines from mediapipe's world keypoints (they settle the
-depth a 2D fit cannot), the silhouette (a fixed subset of the mesh's vertices must project inside
-the person's mask: a distance transform of the mask, sampled bilinearly), a coverage term (pixels
-of the mask's outline must lie near a projected vertex: the silhouette term alone would let the
-body shrink), L2 priors on the pose and shape (stiffer for a limb whose far keypoint is not seen),
-and hinge limits on elbows and knees. Two Levenberg-Marquardt stages (`optimistix.least_squares`):
-the pose from the keypoints, then everything with the silhouette. Keypoints that are not visible
-or lie outside the frame are dropped by weight, and the photo is resampled into a fixed square
-grid, so every photo runs the same compiled program (one compile per process). docs/predict.md,
-"Guidance from a photo", has the measurements.
-"""
+body): the visible keypoints in 2D (shoulders to feet, nose, eyes, ears), the 3D directions of the
+limbs and of the shoulder and hip lines from mediapipe's world keypoints (they settle the depth a
+2D fit cannot), the silhouette (a fixed subset of the mesh's vertices must project inside the
+person's mask: a distance transform of the mask, sampled bilinearly), a coverage term (mask pixels,
+spread over the whole mask, must lie near a projected vertex: the silhouette term alone would let
+the body shrink), L2 priors on the pose and shape (stiffer for a limb whose far keypoint is not
+seen), and hinge limits on elbows and knees. Two Levenberg-Marquardt stages
+(`optimistix.least_squares`): the pose from the keypoints, then everything with the silhouette.
+Keypoints that are not visible or lie outside the frame are dropped by weight, and the photo is
+resampled into a fixed square grid, so every photo runs the same compiled program (one compile per
+process). docs/predict.md, "Guidance from a photo", has the measurements."""
 
 from __future__ import annotations
 
@@ -153,7 +152,7 @@ STAGES = (
     (1.0, 1.0, 0.0, 0.0, 1.0, 30.0),
     (0.7, 0.7, 4.0, 2.0, 1.0, 1.0),
 )
-# An outline pixel this far from a projected vertex (grid pixels) is where the coverage term
+# A mask pixel this far from a projected vertex (grid pixels) is where the coverage term
 # starts: about the spacing of the subset's projected vertices, so a covered pixel costs nothing.
 _COVERAGE_SLACK = 2.0
 HIDDEN_LIMB_STIFFNESS = 9.0
@@ -524,7 +523,7 @@ def residuals(params, args):
     beyond = jnp.maximum(_sample(data["distance"], grid[:SILHOUETTE_POINTS]) - 0.5, 0.0)
     outside = beyond[:, None] / SILHOUETTE_SIGMA
     silhouette = robust(outside) / math.sqrt(SILHOUETTE_POINTS / 100)
-    # Coverage: each sampled outline pixel's distance to the nearest projected vertex. Which vertex
+    # Coverage: each sampled mask pixel's distance to the nearest projected vertex. Which vertex
     # is nearest is found without derivatives (the same value and gradient as a min, almost
     # everywhere), so the Jacobian's tangents only flow through one vertex per pixel.
     vertices = grid[:SILHOUETTE_POINTS]
@@ -603,10 +602,11 @@ def _photo_data(person, height, width):
     length = np.linalg.norm(span, axis=1, keepdims=True)
     directions = np.where(length > 1e-9, span / np.maximum(length, 1e-9), 0.0)
     direction_weight = np.minimum(weight[a], weight[b]) * (length[:, 0] > 1e-9)
-    # Coverage targets: COVERAGE_POINTS pixels of the mask's outline, spread over it (not where
-    # the mask meets the frame's edge: the body goes on beyond it).
-    outline = small & ~scipy.ndimage.binary_erosion(small, border_value=1)
-    rows, columns = np.nonzero(outline if outline.any() else small)
+    # Coverage targets: COVERAGE_POINTS mask pixels on a fixed lattice over the whole mask. (Its
+    # outline alone scored better on synthetic views, but on a photo whose mask holds an object
+    # -- the astronaut's helmet -- it pulled the body onto the object: face keypoints 60 px off
+    # instead of 9 at 512 px.)
+    rows, columns = np.nonzero(small)
     pick = np.linspace(0, len(rows) - 1, COVERAGE_POINTS).round().astype(np.int64)
     mask_pixels = np.stack([columns[pick] + 0.5, rows[pick] + 0.5], axis=1)
     return {

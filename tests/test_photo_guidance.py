@@ -51,19 +51,22 @@ def astronaut_model(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_predict_makes_mask_and_guidance_from_the_photo(astronaut_model, capsys):
+def test_predict_with_no_flags_runs_the_shipped_model_on_its_own_guidance(astronaut_model, capsys):
     root = astronaut_model
     out = root / "pred"
-    argv = ["predict", str(root / "astronaut.png"), "--checkpoint", str(root / "model"),
-            "--out", str(out)]  # fmt: skip
+    argv = ["predict", str(root / "astronaut.png"), "--out", str(out)]
     assert cli.main(argv) == 0
     printed = capsys.readouterr()
-    assert "whole frame" not in printed.err
+    assert "whole frame" not in printed.err and "warning" not in printed.err
+    assert "the repository's model" in printed.out
     assert "mask: the person found in the photo" in printed.out
     assert "guidance: fitted the body" in printed.out
     record = json.loads((out / "prediction.json").read_text())
     made = record["guidance"]
     assert made["source"] == "auto" and made["mask"] == "found" and made["fit_success"]
+    assert record["model"]["checkpoint"] == str(packaged.DEFAULT_MODEL)
+    # Face keypoints within about 9 px of mediapipe's at 512 px (60+ px when the fit goes wrong).
+    assert made["keypoint_error_px_median"] < 20
     # The astronaut's suit and head: about 40% of the frame; the fitted body covers most of it.
     assert 0.3 < made["mask_share"] < 0.6 and made["silhouette_iou"] > 0.6
     size = tuple(record["sizes"]["maps"])
@@ -83,7 +86,7 @@ def test_predict_makes_mask_and_guidance_from_the_photo(astronaut_model, capsys)
     capsys.readouterr()
     for name in ("normal", "diffuse"):
         # The same inputs but 8-bit guidance: the maps agree but for PNG rounding, amplified at a
-        # few pixels by the untrained network.
+        # few pixels by the network.
         first, second = (io.read_image(folder / f"{name}.png") for folder in (out, again))
         difference = np.abs(first - second)
         assert difference.mean() < 2e-3 and np.mean(difference > 0.03) < 1e-3, name

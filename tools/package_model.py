@@ -1,6 +1,6 @@
 """Package a trained run as a compact model folder (`hafmat_jax.packaged`), scored on a dataset.
 
-    python tools/package_model.py RUN --out assets/models/hafmat_small_body \
+    python -m tools.package_model RUN --out assets/models/hafmat_small_body \
         --data data/bench128 [--split test] [--json docs/results/shipped_model.json]
 
 Writes MODEL/params.safetensors (float16 convolutions) and MODEL/model.json, whose record holds
@@ -25,6 +25,9 @@ from hafmat_jax import guidance, packaged
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import lights_from_meta
 from train import checkpoint, data, evaluate, experiments
+
+GENERATOR_KEYS = ("name", "version", "seed", "subjects", "views", "test_fraction")
+"""What the record keeps of a synthetic dataset's generator entry (not its per-subject draws)."""
 
 BASELINE_ROW = "P-Nor + training means"
 """The learning-free row of a model without material priors: P-Nor as the normal map, and each
@@ -51,7 +54,7 @@ def pnor_baseline(data_dir, split) -> dict:
 
     def predict(batch):
         pnor = np.asarray(batch["pnor"])
-        on_body = np.linalg.norm(pnor * 2 - 1, axis=-1, keepdims=True) > 0.5
+        on_body = pnor.any(axis=-1, keepdims=True)  # stored 0 off the body
         maps = {"normal": np.where(on_body, pnor, flat)}
         for name, mean in means.items():
             maps[name] = np.broadcast_to(mean, batch[name].shape).astype(np.float32)
@@ -70,6 +73,9 @@ def package(run, out, data_dir, split="test", progress=True) -> dict:
     if found is None:
         raise InputError(f"{run}: no checkpoint found")
     params, cfg, meta = experiments.load_model(run)
+    data_meta = data.read_meta(data_dir)
+    generator = {key: value for key, value in data_meta.get("generator", {}).items()
+                 if key in GENERATOR_KEYS}  # fmt: skip
     settings = {key: meta.get(key) for key in ("preset", "ablation", "seed", "optimizer", "loss")}
     record = {
         "run": str(run),
@@ -78,9 +84,11 @@ def package(run, out, data_dir, split="test", progress=True) -> dict:
         "trained": meta.get("time"),
         "settings": settings,
         "prior_blend": meta.get("prior_blend"),
+        "convergence": experiments.convergence(run),
         "data": {
             "folder": str(data_dir),
-            "generator": data.read_meta(data_dir).get("generator"),
+            "resolution": data_meta.get("resolution"),
+            "generator": generator,
             "split": split,
         },
     }

@@ -1,6 +1,6 @@
 """How well a photo's guidance works: the body fit on synthetic views, where the truth is known.
 
-    python tools/validate_body_fit.py DATA [--split test] [--limit N] [--json FILE]
+    python -m tools.validate_body_fit DATA [--split test] [--limit N] [--json FILE]
         [--figure PNG] [--docs docs/predict.md]
 
 For every view of a `hafmat synth` split: `find_person` on the photo, `body_fit.fit_body`, and
@@ -35,14 +35,11 @@ import time
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from hafmat_jax import body, body_fit, body_guidance, figures, io  # noqa: E402
-from hafmat_jax.errors import InputError  # noqa: E402
-from hafmat_jax.person import find_person  # noqa: E402
-from hafmat_jax.schema import decode_normal  # noqa: E402
-from train.synth import subjects, view  # noqa: E402
+from hafmat_jax import body, body_fit, body_guidance, figures, io
+from hafmat_jax.errors import InputError
+from hafmat_jax.person import find_person
+from hafmat_jax.schema import decode_normal
+from train.synth import subjects, view
 
 MARKERS = ("<!-- body_fit:begin -->", "<!-- body_fit:end -->")
 FIGURE_VIEWS = 4
