@@ -9,13 +9,14 @@ Two JAX rows: `jax` is `bsdf.render` as shipped (its own derivative rule, bsdf/r
 autodiff` the same forward differentiated by JAX's autodiff of the scan (`_render_autodiff`, the
 rule's reference); `bwd/fwd` is (forward + backward - forward) / forward of each row's own forward.
 
-Peers implement the DESIGN §4 formulas here, independently of `bsdf/`, once, over an array namespace
-(`NumpyOps`, `TorchOps`), summing lights in chunks. NumPy has no autodiff: its forward + backward
-runs the same formulas on forward-mode dual numbers (`Dual`, `DualOps`: one tangent per material
-channel, 9 in all; the shader is per-pixel, so the tangents are every pixel's Jacobian, contracted
-with the loss's image gradient); torch uses autograd with `torch.utils.checkpoint` per chunk (memory
-does not grow with K, like `jax.checkpoint` in `bsdf.render`). Before timing, each peer's forward,
-loss and gradients are compared with JAX and the max differences printed.
+Peers implement the docs/conventions.md#the-bsdf formulas here, independently of `bsdf/`, once, over
+an array namespace (`NumpyOps`, `TorchOps`), summing lights in chunks. NumPy has no autodiff: its
+forward + backward runs the same formulas on forward-mode dual numbers (`Dual`, `DualOps`: one
+tangent per material channel, 9 in all; the shader is per-pixel, so the tangents are every pixel's
+Jacobian, contracted with the loss's image gradient); torch uses autograd with
+`torch.utils.checkpoint` per chunk (memory does not grow with K, like `jax.checkpoint` in
+`bsdf.render`). Before timing, each peer's forward, loss and gradients are compared with JAX and the
+max differences printed.
 
 Run from the repository root:
 
@@ -44,10 +45,11 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 MAP_NAMES = bsdf.MAP_NAMES
 DEFAULT_ENVMAP = REPO / "assets" / "hdri" / "blender" / "courtyard.exr"
 
-# FLOPs of one pixel-light evaluation of DESIGN §4 + eq. 12, counted by hand. Each +, -, *, /, max,
-# min, sqrt and compare-select counts 1; (1 - x)^5 is 1 sub + 3 mul; a 3-vector dot is 5, a
-# normalisation 5 (|v|^2) + 2 (rsqrt) + 3 (scale). Only light-dependent work is counted: per-pixel
-# terms (n.wo and its Schlick weight, alpha^2, alpha_g^2, Lambda(no), 1 - s) are hoistable.
+# FLOPs of one pixel-light evaluation of docs/conventions.md#the-bsdf + eq. 12, counted by hand.
+# Each +, -, *, /, max, min, sqrt and compare-select counts 1; (1 - x)^5 is 1 sub + 3 mul; a
+# 3-vector dot is 5, a normalisation 5 (|v|^2) + 2 (rsqrt) + 3 (scale). Only light-dependent work is
+# counted: per-pixel terms (n.wo and its Schlick weight, alpha^2, alpha_g^2, Lambda(no), 1 - s) are
+# hoistable.
 FLOPS_PER_PIXEL_LIGHT = {
     "point light incidence: P - p, |.|^2, rsqrt, wi, 1/d^2, E": 17,
     "ni = max(n.wi, 0)": 6,
@@ -368,7 +370,7 @@ def numpy_forward_backward(maps, positions, kind, first, second, chunk, mask, ta
 
 
 def peer_shade_chunk(ops, maps, positions, kind, first, second):
-    """DESIGN §4 + eq. 12 for a chunk of c lights, summed: [H, W, 3].
+    """docs/conventions.md#the-bsdf + eq. 12 for a chunk of c lights, summed: [H, W, 3].
 
     Args:
         ops: NumpyOps or TorchOps.
@@ -535,7 +537,7 @@ def main(argv=None):
     matmul = _common.matmul_gflops()
     print(f"float32 matmul bound (jnp.dot 2048^2): {matmul['gflops']:.1f} GFLOP/s")
     print(
-        f"FLOPs per pixel-light evaluation (hand count, DESIGN §4): point "
+        f"FLOPs per pixel-light evaluation (hand count, docs/conventions.md#the-bsdf): point "
         f"{flops_per_pixel_light(True)}, directional {flops_per_pixel_light(False)}; "
         f"fwd+bwd counted as {FWD_BWD_FLOP_FACTOR:g}x"
     )

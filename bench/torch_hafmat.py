@@ -1,11 +1,12 @@
 """A PyTorch eager peer of the HAFMat training step, for bench/step.py (issue 12).
 
-The same network as `hafmat_jax.model` (paper §3, DESIGN §5), written from the math in plain torch
-ops, channels-first ([B, C, H, W], torch's own layout): two 8-block encoders of (conv3x3, GroupNorm,
-ReLU), the frozen DinoV2 ViT fused at the bottleneck, three U-Net decoders with the 8-head attention
-at H/128 (eq. 8) and MAFFM at H/16 and H/2 (eq. 5-7), the same heads; the eq. 9 loss (masked L1
-material terms, eq. 10, plus the L1 part of L_relit under the M-light rig, eq. 11, rendered with a
-torch version of the DESIGN §4 shader; no VGG term); AdamW with the settings of `train.step`.
+The same network as `hafmat_jax.model` (paper §3, docs/model.md#the-network), written from the math
+in plain torch ops, channels-first ([B, C, H, W], torch's own layout): two 8-block encoders of
+(conv3x3, GroupNorm, ReLU), the frozen DinoV2 ViT fused at the bottleneck, three U-Net decoders with
+the 8-head attention at H/128 (eq. 8) and MAFFM at H/16 and H/2 (eq. 5-7), the same heads; the eq. 9
+loss (masked L1 material terms, eq. 10, plus the L1 part of L_relit under the M-light rig, eq. 11,
+rendered with a torch version of the docs/conventions.md#lights shader; no VGG term); AdamW with the
+settings of `train.step`.
 
 Params are the JAX param tree converted leaf by leaf (`from_jax`: conv kernels HWIO -> OIHW, every
 other leaf as is), so a peer starts from exactly the JAX initialisation and its updated params map
@@ -313,7 +314,8 @@ def materials(maps: dict) -> dict:
 
 
 def hemisphere_rig(num: int, radius: float, dtype=torch.float32) -> tuple:
-    """The eq. 11 rig (DESIGN §4): Fibonacci hemisphere positions R u_k, intensities R^2, [M, 3]."""
+    """The eq. 11 rig (docs/conventions.md#lights): Fibonacci hemisphere positions R u_k,
+    intensities R^2, [M, 3]."""
     k = np.arange(num, dtype=np.float64)
     z = 1.0 - (k + 0.5) / num
     phi = k * math.pi * (3.0 - math.sqrt(5.0))
@@ -324,7 +326,8 @@ def hemisphere_rig(num: int, radius: float, dtype=torch.float32) -> tuple:
 
 
 def pixel_planes(height: int, width: int, dtype=torch.float32) -> tuple:
-    """Pixel centres x [1, W] and y [H, 1] of DESIGN §3 (the image spans [-1, 1]^2 at z = 0)."""
+    """Pixel centres x [1, W] and y [H, 1] of docs/conventions.md (the image spans [-1, 1]^2 at z =
+    0)."""
     x = 2.0 * (torch.arange(width, dtype=dtype) + 0.5) / width - 1.0
     y = 1.0 - 2.0 * (torch.arange(height, dtype=dtype) + 0.5) / height
     return x.reshape(1, width), y.reshape(height, 1)
@@ -337,7 +340,8 @@ def _schlick(x):
 
 
 def shade_lights(m: dict, positions, intensities, pixel_x, pixel_y):
-    """Linear radiance of each light of a chunk, DESIGN §4 + eq. 12: [c, B, 3, H, W].
+    """Linear radiance of each light of a chunk, docs/conventions.md#lights + eq. 12: [c, B, 3, H,
+    W].
 
     Args:
         m: `materials` planes, [B, H, W] each.

@@ -1,4 +1,5 @@
-"""bsdf: the paper's Disney BSDF as a functional, differentiable JAX shader library (DESIGN §4, §9).
+"""bsdf: the paper's Disney BSDF as a functional, differentiable JAX shader library
+(docs/conventions.md#the-bsdf, docs/conventions.md#public-api).
 
 Everything is a pure function of arrays (jit-able, vmap-able, differentiable, float64-safe).
 Depends on jax and numpy only.

@@ -1,9 +1,10 @@
 """The paper's Disney BSDF (eq. 13-24), one small function per term, composed at the end.
 
-Our exact reading is DESIGN §4: F0 of the specular Fresnel is the specular albedo `s`; D is standard
-GGX with the paper's clamp `alpha = max(1e-4, r^2)`; the masking-shadowing term uses the remapped
-roughness `(r + 1)/2`. `hafmat_bsdf` is the paper's form (every lobe carries a trailing `|n.wo|`);
-`disney_bsdf` is the standard reciprocal BRDF, so `hafmat_bsdf = disney_bsdf * max(n.wo, 0)`.
+Our exact reading is docs/conventions.md#the-bsdf: F0 of the specular Fresnel is the specular albedo
+`s`; D is standard GGX with the paper's clamp `alpha = max(1e-4, r^2)`; the masking-shadowing term
+uses the remapped roughness `(r + 1)/2`. `hafmat_bsdf` is the paper's form (every lobe carries a
+trailing `|n.wo|`); `disney_bsdf` is the standard reciprocal BRDF, so `hafmat_bsdf = disney_bsdf *
+max(n.wo, 0)`.
 
 The term functions take cosines (already clamped to [0, 1]) rather than vectors, so the
 composition computes each dot product once, and they are shape-agnostic: `hafmat_lobes` and
@@ -22,7 +23,8 @@ import jax.numpy as jnp
 
 from bsdf import vec
 
-# The clamps printed in the paper (eq. 21-24) and the denominators' floors of DESIGN §4.
+# The clamps printed in the paper (eq. 21-24) and the denominators' floors of
+# docs/conventions.md#the-bsdf.
 ALPHA_FLOOR = 1e-4
 LAMBDA_COSINE_SQUARED_FLOOR = 1e-8
 COSINE_FLOOR = 1e-4
@@ -323,7 +325,8 @@ def hafmat_lobes(roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in
 
 
 def disney_lobes(roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in_out):
-    """The standard, reciprocal Disney BRDF (DESIGN §4, note 3) as two grey weights.
+    """The standard, reciprocal Disney BRDF (docs/conventions.md#the-bsdf, note 3) as two grey
+    weights.
 
     `diffuse = ((1 - sss) F_baseDiff + sss f_sss) / d` with eq. 14 and 18 taken without their
     trailing `|n.wo|`, `specular = F_m D_m G_m / (4 max(ni, 1e-4) max(no, 1e-4))`; both exactly 0
@@ -359,7 +362,8 @@ def _reflectance(lobes, m, wi, wo):
 
 
 def hafmat_reflectance(m, wi, wo):
-    """The paper's BSDF `f_r` (eq. 13), in the form of DESIGN §4 (every lobe times `|n.wo|`).
+    """The paper's BSDF `f_r` (eq. 13), in the form of docs/conventions.md#the-bsdf (every lobe
+    times `|n.wo|`).
 
     `f_r = ((1 - sss) F_baseDiff + sss f_sss) no + F_m D_m G_m / (4 max(ni, 1e-4))`; zero where
     n.wi <= 0 or n.wo <= 0. `shade` multiplies by `ni E` (eq. 12).
@@ -376,7 +380,8 @@ def hafmat_reflectance(m, wi, wo):
 
 
 def disney_reflectance(m, wi, wo):
-    """The standard, reciprocal Disney BRDF with the same terms (DESIGN §4, note 3).
+    """The standard, reciprocal Disney BRDF with the same terms (docs/conventions.md#the-bsdf, note
+    3).
 
     `f = (1 - sss) F_baseDiff + sss f_sss + F_m D_m G_m / (4 max(ni, 1e-4) max(no, 1e-4))`, with
     eq. 14 and 18 taken without their trailing `|n.wo|`; zero where n.wi <= 0 or n.wo <= 0.
@@ -420,7 +425,8 @@ class Bsdf:
 
 
 hafmat_bsdf = Bsdf(hafmat_reflectance, hafmat_lobes, "hafmat_bsdf")
-"""The paper's BSDF (eq. 13, DESIGN §4): `hafmat_bsdf(m, wi, wo)`, see `hafmat_reflectance`."""
+"""The paper's BSDF (eq. 13, docs/conventions.md#the-bsdf): `hafmat_bsdf(m, wi, wo)`, see
+`hafmat_reflectance`."""
 
 disney_bsdf = Bsdf(disney_reflectance, disney_lobes, "disney_bsdf")
 """The standard reciprocal Disney BRDF: `disney_bsdf(m, wi, wo)`, see `disney_reflectance`."""

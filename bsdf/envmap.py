@@ -1,7 +1,7 @@
 """Equirectangular environment maps: directions, solid angles, importance sampling, SH-9 lighting.
 
-Conventions (DESIGN §3): a map is [H, W, 3] linear radiance with W = 2H, row 0 at the zenith (+y).
-Pixel (v, u) looks along `theta = pi (v + 0.5)/H`, `phi = 2 pi (u + 0.5)/W - pi`,
+Conventions (docs/conventions.md): a map is [H, W, 3] linear radiance with W = 2H, row 0 at the
+zenith (+y). Pixel (v, u) looks along `theta = pi (v + 0.5)/H`, `phi = 2 pi (u + 0.5)/W - pi`,
 `(sin theta sin phi, cos theta, sin theta cos phi)`, so the centre column faces +z (the camera), and
 covers the solid angle `(2 pi / W)(pi / H) sin theta`. A yaw turns phi (a rotation about +y).
 
@@ -76,7 +76,7 @@ def _check_envmap(env, argument="env"):
 
 
 def pixel_angles(height, width, dtype=None):
-    """Polar and azimuthal angles of the pixel centres of an equirect map (DESIGN §3).
+    """Polar and azimuthal angles of the pixel centres of an equirect map (docs/conventions.md).
 
     Args:
         height: H, rows (row 0 at the zenith).
@@ -110,7 +110,7 @@ def spherical_to_direction(theta, phi):
 
 
 def envmap_directions(height, width, dtype=None):
-    """The direction each pixel of an equirect map looks along (DESIGN §3).
+    """The direction each pixel of an equirect map looks along (docs/conventions.md).
 
     Args:
         height: H (row 0 = zenith +y).
@@ -125,7 +125,7 @@ def envmap_directions(height, width, dtype=None):
 
 
 def envmap_solid_angles(height, width, dtype=None):
-    """Solid angle of each pixel, `(2 pi / W)(pi / H) sin theta` (DESIGN §3).
+    """Solid angle of each pixel, `(2 pi / W)(pi / H) sin theta` (docs/conventions.md).
 
     This is the exact area of a pixel's latitude band times `(pi/2H) / sin(pi/2H)`, the same factor
     for every row, so the whole map sums to `4 pi (1 + pi^2 / (24 H^2) + ...)`.
@@ -201,7 +201,8 @@ def _point_in_pixel(row, column, in_pixel, height, width):
 
 
 def envmap_lights(env, num, key, yaw=0.0, *, detach_pdf=True):
-    """Directional lights by stratified importance sampling of an equirect map (DESIGN §4).
+    """Directional lights by stratified importance sampling of an equirect map
+    (docs/conventions.md#lights).
 
     Pixels are picked with probability `p_ij` proportional to `luminance * sin theta` (so the pdf
     over the sphere, `p_ij / solid_angle_ij`, is constant inside a pixel): one uniform per stratum,

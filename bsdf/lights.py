@@ -1,7 +1,8 @@
-"""Light pytrees, the paper's 37-light training rig and the "Point" evaluation light (DESIGN §4).
+"""Light pytrees, the paper's 37-light training rig and the "Point" evaluation light
+(docs/conventions.md#lights).
 
-Camera space (DESIGN §3): x right, y up, z toward the viewer; the image spans [-1, 1]^2 at z = 0.
-Each light type turns into, per shaded point, a unit direction toward the light `wi` and the
+Camera space (docs/conventions.md): x right, y up, z toward the viewer; the image spans [-1, 1]^2 at
+z = 0. Each light type turns into, per shaded point, a unit direction toward the light `wi` and the
 irradiance `E` it delivers to a surface facing it (eq. 12 without the cosine).
 """
 
@@ -52,7 +53,8 @@ def _check_radius(radius):
 
 
 def fibonacci_directions(num, hemisphere=False):
-    """Fibonacci spiral directions about +z, near-uniform in solid angle (DESIGN §4).
+    """Fibonacci spiral directions about +z, near-uniform in solid angle
+    (docs/conventions.md#lights).
 
     `z_k = 1 - s (k + 0.5)/num` with `s = 1` on the hemisphere z > 0 and `s = 2` on the whole
     sphere, `phi_k = k pi (3 - sqrt 5)` (the golden angle),
@@ -76,7 +78,8 @@ def fibonacci_directions(num, hemisphere=False):
 
 
 def fibonacci_hemisphere(num):
-    """The eq. 11 rig's directions: `fibonacci_directions(num, hemisphere=True)` (DESIGN §4).
+    """The eq. 11 rig's directions: `fibonacci_directions(num, hemisphere=True)`
+    (docs/conventions.md#lights).
 
     Args:
         num: number of directions (a positive int).
@@ -90,8 +93,8 @@ def fibonacci_hemisphere(num):
 def fibonacci_sphere(num):
     """`fibonacci_directions(num)` with its pole turned from z to y: the spiral about +y.
 
-    The poles then sit at the environment maps' zenith and nadir (DESIGN §3) and the rings run
-    along the horizon. The axes are cycled, `(x, y, z) <- (y, z, x)` of the +z spiral, so
+    The poles then sit at the environment maps' zenith and nadir (docs/conventions.md) and the rings
+    run along the horizon. The axes are cycled, `(x, y, z) <- (y, z, x)` of the +z spiral, so
     `y_k = 1 - 2(k + 0.5)/num`, `x_k = sqrt(1 - y_k^2) sin phi_k`,
     `z_k = sqrt(1 - y_k^2) cos phi_k`.
 

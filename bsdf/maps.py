@@ -1,4 +1,5 @@
-"""The five material maps and their stored encodings (DESIGN §3), defined once for every layer.
+"""The five material maps and their stored encodings (docs/conventions.md), defined once for every
+layer.
 
 `bsdf` is the bottom layer and must decode stored maps itself (`materials_from_encoded`), so the
 names, channel counts and the encode/decode pairs live here; `hafmat_jax.schema` re-exports them
@@ -77,7 +78,7 @@ def check_map_channels(maps):
 
 
 def materials_from_encoded(normal, diffuse, roughness, specular, sss):
-    """Stored encodings (DESIGN §3) to shader-ready Materials.
+    """Stored encodings (docs/conventions.md) to shader-ready Materials.
 
     Args:
         normal: [..., 3] normal encoded as `(n + 1)/2`; decoded as `safe_normalize(2x - 1)`.

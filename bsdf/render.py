@@ -1,11 +1,11 @@
 """Shading (eq. 12) and rendering under many lights.
 
-Conventions (DESIGN §3): orthographic camera, `wo = (0, 0, 1)` at every pixel; pixel (i, j) of an
-H x W image sits at `(2(j + 0.5)/W - 1, 1 - 2(i + 0.5)/H, 0)`. `render` sums lights inside a
-`lax.scan`, each light rematerialised in the backward pass, so neither the forward nor the backward
-pass holds per-light intermediates for more than one chunk of lights, whatever the light count.
-That one loop (`_scan_lights`) serves `render` (the sum over lights), `render_each` (every light's
-image) and `render_reduce` (any per-light function of the images, summed inside the loop).
+Conventions (docs/conventions.md): orthographic camera, `wo = (0, 0, 1)` at every pixel; pixel (i,
+j) of an H x W image sits at `(2(j + 0.5)/W - 1, 1 - 2(i + 0.5)/H, 0)`. `render` sums lights inside
+a `lax.scan`, each light rematerialised in the backward pass, so neither the forward nor the
+backward pass holds per-light intermediates for more than one chunk of lights, whatever the light
+count. That one loop (`_scan_lights`) serves `render` (the sum over lights), `render_each` (every
+light's image) and `render_reduce` (any per-light function of the images, summed inside the loop).
 
 `render` with a `Bsdf` has its own derivative rule (`_render_bsdf`, a `jax.custom_jvp`), whose
 backward pass XLA:CPU runs faster than autodiff's of the scan (bench/README.md `## bsdf`): the image
@@ -47,7 +47,8 @@ def _check_positive_int(value, name):
 
 
 def pixel_positions(height, width):
-    """Camera-space centres of an image's pixels (DESIGN §3); the image spans [-1, 1]^2 at z = 0.
+    """Camera-space centres of an image's pixels (docs/conventions.md); the image spans [-1, 1]^2 at
+    z = 0.
 
     Args:
         height: H, number of rows.

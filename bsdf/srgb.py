@@ -1,4 +1,5 @@
-"""The sRGB transfer curve (IEC 61966-2-1, piecewise: linear toe, 2.4 power; DESIGN §3)."""
+"""The sRGB transfer curve (IEC 61966-2-1, piecewise: linear toe, 2.4 power;
+docs/conventions.md)."""
 
 import jax.numpy as jnp
 

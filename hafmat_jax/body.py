@@ -1,10 +1,10 @@
-"""The vendored MakeHuman body (DESIGN §7): mesh, macro targets, rig and skinning.
+"""The vendored MakeHuman body (docs/data.md): mesh, macro targets, rig and skinning.
 
 The synthetic-data generator (`train.synth`) poses it for every subject and the body fit of a photo
 (`hafmat_jax.body_fit`) fits it, so both see one body. Everything here is numpy (the fit has its
 own differentiable JAX skinning, checked against `skin`); the loaded assets are cached per process.
 Coordinates are those of MakeHuman's `base.obj` (decimetres, y up, the body faces +z, +x is the
-body's left side), which are already DESIGN §3 camera space for a body facing the camera.
+body's left side), which are already docs/conventions.md camera space for a body facing the camera.
 
 What is kept of the base mesh: the skin surface (vertex group `body`) and the two eyeballs
 (`helper-l-eye`, `helper-r-eye`) so the eye sockets are not holes. The other helpers (tights, skirt,

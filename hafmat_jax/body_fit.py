@@ -178,7 +178,7 @@ class BodyFit(NamedTuple):
         rotations: dict bone name (`POSED_BONES`) -> [3, 3] float64 rotation about the bone head,
             in rest-pose axes (as `body.bone_transforms` takes them).
         camera_rotation: [3, 3] float64, the posed body's (MakeHuman coordinates) rotation into
-            camera axes (DESIGN §3: x right, y up, z toward the viewer).
+            camera axes (docs/conventions.md: x right, y up, z toward the viewer).
         scale: photo pixels per decimetre (the orthographic camera).
         offset: [2] float64, the photo pixel (x right, y down; [0, W] x [0, H] spans the frame,
             like `Person.keypoints`) where the body's origin lands.
@@ -810,8 +810,8 @@ def posed_vertices(fit: BodyFit):
         fit: `fit_body`'s result.
 
     Returns:
-        (points [V, 3]: x, y span the H x W frame as [-1, 1]^2 (DESIGN §3, `raster.rasterize`),
-        z toward the viewer; normals [V, 3]: camera-space unit vertex normals).
+        (points [V, 3]: x, y span the H x W frame as [-1, 1]^2 (docs/conventions.md,
+        `raster.rasterize`), z toward the viewer; normals [V, 3]: camera-space unit vertex normals).
     """
     assets = body.load_assets()
     shaped = body.shaped_vertices(assets, fit.shape())

@@ -1,4 +1,5 @@
-"""P-Nor and DensePose maps of a posed MakeHuman body (paper §3 "Guidance Maps"; DESIGN §5, §7).
+"""P-Nor and DensePose maps of a posed MakeHuman body (paper §3 "Guidance Maps";
+docs/model.md#guidance-components, docs/data.md#guidance).
 
 One definition of both guidance maps of a body, for the synthetic-data generator
 (`train.synth.guidance`, which poses a jittered copy of the true body) and for a photo's body fit
@@ -35,7 +36,8 @@ def pnor_map(points: np.ndarray, normals: np.ndarray, height: int, width: int) -
     """P-Nor of a posed body: its interpolated vertex normals where it covers a pixel.
 
     Args:
-        points: [V, 3] camera-space vertices (DESIGN §3: x, y span the image as [-1, 1]^2, z toward
+        points: [V, 3] camera-space vertices (docs/conventions.md: x, y span the image as [-1, 1]^2,
+        z toward
             the viewer) of the whole mesh, in `body.load_assets().vertices` order.
         normals: [V, 3] camera-space unit vertex normals (`body.vertex_normals`, turned by the
             camera's rotation).

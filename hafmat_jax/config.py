@@ -2,7 +2,7 @@
 
 A `ModelConfig` is frozen and hashable, so it is a static argument under `jax.jit`. Presets give
 the network sizes (`paper`, `small`, `tiny`); ablations are named edits applied on top of any
-preset, never code forks (DESIGN §5).
+preset, never code forks (docs/model.md#the-network).
 """
 
 import dataclasses
@@ -200,7 +200,7 @@ def preset(name: str, with_dino: bool | None = None) -> ModelConfig:
 
 
 def ablation(cfg: ModelConfig, name: str) -> ModelConfig:
-    """Applies a Table 2 ablation (DESIGN §5) to a config.
+    """Applies a Table 2 ablation (docs/model.md#the-network) to a config.
 
     Args:
         cfg: any ModelConfig (usually a preset).

@@ -1,11 +1,11 @@
 """DinoV2 weight converters: torch hub and transformers (HF) names -> ``hafmat_jax.dinov2`` params.
 
-Why a module of its own rather than ``weights.py`` (where DESIGN §2 first put them): ``weights.py``
-is the model-agnostic parameter-file format (any pytree as safetensors, atomic writes) that the
-checkpoints also use; these ~360 lines are one backbone's name tables, layout detection and shape
-inference. Together they would be two topics in one file, and the file format would depend on the
-ViT. Here the direction is one way: ``convert -> dinov2, weights``. (The VGG16 converter lives
-beside its only user, the perceptual loss, in ``train/vgg.py``.)
+Why a module of its own rather than ``weights.py`` (where the first module plan put them):
+``weights.py`` is the model-agnostic parameter-file format (any pytree as safetensors, atomic
+writes) that the checkpoints also use; these ~360 lines are one backbone's name tables, layout
+detection and shape inference. Together they would be two topics in one file, and the file format
+would depend on the ViT. Here the direction is one way: ``convert -> dinov2, weights``. (The VGG16
+converter lives beside its only user, the perceptual loss, in ``train/vgg.py``.)
 
 Both converters produce exactly the param tree of ``dinov2.init_params`` (drawn in the
 ``hafmat_jax.dinov2`` docstring); ``convert_file`` writes it with its ``DinoConfig`` as metadata and

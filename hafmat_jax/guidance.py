@@ -58,7 +58,8 @@ def channels(components) -> int:
 
 
 def path_in_view(name: str) -> str:
-    """Where a component is stored inside a dataset view folder (DESIGN §6), relative, as PNG.
+    """Where a component is stored inside a dataset view folder (docs/data.md#dataset-layout),
+    relative, as PNG.
 
     The photo is ``image.png``; every other component is ``guidance/NAME.png`` (readers also accept
     the same name with ``.exr``).

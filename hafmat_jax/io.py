@@ -1,4 +1,5 @@
-"""Image files: EXR and PNG/JPEG read & write, image headers, masks (DESIGN §3, §6, §9).
+"""Image files: EXR and PNG/JPEG read & write, image headers, masks
+(docs/conventions.md#stored-encodings, docs/data.md#dataset-layout, docs/conventions.md#public-api).
 
 Everything here is NumPy on the host; arrays are channels-last float32 `[H, W, C]`.
 
@@ -105,7 +106,7 @@ def read_exr(path):
 
     Channels are taken as R, G, B (and A when present) if the file has them, whether stored as one
     "RGB(A)" array or as separate channels; a file with exactly one channel (e.g. "Y") gives C = 1.
-    Negative pixels (ringing of lossy codecs such as DWA) are clamped to 0 (DESIGN §3).
+    Negative pixels (ringing of lossy codecs such as DWA) are clamped to 0 (docs/conventions.md).
 
     Args:
         path: file path.
@@ -557,7 +558,7 @@ def write_png(path, array, bits=8, compress_level=6):
 
 
 # -------------------------------------------------------------------------------------------------
-# maps (DESIGN §3): the normal encoding is `schema.encode_normal` / `schema.decode_normal`
+# maps (docs/conventions.md): the normal encoding is `schema.encode_normal` / `schema.decode_normal`
 
 
 def encode_albedo(linear):

@@ -6,8 +6,8 @@ photo (its masked PSNR, `hafmat_jax.metrics.masked_psnr`, is the self-consistenc
 light is exported as a small equirect map (`light_to_envmap`) or JSON (`light_to_json`);
 `hafmat_jax.refine` then corrects the maps under it (test-time refinement).
 
-Light models (both expressed in camera space, DESIGN §3, and both rendered with the whole `bsdf`
-BSDF, diffuse, subsurface and specular):
+Light models (both expressed in camera space, docs/conventions.md, and both rendered with the whole
+`bsdf` BSDF, diffuse, subsurface and specular):
 
 - `"sh9"`: radiance `L(w) = sum_k c_k Y_k(w)` with [9, 3] coefficients `c` in `bsdf.sh9_basis`
   order. The shading integral of eq. 12 is a fixed quadrature over `num_samples` Fibonacci
@@ -476,7 +476,8 @@ def estimate(
 
 
 def light_to_envmap(estimate, height=32):
-    """The estimated light as a small equirect map (DESIGN §3), for `hafmat relight --envmap`.
+    """The estimated light as a small equirect map (docs/conventions.md), for `hafmat relight
+    --envmap`.
 
     "sh9": the SH radiance at each pixel, clamped at 0 (SH ringing). "dirs": each light spread
     over the pixels nearer to it than to any other light, at `intensity / cell solid angle`, so
@@ -516,7 +517,7 @@ def light_to_json(estimate):
     entry = {
         "format": "hafmat-light/1",
         "model": estimate.model,
-        "frame": "camera space: x right, y up, z toward the viewer (DESIGN §3)",
+        "frame": "camera space: x right, y up, z toward the viewer",
         "psnr_db": float(estimate.psnr),
         "success": bool(estimate.success),
         "message": estimate.message,

@@ -1,4 +1,5 @@
-"""The masked PSNR of Table 1 (DESIGN §8), also the self-consistency score of light estimation.
+"""The masked PSNR of Table 1 (docs/training.md#metrics), also the self-consistency score of light
+estimation.
 
 One definition serves both readers: `train.evaluate` scores stored [0, 1] encodings (and sRGB
 relit images) per image in float64 NumPy, while `hafmat_jax.lighting` and `hafmat_jax.refine` score
@@ -23,7 +24,8 @@ def masked_psnr(reference, estimate, mask):
 
     `min(PSNR_CAP, -10 log10(max(mse, 1e-10)))`, with `mse` the mean of
     `(clip(reference, 0, 1) - clip(estimate, 0, 1))^2` over the C channels of the pixels whose mask
-    is > 0.5 (DESIGN §8: per image, on the stored encodings; relit images sRGB, clamped).
+    is > 0.5 (docs/training.md#metrics: per image, on the stored encodings; relit images sRGB,
+    clamped).
 
     NumPy inputs are scored in float64 and give a Python float (Table 1). JAX arrays give a 0-d
     array in their dtype; then the function is jit-able and differentiable (light estimation).

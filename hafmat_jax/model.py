@@ -304,6 +304,17 @@ def _outputs(raw: dict, inputs: dict, blend: dict | None, cfg: ModelConfig):
     return maps, schema.materials_from_maps(maps)
 
 
+def guidance_inputs(cfg: ModelConfig) -> tuple[str, ...]:
+    """The guidance components `apply` takes besides the photo (the dataset's guidance files a
+    config needs), in `guidance.components_for(cfg)` order."""
+    return tuple(name for name in guidance.components_for(cfg) if name != schema.IMAGE)
+
+
+def input_names(cfg: ModelConfig) -> tuple[str, ...]:
+    """Every input `apply` takes, in order: "image", "mask", then `guidance_inputs(cfg)`."""
+    return (schema.IMAGE, schema.MASK, *guidance_inputs(cfg))
+
+
 def input_specs(cfg: ModelConfig, batch: int, height: int, width: int, dtype=jnp.float32) -> dict:
     """The inputs `apply` needs for a config, as shapes.
 
@@ -311,12 +322,8 @@ def input_specs(cfg: ModelConfig, batch: int, height: int, width: int, dtype=jnp
         {name: jax.ShapeDtypeStruct}: "image" [B,H,W,3], "mask" [B,H,W,1] and every guidance
         component of `guidance.components_for(cfg)` other than "image".
     """
-    channels = {"image": 3, "mask": 1}
-    channels.update(
-        (name, guidance.COMPONENTS[name])
-        for name in guidance.components_for(cfg)
-        if name != "image"
-    )
+    channels = {schema.IMAGE: 3, schema.MASK: 1}
+    channels.update((name, guidance.COMPONENTS[name]) for name in guidance_inputs(cfg))
     return {
         name: jax.ShapeDtypeStruct((batch, height, width, count), dtype)
         for name, count in channels.items()

@@ -94,7 +94,8 @@ class Person(NamedTuple):
             and not occluded).
         world: [33, 3] float32 metric 3D keypoints, mediapipe's world landmarks: metres, origin
             between the hips, x toward the photo's right, y down, z away from the camera (so
-            DESIGN §3's camera axes, y up and z toward the viewer, are (x, -y, -z)).
+            the camera axes of docs/conventions.md#camera-and-pixels, y up and z toward the viewer,
+            are (x, -y, -z)).
         count: how many people the photo holds (1; 2 only with `allow_several=True`).
     """
 

@@ -227,7 +227,7 @@ def photo_and_mask(image_path, mask_path=None, warn=None) -> tuple[np.ndarray, n
 def model_note(cfg: config_lib.ModelConfig, checkpoint, default: bool = False) -> str:
     """What `hafmat predict` says about the model it runs: name, head, where it is from."""
     head = "residual head" if cfg.prior_head == "residual" else "paper heads"
-    components = [name for name in guidance.components_for(cfg) if name != schema.IMAGE]
+    components = model.guidance_inputs(cfg)
     needs = ", ".join(components) if components else "no guidance"
     where = f"the repository's model ({checkpoint})" if default else str(checkpoint)
     return f"{cfg.name}, {head}, {cfg.resolution} px, guidance: {needs}; {where}"
@@ -288,7 +288,7 @@ def load_guidance(
     Raises:
       InputError: components are missing; the message names them and the ablations without them.
     """
-    needed = [name for name in guidance.components_for(cfg) if name != schema.IMAGE]
+    needed = list(model.guidance_inputs(cfg))
     if not needed:
         return {}
     if folder is None:
@@ -427,8 +427,8 @@ def linear_maps(maps: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Stored encodings -> float maps for EXR: linear albedo instead of sRGB; the rest as stored.
 
     Normals stay (n+1)/2 (a linear encoding, the usual one for normal maps; EXR readers here clamp
-    negative pixels, DESIGN §3), re-normalised to unit length. A pixel whose stored normal is zero
-    (outside the mask) stays zero.
+    negative pixels, docs/conventions.md), re-normalised to unit length. A pixel whose stored normal
+    is zero (outside the mask) stays zero.
     """
     return {name: linear_map(name, maps[name]) for name in schema.MAP_NAMES}
 

@@ -1,4 +1,4 @@
-"""A vectorised numpy z-buffer rasteriser for orthographic views (DESIGN §3 camera space).
+"""A vectorised numpy z-buffer rasteriser for orthographic views (docs/conventions.md camera space).
 
 Triangles are binned by the size of their pixel bounding box; each bin tests every pixel centre of
 every box at once (edge functions give barycentrics and depth), and the nearest hit per pixel wins

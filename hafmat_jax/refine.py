@@ -81,7 +81,7 @@ def albedo_field_basis(height, width, dtype=jnp.float32):
         dtype: float dtype.
 
     Returns:
-        [H, W, 6] with x, y the pixel positions of DESIGN §3 (in [-1, 1]).
+        [H, W, 6] with x, y the pixel positions of docs/conventions.md (in [-1, 1]).
     """
     positions = bsdf.pixel_positions(height, width).astype(dtype)
     x, y = positions[..., 0], positions[..., 1]
@@ -146,7 +146,8 @@ def _refine(materials, photo, mask, lights, prior_weight, *, brdf, steps):
 
 
 def _materials_of_maps(maps):
-    """Shader-ready Materials of the five stored-encoding maps (DESIGN §3), or an InputError."""
+    """Shader-ready Materials of the five stored-encoding maps (docs/conventions.md), or an
+    InputError."""
     missing = [name for name in MAP_NAMES if name not in maps]
     if missing:
         raise InputError(f"maps lack {', '.join(missing)}")
@@ -179,7 +180,7 @@ def refine(
 
     Args:
         materials_or_maps: bsdf.Materials ([H, W, C] or [1, H, W, C] leaves) or a mapping of the
-            five stored-encoding maps (DESIGN §3: normal (n+1)/2, sRGB diffuse, ...).
+            five stored-encoding maps (docs/conventions.md: normal (n+1)/2, sRGB diffuse, ...).
         photo: [H, W, 3] sRGB in [0, 1].
         mask: [H, W, 1].
         estimate: the `lighting.Estimate` of `lighting.estimate` for these materials and photo.

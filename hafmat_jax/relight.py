@@ -1,8 +1,8 @@
 """Relighting: rendering material maps under the lights a dataset or a user names.
 
-One place builds the lights of a dataset's `meta.json` (DESIGN §6) and renders shader-ready
-materials to sRGB, so the generator's stored relit images, the evaluation of Table 1 and
-`hafmat relight` all render the same way.
+One place builds the lights of a dataset's `meta.json` (docs/data.md#dataset-layout) and renders
+shader-ready materials to sRGB, so the generator's stored relit images, the evaluation of Table 1
+and `hafmat relight` all render the same way.
 
 `render_frames` renders one set of maps under several sets of lights (the frames of a turntable)
 with one compiled program: only the pixels inside the mask, in tiles small enough to stay in the
@@ -43,7 +43,8 @@ def environment_lights(
     yaw_deg: float = 0.0,
     exposure: float = 1.0,
 ) -> bsdf.DirectionalLights:
-    """Directional lights importance-sampled from an equirect map (DESIGN §4), fixed per seed.
+    """Directional lights importance-sampled from an equirect map (docs/conventions.md#lights),
+    fixed per seed.
 
     Args:
       env: [H, 2H, 3] linear radiance.

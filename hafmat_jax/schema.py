@@ -17,7 +17,7 @@ from bsdf.maps import (
 )
 
 # -------------------------------------------------------------------------------------------------
-# Guidance (paper §3, "Guidance Maps"; DESIGN §5)
+# Guidance (paper §3, "Guidance Maps"; docs/model.md#the-network)
 
 GUIDANCE_COMPONENTS: dict[str, int] = {
     "image": 3,
@@ -64,7 +64,7 @@ GUIDANCE_FILES: tuple[str, ...] = tuple(n for n in GUIDANCE_COMPONENTS if n != "
 """Guidance components stored as files in a sample's `guidance/` folder (the photo is `image`)."""
 
 # -------------------------------------------------------------------------------------------------
-# Relighting conditions (Table 1 columns; DESIGN §6)
+# Relighting conditions (Table 1 columns; docs/data.md#dataset-layout)
 
 ENVMAP_NAMES: tuple[str, ...] = ("real_1", "real_2", "real_3", "real_4", "syn")
 """The five relighting environments, in Table 1 order."""
@@ -73,7 +73,7 @@ RELIT_NAMES: tuple[str, ...] = ("point", *ENVMAP_NAMES)
 """Every relighting condition of Table 1: the point light, then the environments."""
 
 # -------------------------------------------------------------------------------------------------
-# Dataset layout (DESIGN §6)
+# Dataset layout (docs/data.md#dataset-layout)
 
 DATASET_FORMAT = "hafmat-dataset/1"
 SPLITS: tuple[str, ...] = ("train", "test")

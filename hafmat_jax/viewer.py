@@ -1,13 +1,14 @@
 """The interactive relighting viewer: one self-contained HTML page for a folder of material maps.
 
-`write_viewer` reads the five maps as `predict` (or a dataset view, DESIGN §6) stores them and
-writes a page that renders them in a WebGL2 fragment shader with the same BSDF as `bsdf.render`
-(DESIGN §4, `hafmat_bsdf`), under a point light the user drags or under the relighting
-environments as the same importance-sampled directional lights `bsdf.envmap_lights` gives
-(computed here, embedded in the page). The page needs no network: the maps are embedded as
-zlib-compressed arrays of their stored values (8-bit, 16-bit or float32, whichever holds them
-exactly), the photo and the environment previews as PNG data URIs, the script and shader inline
-(`viewer.html`, beside this module). docs/viewer.md describes the page and its query contract.
+`write_viewer` reads the five maps as `predict` (or a dataset view, docs/data.md#dataset-layout)
+stores them and writes a page that renders them in a WebGL2 fragment shader with the same BSDF as
+`bsdf.render` (docs/conventions.md#the-bsdf, `hafmat_bsdf`), under a point light the user drags or
+under the relighting environments as the same importance-sampled directional lights
+`bsdf.envmap_lights` gives (computed here, embedded in the page). The page needs no network: the
+maps are embedded as zlib-compressed arrays of their stored values (8-bit, 16-bit or float32,
+whichever holds them exactly), the photo and the environment previews as PNG data URIs, the script
+and shader inline (`viewer.html`, beside this module). docs/viewer.md describes the page and its
+query contract.
 """
 
 from __future__ import annotations
@@ -102,7 +103,8 @@ def _preview(env: np.ndarray, exposure: float) -> np.ndarray:
 
 
 def load_environments(root, meta: Mapping | None = None, *, samples: int | None = None):
-    """The relighting environments a dataset's meta.json names (DESIGN §6), as the page gets them.
+    """The relighting environments a dataset's meta.json names (docs/data.md#dataset-layout), as the
+    page gets them.
 
     The lights are those `relight.environment_lights` gives for each entry (its file, exposure,
     sample count and seed) at yaw 0; the entry's yaw is where the page starts.
@@ -213,7 +215,7 @@ def viewer_data(
     """The JSON the page reads: maps, mask, photo, environments and the starting point light.
 
     Args:
-        maps: {name: [H, W, C]} the five maps in stored encodings (DESIGN §3).
+        maps: {name: [H, W, C]} the five maps in stored encodings (docs/conventions.md).
         mask: [H, W, 1] foreground mask.
         photo: optional [H, W, 3] sRGB photo.
         environments: {name: Environment}.

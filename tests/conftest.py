@@ -142,11 +142,13 @@ def untrained_run(tmp_path_factory):
 
 
 SLOWEST_FILES = (
-    "test_step.py", "test_faults.py", "test_nn.py", "test_render_grads.py", "test_model.py",
-    "test_render.py", "test_synth.py", "test_lighting.py", "test_losses.py", "test_bsdf_grads.py",
-    "test_readme.py", "test_commands.py", "test_envmap.py", "test_benchmark.py",
+    "test_step.py", "test_faults.py", "test_render_grads.py", "test_body_fit.py",
+    "test_render_vjp.py", "test_nn.py", "test_model.py", "test_render.py", "test_synth.py",
+    "test_lighting.py", "test_losses.py", "test_bsdf_grads.py", "test_readme.py",
+    "test_commands.py", "test_envmap.py", "test_benchmark.py", "test_photo_guidance.py",
 )  # fmt: skip
-"""Test files taking 35 s or more of a 2-core run (measured 2026-12-15), slowest first."""
+"""Test files taking 35 s or more of a 2-core run (measured 2026-12-15, the body fit's, the
+render rule's and the photo guidance's added 2026-12-18), slowest first."""
 
 
 def pytest_configure(config):

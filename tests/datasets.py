@@ -1,4 +1,4 @@
-"""Write tiny valid datasets in the DESIGN §6 layout for the reader's tests.
+"""Write tiny valid datasets in the layout of docs/data.md#dataset-layout for the reader's tests.
 
 The maps are random but valid (unit normals through `encode_normal`, a disc mask, DensePose I/24,
 values in [0, 1]) and every value lies on the file's quantisation grid (k / 255, k / 65535, or

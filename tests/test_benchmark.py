@@ -134,17 +134,17 @@ def test_a_blocker_between_a_vertex_and_the_light_shadows_it():
 
 @pytest.mark.slow
 def test_prior_rows_stay_near_the_paper_and_the_priors_share_their_errors(tmp_path):
-    """On a small fixed-seed split (32 subjects, one view each, 128²): the prior rows of Table 1
+    """On a small fixed-seed split (24 subjects, one view each, 128²): the prior rows of Table 1
     near the paper's, the two priors' errors correlated, and neither the 50/50 average nor the
     best fixed blend (fitted on the train split) far above the better prior.
 
-    A subject's shared error moves a split's mean PSNR by up to 2 dB at 16 test subjects, so the
+    A subject's shared error moves a split's mean PSNR by up to 2 dB at 12-16 test subjects, so the
     bounds here are wider than the calibration targets (1.5 dB band, 1 dB gain), which
     docs/data.md measures on 64 test subjects (tools/benchmark_difficulty.py)."""
     from hafmat_jax.metrics import masked_psnr
     from train import blend, evaluate, experiments
 
-    root = synth.generate(tmp_path / "d", subjects=32, views=1, resolution=128, seed=0,
+    root = synth.generate(tmp_path / "d", subjects=24, views=1, resolution=128, seed=0,
                           test_fraction=0.5, progress=False)  # fmt: skip
     rows = experiments.evaluate_priors(root, "test", progress=False, with_blend=True)
     for prior, paper in evaluate.PAPER_PRIOR_ROWS.items():

@@ -72,8 +72,9 @@ def test_rotation_is_rodrigues_and_smooth_at_zero(x64):
         body.axis_angle(w, np.linalg.norm(w)),
         atol=1e-12,
     )
+    rotation = jax.jit(body_fit.rotation)  # one compile per derivative, not one per op
     for point in (w, np.zeros(3), np.asarray([1e-5, 0.0, -2e-5]), np.asarray([0.0, 3.1, 0.0])):
-        check_grads(body_fit.rotation, (jnp.asarray(point),), order=2, modes=("fwd", "rev"))
+        check_grads(rotation, (jnp.asarray(point),), order=2, modes=("fwd", "rev"))
     # At 0 the derivative is the cross-product generator: d R / d w_x is [[0,0,0],[0,0,-1],[0,1,0]].
     jac = np.asarray(jax.jacfwd(body_fit.rotation)(jnp.zeros(3)))
     np.testing.assert_allclose(jac[..., 0], [[0, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
@@ -126,6 +127,7 @@ def test_residual_gradients(x64, synth_dataset):
     params["elbow"] = jnp.asarray([0.4, 1.0])
     params["knee"] = jnp.asarray([0.3, 0.8])
 
+    @jax.jit  # one compile per derivative, not one per op
     def f(params):
         return body_fit.residuals(params, (data, stage))
 
@@ -143,8 +145,9 @@ def test_residual_jacobian_is_finite_at_the_edges(x64, synth_dataset):
     on_body = body_fit._summary(zero, data)["grid"][body_fit.SILHOUETTE_POINTS :]
     capped = dict(zero, shape=jnp.asarray([40.0, -40.0, 40.0]))
     hidden = dict(data, keypoint_weight=jnp.zeros(33), direction_weight=jnp.zeros(14))
+    jacobian = jax.jit(jax.jacfwd(body_fit.residuals))  # one compile for the three cases
     for params, args in ((zero, dict(data, keypoints=on_body)), (capped, data), (zero, hidden)):
-        jac = jax.jacfwd(body_fit.residuals)(params, (args, stage))
+        jac = jacobian(params, (args, stage))
         for name, block in jac.items():
             assert np.all(np.isfinite(np.asarray(block))), name
 

@@ -14,7 +14,8 @@ ARGUMENTS = ("normal", "diffuse", "roughness", "specular", "sss", "wi", "wo")
 
 
 def _away_from_clamps(count, seed):
-    """Random configurations with every clamp of DESIGN §4 inactive (and some margin)."""
+    """Random configurations with every clamp of docs/conventions.md#the-bsdf inactive (and some
+    margin)."""
     rng = np.random.default_rng(seed)
     rows = []
     while len(rows) < count:

@@ -1,4 +1,4 @@
-"""The `hafmat` entry point: dispatch and the error convention of DESIGN §9."""
+"""The `hafmat` entry point: dispatch and the error convention of docs/conventions.md#public-api."""
 
 import argparse
 import itertools

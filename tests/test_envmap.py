@@ -2,7 +2,8 @@
 
 References are independent of the code under test: closed forms (sums of sines, the clamped-cosine
 Legendre gains by quadrature), brute-force sums over every pixel of a map, a Gauss-Legendre
-quadrature of DESIGN §4 re-implemented in numpy, and finite differences (check_grads).
+quadrature of docs/conventions.md#the-bsdf re-implemented in numpy, and finite differences
+(check_grads).
 """
 
 import math
@@ -82,7 +83,7 @@ def _brute_force_lights(env):
 
 
 def _pixel_of(direction, height, width):
-    """(row, column) of the equirect pixel a direction falls in (DESIGN §3, inverted)."""
+    """(row, column) of the equirect pixel a direction falls in (docs/conventions.md, inverted)."""
     theta = np.arccos(np.clip(direction[..., 1], -1.0, 1.0))
     phi = np.arctan2(direction[..., 0], direction[..., 2])
     row = np.floor(theta * height / math.pi).astype(int)
@@ -97,8 +98,8 @@ def _pixel_of(direction, height, width):
 def test_solid_angles_sum_to_four_pi(x64):
     for height in (8, 64, 256):
         total = float(jnp.sum(bsdf.envmap_solid_angles(height, 2 * height)))
-        # sum_v sin(pi (v + 0.5)/H) = 1 / sin(pi / 2H) exactly, so the DESIGN §3 midpoint formula
-        # sums to 2 pi^2 / (H sin(pi / 2H)) = 4 pi (1 + pi^2 / (24 H^2) + ...).
+        # sum_v sin(pi (v + 0.5)/H) = 1 / sin(pi / 2H) exactly, so the docs/conventions.md midpoint
+        # formula sums to 2 pi^2 / (H sin(pi / 2H)) = 4 pi (1 + pi^2 / (24 H^2) + ...).
         closed_form = 2.0 * math.pi**2 / (height * math.sin(math.pi / (2 * height)))
         assert total == pytest.approx(closed_form, rel=1e-13)
         assert abs(total / (4.0 * math.pi) - 1.0) <= 1.01 * math.pi**2 / (24 * height**2)
@@ -258,7 +259,8 @@ def test_constant_map_lambertian_gives_albedo_times_radiance(x64):
 
 
 def _design_hafmat_bsdf(n, d, r, s, sss, wi, wo):
-    """DESIGN §4, written out again in numpy (independent of bsdf.disney). Shapes [N, 3]."""
+    """docs/conventions.md#the-bsdf, written out again in numpy (independent of bsdf.disney). Shapes
+    [N, 3]."""
     ni = np.maximum(np.sum(n * wi, -1, keepdims=True), 0.0)
     no = np.maximum(np.sum(n * wo, -1, keepdims=True), 0.0)
     h = wi + wo

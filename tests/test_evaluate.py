@@ -1,4 +1,5 @@
-"""Table 1 metrics (DESIGN §8): masked PSNR, per-image means, the summary columns, the table."""
+"""Table 1 metrics (docs/training.md#metrics): masked PSNR, per-image means, the summary columns,
+the table."""
 
 import json
 import math

@@ -4,7 +4,7 @@ Fibonacci directions they and the training rig share (bsdf.lights).
 References are independent of the fit: the known light that made a synthetic photo, the SH
 irradiance of Ramamoorthi & Hanrahan (bsdf.sh9_irradiance), scipy's NNLS, a photo rendered by
 importance sampling a real vendored HDRI (bsdf.envmap_lights), a different light model, and the
-closed form of DESIGN §4 for the directions.
+closed form of docs/conventions.md#lights for the directions.
 """
 
 import json
@@ -237,11 +237,12 @@ def test_zero_corrections_change_nothing():
 
 
 # --------------------------------------------------------------------------------------------
-# The Fibonacci directions (bsdf.lights), against DESIGN §4's closed form
+# The Fibonacci directions (bsdf.lights), against the closed form of docs/conventions.md#lights
 
 
 def _closed_form(num, hemisphere):
-    """DESIGN §4 term by term in scalar math: z_k, phi_k, u_k (s = 1 hemisphere, 2 sphere)."""
+    """docs/conventions.md#lights term by term in scalar math: z_k, phi_k, u_k (s = 1 hemisphere, 2
+    sphere)."""
     rows = []
     for k in range(num):
         z = 1.0 - (1.0 if hemisphere else 2.0) * (k + 0.5) / num

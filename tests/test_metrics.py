@@ -1,4 +1,5 @@
-"""hafmat_jax.metrics.masked_psnr (DESIGN §8) against scikit-image and a hand computation."""
+"""hafmat_jax.metrics.masked_psnr (docs/training.md#metrics) against scikit-image and a hand
+computation."""
 
 import math
 

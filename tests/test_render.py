@@ -302,7 +302,8 @@ def test_render_takes_the_plane_form_from_the_bsdf(x64):
     np.testing.assert_array_equal(
         bsdf.render(m, lights, brdf=mixed), bsdf.render(m, lights, brdf=bsdf.disney_bsdf)
     )
-    # Both forms of the known BSDFs, called as DESIGN §9 says; hashable (a static argument).
+    # Both forms of the known BSDFs, called as docs/conventions.md#public-api says; hashable (a
+    # static argument).
     wi = jnp.asarray([[0.0, 0.6, 0.8]])
     wo = jnp.asarray([[0.0, 0.0, 1.0]])
     one = jax.tree_util.tree_map(lambda x: x[0, :1], m)

@@ -34,7 +34,8 @@ RESOLUTION = 128
 SUBJECTS = 3
 VIEWS = 2
 
-# Every file of a view folder (DESIGN §6): stem -> channels; guidance files live in guidance/.
+# Every file of a view folder (docs/data.md#dataset-layout): stem -> channels; guidance files live
+# in guidance/.
 VIEW_FILES = {
     (f"{GUIDANCE_DIR}/{name}" if name in GUIDANCE_FILES else name): channels
     for name, channels in FILE_CHANNELS.items()
@@ -82,7 +83,7 @@ def test_layout_every_file_with_its_channels(dataset):
         assert env.shape == (128, 256, 3)
     views = _views(dataset)
     assert len(views) == SUBJECTS * VIEWS
-    assert len(VIEW_FILES) == 24  # photo, mask, 5 maps, 6 relit, 11 guidance (DESIGN §6)
+    assert len(VIEW_FILES) == 24  # photo, mask, 5 maps, 6 relit, 11 guidance (docs/data.md)
     for folder in views:
         files = {str(p.relative_to(folder)) for p in folder.rglob("*.png")}
         assert files == {f"{stem}.png" for stem in VIEW_FILES}, folder

@@ -156,7 +156,8 @@ def markdown(report: dict) -> str:
     lines = [
         f"Measured on `{report['split']}` of a `hafmat synth` dataset (generator version "
         f"{report['generator']}, {report['views']} views); PSNR in dB, per image then averaged "
-        '(DESIGN §8). "/": the method has no such map (or the paper gives no number).',
+        '(docs/training.md#metrics). "/": the method has no such map (or the paper gives no '
+        "number).",
         "",
         "| row | " + " | ".join(columns) + " |",
         "|---|" + "---|" * len(columns),

@@ -1,8 +1,9 @@
 """Write tests/fixtures/bsdf_golden.json: both BSDF forms at 20 fixed configurations, in float64.
 
-The reference here is an independent, scalar, pure-Python transcription of DESIGN §4 (no JAX, no
-`bsdf` import): the half vector is normalised explicitly, every term is written out as printed.
-tests/test_bsdf.py compares `bsdf.hafmat_bsdf` / `bsdf.disney_bsdf` against it to 1e-10.
+The reference here is an independent, scalar, pure-Python transcription of
+docs/conventions.md#the-bsdf (no JAX, no `bsdf` import): the half vector is normalised explicitly,
+every term is written out as printed. tests/test_bsdf.py compares `bsdf.hafmat_bsdf` /
+`bsdf.disney_bsdf` against it to 1e-10.
 
 Usage: python -m tools.make_bsdf_golden [OUT.json]
 """
@@ -30,7 +31,8 @@ def _schlick(x):
 
 
 def reference(normal, diffuse, roughness, specular, sss, wi, wo):
-    """DESIGN §4 for one configuration: (hafmat_bsdf, disney_bsdf), each a list of 3 floats."""
+    """docs/conventions.md#the-bsdf for one configuration: (hafmat_bsdf, disney_bsdf), each a list
+    of 3 floats."""
     cos_in_signed, cos_out_signed = _dot(normal, wi), _dot(normal, wo)
     if cos_in_signed <= 0.0 or cos_out_signed <= 0.0:
         return [0.0] * 3, [0.0] * 3
@@ -164,7 +166,8 @@ def main(argv):
         hafmat, disney = reference(**case)
         records.append({**case, "hafmat_bsdf": hafmat, "disney_bsdf": disney})
     payload = {
-        "about": "DESIGN §4 BSDF values (float64, pure Python): tools/make_bsdf_golden.py",
+        "about": "docs/conventions.md#the-bsdf: BSDF values (float64, pure Python), "
+        "tools/make_bsdf_golden.py",
         "configurations": records,
     }
     out.write_text(json.dumps(payload, indent=1) + "\n")

@@ -133,6 +133,19 @@ def _gib(size: float) -> str:
     return f"{size / 2**30:.2f} GiB"
 
 
+MARKERS = ("<!-- model_report:begin -->", "<!-- model_report:end -->")
+
+
+def write_generated(path: pathlib.Path, lines: list[str]) -> None:
+    """Write the generated lines (title first) into `path`, between `MARKERS`: the hand-written
+    sections after the end marker (the network, the heads) are kept as they are."""
+    title, body = lines[0], "\n".join(lines[1:]).strip("\n")
+    kept = ""
+    if path.is_file() and MARKERS[1] in path.read_text():
+        kept = path.read_text().split(MARKERS[1], 1)[1]
+    path.write_text(f"{title}\n\n{MARKERS[0]}\n{body}\n{MARKERS[1]}{kept or chr(10)}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(ROOT / "docs" / "model.md"))
@@ -230,7 +243,7 @@ def main():
             "",
         ]
     lines += NOTES
-    pathlib.Path(args.out).write_text("\n".join(lines) + "\n")
+    write_generated(pathlib.Path(args.out), lines)
     print(f"wrote {args.out}")
 
 

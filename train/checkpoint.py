@@ -1,4 +1,5 @@
-"""Checkpoints of a run folder (DESIGN §9): save, find the latest, read, load, prune.
+"""Checkpoints of a run folder (docs/training.md#run-folder): save, find the latest, read, load,
+prune.
 
 ``RUN/checkpoints/step_NNNNNNNN/`` holds ``params.safetensors`` (the full model params, DinoV2
 included, paths joined by "/"), ``opt_state.safetensors`` and ``meta.json`` (config, step, data

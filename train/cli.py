@@ -1,4 +1,5 @@
-"""The `hafmat` command line (DESIGN §9): every argparse definition, thin handlers over the layers.
+"""The `hafmat` command line (README.md, "Commands"): every argparse definition, thin handlers over
+the layers.
 
 Each sub-command is a `(name, add_arguments, run)` triple in `COMMANDS`. Only the chosen command's
 flags are built, and handlers import what they call when they run, so `hafmat --help` starts fast.
@@ -137,9 +138,10 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _train_args(p: argparse.ArgumentParser) -> None:
-    """The `hafmat train` flags (DESIGN §9 and the training extras): one per TrainConfig field."""
+    """The `hafmat train` flags (README.md "Commands" and the training extras): one per TrainConfig
+    field."""
     d = _TRAIN_DEFAULTS
-    p.add_argument("--data", required=True, help="dataset folder (DESIGN §6 layout)")
+    p.add_argument("--data", required=True, help="dataset folder (layout: docs/data.md)")
     p.add_argument("--out", required=True, help="run folder for checkpoints and logs")
     p.add_argument("--preset", default=d["preset"], help="model preset: paper, small or tiny")
     p.add_argument(
@@ -243,7 +245,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _check_data_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("data", metavar="DIR", help="dataset folder (DESIGN §6 layout)")
+    p.add_argument("data", metavar="DIR", help="dataset folder (layout: docs/data.md)")
     p.add_argument(
         "--every", type=_POSITIVE, default=500, metavar="N",
         help="without a terminal: a progress line every N files",
@@ -271,7 +273,7 @@ def _check_data(args: argparse.Namespace) -> int:
 
 
 def _eval_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="dataset folder (DESIGN §6 layout)")
+    p.add_argument("--data", required=True, help="dataset folder (layout: docs/data.md)")
     p.add_argument(
         "--checkpoint", default=None, help="run folder (or one checkpoint folder) to score"
     )
@@ -832,7 +834,7 @@ COMMANDS: list[Command] = [
 
 HELP = {
     "demo": "the whole pipeline on a small synthetic set and a real photo, in a few minutes",
-    "synth": "write a synthetic human dataset (DESIGN §6 layout) from the vendored assets",
+    "synth": "write a synthetic human dataset (layout: docs/data.md) from the vendored assets",
     "train": "train HAFMat on a dataset (data parallel over local devices)",
     "check-data": "decode every file of a dataset and list every problem (before a long run)",
     "eval": "print Table 1 (masked PSNR of maps and relit images) of a checkpoint",

@@ -50,7 +50,7 @@ class TrainConfig:
     """One training run (the `hafmat train` flags as typed fields).
 
     Attributes:
-        data: the dataset folder (DESIGN §6 layout).
+        data: the dataset folder (layout of docs/data.md#dataset-layout).
         out: the run folder for checkpoints and metrics.jsonl.
         preset: model preset: "paper", "small" or "tiny".
         ablation: a variant name (hafmat_jax.config.VARIANTS), or None for the full model.

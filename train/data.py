@@ -1,10 +1,11 @@
-"""Dataset reader for the DESIGN §6 layout: meta.json validation and `Dataset` (shuffled, sharded,
-prefetched batches).
+"""Dataset reader for the layout of docs/data.md#dataset-layout: meta.json validation and `Dataset`
+(shuffled, sharded, prefetched batches).
 
 A dataset is a folder ``ROOT`` with ``meta.json``, ``envmaps/`` and one folder per split holding
 ``SUBJECT/VIEW/`` samples. Every map may be PNG (8 or 16 bit) or EXR and is returned as float32 in
-its stored encoding (DESIGN §3): normal (n+1)/2, diffuse sRGB, roughness / specular / sss linear,
-mask {0, 1}, image and relit images sRGB, guidance maps as DESIGN §5 lists them.
+its stored encoding (docs/conventions.md): normal (n+1)/2, diffuse sRGB, roughness / specular / sss
+linear, mask {0, 1}, image and relit images sRGB, guidance maps as docs/model.md#the-network lists
+them.
 
 Validation happens in two stages so that thousands of samples open quickly:
 
@@ -143,7 +144,7 @@ _NOTED: set[str] = set()
 
 
 def read_meta(root: str | os.PathLike) -> dict[str, Any]:
-    """Read and validate ``ROOT/meta.json`` (DESIGN §6); extra keys are allowed.
+    """Read and validate ``ROOT/meta.json`` (docs/data.md#dataset-layout); extra keys are allowed.
 
     Checks: valid JSON object; ``format`` is "hafmat-dataset/1"; ``resolution`` a positive integer;
     ``envmaps`` names real_1..real_4 and syn, each with a ``file`` that is an H x 2H x 3 EXR under
@@ -324,7 +325,7 @@ def _default_shard() -> tuple[int, int]:
 
 
 class Dataset:
-    """A split of a DESIGN §6 dataset: validated samples, loading and batching.
+    """A split of a docs/data.md#dataset-layout dataset: validated samples, loading and batching.
 
     Args:
         root: the dataset folder (holding meta.json).

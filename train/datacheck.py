@@ -91,7 +91,7 @@ def check_dataset(
     """Decode every file of a dataset; return how many were checked and every problem found.
 
     Args:
-        root: the dataset folder (DESIGN §6 layout).
+        root: the dataset folder (layout of docs/data.md#dataset-layout).
         progress: a tqdm bar (None: only when stderr is a terminal); without one, a plain line
             every `every` files goes to `report`.
         every: files between plain progress lines.

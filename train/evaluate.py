@@ -1,4 +1,4 @@
-"""The paper's Table 1 and Table 2 columns (DESIGN §8).
+"""The paper's Table 1 and Table 2 columns (docs/training.md#metrics).
 
 Masked PSNR on the stored [0, 1] encodings (relit images sRGB, clamped), per image, then the mean
 over images. Columns: N D R S SSS | Point Real_1..4 Syn | Mean Material, Mean Relit, Total.

@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 from hafmat_jax import config as config_lib
-from hafmat_jax import guidance, model, packaged, schema
+from hafmat_jax import model, packaged, schema
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import lights_from_meta
 from hafmat_jax.schema import MAP_NAMES
@@ -75,7 +75,7 @@ def evaluate_model(
     figures=None,
     light_steps: int | None = None,
 ) -> dict[str, float]:
-    """The Table 1 row of a model on a dataset split (DESIGN §8).
+    """The Table 1 row of a model on a dataset split (docs/training.md#metrics).
 
     With `figures` (a `train.eval_figures.EvalFigures`), its per-sample CSV and sheets are written.
 
@@ -84,12 +84,11 @@ def evaluate_model(
     the photo and mask, never the ground truth; `light_steps` is that light fit's step limit
     (`hafmat eval --light-steps`, default `hafmat_jax.lighting.DEFAULT_MAX_STEPS`).
     """
-    components = tuple(c for c in guidance.components_for(cfg) if c != "image")
-    dataset = data.Dataset(data_dir, split, components=components, with_relit=True)
+    dataset = data.Dataset(data_dir, split, components=model.guidance_inputs(cfg), with_relit=True)
     if len(dataset) == 0:
         raise InputError(f"{data_dir}/{split}: no samples")
     lights = lights_from_meta(data_dir, dataset.meta)
-    input_names = ("image", "mask", *components)
+    input_names = model.input_names(cfg)
 
     def predict(batch):
         inputs = {name: np.asarray(batch[name]) for name in input_names}

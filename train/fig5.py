@@ -106,7 +106,7 @@ def body_means(fusion_weights: dict, mask: np.ndarray) -> dict[str, list[float]]
 
 
 def _inputs(batch: dict, cfg) -> dict:
-    names = ("image", schema.MASK, *(c for c in guidance.components_for(cfg) if c != "image"))
+    names = model.input_names(cfg)
     return {name: np.asarray(batch[name]) for name in names}
 
 
@@ -221,8 +221,7 @@ def run(checkpoint_path, data_dir, out_dir, *, views: int = 4, split: str = "tes
     if views < 1:
         raise InputError(f"--views must be >= 1, got {views}")
     params, cfg, meta = load_model(checkpoint_path)
-    components = tuple(c for c in guidance.components_for(cfg) if c != "image")
-    dataset = data.Dataset(data_dir, split, components=components)
+    dataset = data.Dataset(data_dir, split, components=model.guidance_inputs(cfg))
     if len(dataset) == 0:
         raise InputError(f"{data_dir}/{split}: no samples")
     with dataset:

@@ -231,7 +231,7 @@ def model_config_for(config: TrainConfig):
     """The ModelConfig of a run: preset, ablation, remat; DinoV2 when weights are given."""
     from hafmat_jax import config as config_lib
 
-    # The small preset has no DinoV2 unless weights are given (DESIGN §5).
+    # The small preset has no DinoV2 unless weights are given (docs/model.md#the-network).
     cfg = config_lib.preset(config.preset, with_dino=True if config.dino else None)
     if config.ablation:
         cfg = config_lib.ablation(cfg, config.ablation)
@@ -255,8 +255,7 @@ def init_or_resume(config: TrainConfig) -> Session:
     import jax
 
     from hafmat_jax import config as config_lib
-    from hafmat_jax import guidance
-    from hafmat_jax.schema import IMAGE
+    from hafmat_jax import model
     from train import data, devices, losses, step, vgg
 
     for name in ("dino", "vgg", "init"):
@@ -266,7 +265,7 @@ def init_or_resume(config: TrainConfig) -> Session:
     is_main = jax.process_index() == 0
     notes = []
     cfg = model_config_for(config)
-    components = tuple(c for c in guidance.components_for(cfg) if c != IMAGE)
+    components = model.guidance_inputs(cfg)
     train_set = data.Dataset(config.data, "train", components=components)
     resolution = train_set.resolution
     if resolution % config_lib.RESOLUTION_MULTIPLE:
@@ -529,7 +528,7 @@ def _schedule_record_of_meta(meta: dict) -> dict:
 
 
 def checkpoint_meta(session: Session, step: int) -> dict:
-    """The meta.json of the checkpoint after `step` steps (DESIGN §9)."""
+    """The meta.json of the checkpoint after `step` steps (docs/training.md#run-folder)."""
     import jax
 
     config = session.config
@@ -601,7 +600,8 @@ def _log(session: Session, record: dict) -> None:
 
 
 def evaluate_held_out(session: Session) -> dict[str, float]:
-    """Masked PSNR (DESIGN §8) of the five maps on the first `eval_samples` held-out samples."""
+    """Masked PSNR (docs/training.md#metrics) of the five maps on the first `eval_samples` held-out
+    samples."""
     import numpy as np
 
     from hafmat_jax.schema import MAP_NAMES, MASK

@@ -1,9 +1,9 @@
 """The training loss of the paper: L_total = L_material + L_relit (eq. 9-11).
 
-Maps are compared in their stored encodings (DESIGN §3): normal (n+1)/2, diffuse sRGB, roughness,
-specular and sss linear. Every L1 is masked: it is the mean absolute difference over the foreground
-pixels (mask > 0, weighted by the mask) and channels of the whole batch, so a global batch gives the
-same loss however it is split across devices.
+Maps are compared in their stored encodings (docs/conventions.md): normal (n+1)/2, diffuse sRGB,
+roughness, specular and sss linear. Every L1 is masked: it is the mean absolute difference over the
+foreground pixels (mask > 0, weighted by the mask) and channels of the whole batch, so a global
+batch gives the same loss however it is split across devices.
 
 L_relit renders ground truth and prediction under the M = 37 point lights of the hemisphere rig with
 `bsdf` and compares the sRGB images with an L1 and a VGG16 perceptual term. The prediction arrives
@@ -37,7 +37,7 @@ class LossConfig:
 
     Attributes:
         num_lights: M of eq. 11, the point lights of the hemisphere rig (>= 1).
-        light_radius: the rig radius R (DESIGN §4).
+        light_radius: the rig radius R (docs/conventions.md#lights).
         vgg_lights: how many of the M lights, drawn at random per step, the VGG term renders
             (0 <= vgg_lights <= num_lights); None (the default) means
             min(DEFAULT_VGG_LIGHTS, num_lights).

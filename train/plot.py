@@ -2,8 +2,8 @@
 
 `hafmat plot RUN [--out FILE.png]` draws one PNG with two panels: the eq. 9-11 loss terms of every
 logged step (total, L_material, L_relit, and each material L1), and the held-out masked PSNR
-(DESIGN §8) of each map at every evaluation. Lines of the file that are not JSON objects (a run
-killed mid-write) are skipped and counted.
+(docs/training.md#metrics) of each map at every evaluation. Lines of the file that are not JSON
+objects (a run killed mid-write) are skipped and counted.
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def plot_run(run_dir, out=None) -> pathlib.Path:
         if steps:
             drawn = True
             psnrs.plot(steps, values, "o-", label=key.removeprefix("psnr_"), markersize=3)
-    psnrs.set(xlabel="step", ylabel="PSNR (dB)", title="Held-out masked PSNR (DESIGN §8)")
+    psnrs.set(xlabel="step", ylabel="PSNR (dB)", title="Held-out masked PSNR")
     if drawn:
         psnrs.legend(fontsize=7)
     else:

@@ -23,7 +23,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from hafmat_jax import guidance, model, prior_head
+from hafmat_jax import model, prior_head
 from train import losses
 
 FROZEN_MODEL_KEYS: tuple[str, ...] = ("dino", prior_head.BLEND_KEY)
@@ -214,8 +214,7 @@ def replicate(tree, mesh: Mesh):
 
 def batch_keys(model_config) -> tuple[str, ...]:
     """The batch entries a step reads: model inputs (image, mask, guidance) and the five GT maps."""
-    inputs = ("image", "mask", *(c for c in guidance.components_for(model_config) if c != "image"))
-    return (*inputs, *losses.MAP_NAMES)
+    return (*model.input_names(model_config), *losses.MAP_NAMES)
 
 
 def shard_batch(local_batch: dict, mesh: Mesh, model_config) -> dict:

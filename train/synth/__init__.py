@@ -1,4 +1,4 @@
-"""`hafmat synth`: the synthetic human dataset generator (DESIGN §6-7; docs/data.md).
+"""`hafmat synth`: the synthetic human dataset generator (docs/data.md).
 
 A subject is one MakeHuman body (macro shape, skin, clothes, pose); each of its views turns the body
 (yaw within ±45°) in front of the orthographic camera and lights it with a random vendored HDRI.

@@ -103,7 +103,7 @@ def generate(
     overwrite: bool = False,
     progress: bool = True,
 ) -> pathlib.Path:
-    """Write a whole synthetic dataset in the DESIGN §6 layout.
+    """Write a whole synthetic dataset in the layout of docs/data.md#dataset-layout.
 
     Every argument and the folder are checked before anything is written or removed. The split
     (`split_subjects`) is recorded in meta.json "splits" and, with `progress`, reported on stderr

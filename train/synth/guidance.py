@@ -1,4 +1,5 @@
-"""The simulated P-Nor of one view: an imperfect body fit (paper §3 "Guidance Maps"; DESIGN §5, §7).
+"""The simulated P-Nor of one view: an imperfect body fit (paper §3 "Guidance Maps";
+docs/model.md#guidance-components, docs/data.md#guidance).
 
 P-Nor is the normal map of an SMPL-like body fit: the same camera on a body with a slightly wrong
 shape and pose, without clothing detail. The map itself, and DensePose (of the GT body), are drawn

@@ -1,4 +1,4 @@
-"""What a synthetic subject wears: skin tone, clothes and where they end (DESIGN §7).
+"""What a synthetic subject wears: skin tone, clothes and where they end (docs/data.md).
 
 Material classes: skin, eye, top, trousers, shoes (CLASSES). Which garment covers a point is decided
 from per-vertex "limb coordinates" (`vertex_fields`: 0 at the shoulder / hip, 1 at the elbow /

@@ -1,10 +1,10 @@
-"""The five ground-truth material maps of one view (DESIGN §7), in their stored encodings.
+"""The five ground-truth material maps of one view (docs/data.md), in their stored encodings.
 
-All numpy, per view. Maps are returned in their stored encodings (DESIGN §3, `hafmat_jax.schema`):
-normal `encode_normal`, diffuse sRGB, roughness / specular / sss linear, all in [0, 1], and 0
-outside the body. Which class covers a pixel follows `look.vertex_fields`; cloth patterns are solid
-textures of the rest-pose surface point (decimetres), so they stick to the body whatever the pose,
-and their height field bumps the normal.
+All numpy, per view. Maps are returned in their stored encodings (docs/conventions.md,
+`hafmat_jax.schema`): normal `encode_normal`, diffuse sRGB, roughness / specular / sss linear, all
+in [0, 1], and 0 outside the body. Which class covers a pixel follows `look.vertex_fields`; cloth
+patterns are solid textures of the rest-pose surface point (decimetres), so they stick to the body
+whatever the pose, and their height field bumps the normal.
 """
 
 from __future__ import annotations

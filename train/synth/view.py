@@ -1,4 +1,4 @@
-"""One sample of the synthetic data: a subject's view with every map of DESIGN §6.
+"""One sample of the synthetic data: a subject's view with every map of docs/data.md#dataset-layout.
 
 A view turns the subject's body, frames it, rasterises it, builds the GT maps (quantised as their
 PNGs will store them), the guidance and the photo under a random vendored HDRI, and renders the six
@@ -121,8 +121,8 @@ def make_view(
         relit_lights: dict RELIT_NAMES -> lights (relight.lights_from_meta).
 
     Returns:
-        (maps, info): maps file stem -> [H, W, C] arrays in [0, 1] (the DESIGN §6 file names
-        without suffix, guidance under "guidance/"); info a JSON-able dict.
+        (maps, info): maps file stem -> [H, W, C] arrays in [0, 1] (the docs/data.md#dataset-layout
+        file names without suffix, guidance under "guidance/"); info a JSON-able dict.
     """
     assets = body.load_assets()
     rng, body_yaw, camera = view_camera(built.posed, seed, subject.index, view_index)
