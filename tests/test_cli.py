@@ -304,7 +304,8 @@ def test_predict_passes_light_steps_to_the_solver(sphere_fit, tmp_path, monkeypa
 
     monkeypatch.setattr(lighting, "estimate", estimate)
     argv = ["predict", str(photo), "--checkpoint", "RUN", "--out", str(tmp_path / "out"),
-            "--guidance", "none", "--estimate-light", "--light-steps", "1"]  # fmt: skip
+            "--guidance", "none", "--no-viewer",
+            "--estimate-light", "--light-steps", "1"]  # fmt: skip
     assert cli.main(argv) == 0
     assert steps_asked == [1]
     err = capsys.readouterr().err

@@ -106,7 +106,7 @@ MODEL_SIZE = (128, 107)
 def test_predict_and_relight_the_astronaut(checkpoint, photo, tmp_path, capsys):
     out = tmp_path / "pred"
     argv = ["predict", str(photo), "--checkpoint", str(checkpoint), "--out", str(out),
-            "--guidance", "none"]  # fmt: skip
+            "--guidance", "none", "--no-viewer"]  # fmt: skip
     assert cli.main([*argv, "--estimate-light", "--refine", "2"]) == 0
     captured = capsys.readouterr()
     assert "whole frame" in captured.err  # no mask given: the warning says so
@@ -212,21 +212,8 @@ def test_every_bad_input_is_exit_2_and_one_error_line(tmp_path, checkpoint, phot
 @pytest.mark.slow
 def test_corrupt_envmap_is_named(tmp_path, checkpoint, photo, capsys):
     out = tmp_path / "pred"
-    assert (
-        cli.main(
-            [
-                "predict",
-                str(photo),
-                "--checkpoint",
-                str(checkpoint),
-                "--out",
-                str(out),
-                "--guidance",
-                "none",
-            ]
-        )
-        == 0
-    )
+    argv = ["predict", str(photo), "--checkpoint", str(checkpoint), "--out", str(out)]
+    assert cli.main([*argv, "--guidance", "none", "--no-viewer"]) == 0
     capsys.readouterr()
     corrupt = tmp_path / "corrupt.exr"
     corrupt.write_bytes(b"v/1\x01" + b"\x00" * 64)

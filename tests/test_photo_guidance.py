@@ -75,6 +75,9 @@ def test_predict_with_no_flags_runs_the_shipped_model_on_its_own_guidance(astron
         assert drawn.shape == (*size, 3) and drawn.max() > 0
         assert f"guidance/{name}.png" in record["files"]
     assert io.read_image(out / "image.png").shape == (*size, 3)  # the viewer shows the photo
+    page = (out / "viewer.html").read_text()
+    assert "relight it interactively: open file://" in printed.out
+    assert '"photo":"data:image/png;base64,' in page
     stored = io.read_image(out / "guidance" / "pnor.png")
     on_body = stored.any(axis=-1)  # 0 outside the fitted body, as in a dataset view
     pnor = stored * 2 - 1
@@ -82,7 +85,7 @@ def test_predict_with_no_flags_runs_the_shipped_model_on_its_own_guidance(astron
     np.testing.assert_allclose(np.linalg.norm(pnor[on_body], axis=-1), 1.0, atol=0.02)
     # The guidance written beside the maps reads back as a --guidance folder.
     again = root / "again"
-    assert cli.main([*argv[:-1], str(again), "--guidance", str(out)]) == 0
+    assert cli.main([*argv[:-1], str(again), "--guidance", str(out), "--no-viewer"]) == 0
     capsys.readouterr()
     for name in ("normal", "diffuse"):
         # The same inputs but 8-bit guidance: the maps agree but for PNG rounding, amplified at a

@@ -552,6 +552,10 @@ def _predict_args(p: argparse.ArgumentParser) -> None:
         "--overwrite", action="store_true",
         help="replace a previous prediction in OUT (else OUT must be new or empty)",
     )  # fmt: skip
+    p.add_argument(
+        "--viewer", action=argparse.BooleanOptionalAction, default=True,
+        help="write OUT/viewer.html, the interactive relighting page (`hafmat view OUT`)",
+    )  # fmt: skip
 
 
 def _predict(args: argparse.Namespace) -> int:
@@ -574,6 +578,8 @@ def _predict(args: argparse.Namespace) -> int:
 
 
 def _predict_photo(args: argparse.Namespace) -> int:
+    import pathlib
+
     import numpy as np
 
     from hafmat_jax import guidance, packaged, photo_guidance, predict
@@ -650,7 +656,11 @@ def _predict_photo(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print(predict.size_note(layout, maps["normal"].shape[:2]))
     print(f"wrote {len(written)} files to {args.out} (sheet: {args.out}/sheet.png)")
-    print(f"relight it interactively: hafmat view {args.out}")
+    if args.viewer:
+        page, _ = _write_viewer_page(args.out, pathlib.Path(args.out) / "viewer.html")
+        print(f"relight it interactively: open {page.resolve().as_uri()}")
+    else:
+        print(f"relight it interactively: hafmat view {args.out}")
     if light_fit is not None:
         report = predict.light_report(light_fit)
         if not report["success"]:
@@ -753,36 +763,46 @@ def _view_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _view(args: argparse.Namespace) -> int:
+def _write_viewer_page(materials, out, photo=None, samples=None):
+    """`hafmat view`'s page for a folder of maps (a dataset view's environments, else those synth
+    writes); returns the path written and the note on the page's size, or None."""
     import pathlib
     import tempfile
 
     from hafmat_jax import io, viewer
     from train import synth
 
-    if args.samples is not None and args.samples < 1:
-        raise InputError(f"--samples must be >= 1, got {args.samples}")
-    if not pathlib.Path(args.materials).is_dir():
-        raise InputError(f"{args.materials}: no such folder of material maps")
-    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.materials) / "viewer.html"
-    root = viewer.dataset_root(args.materials)
+    root = viewer.dataset_root(materials)
     with tempfile.TemporaryDirectory() as tmp:
         if root is None:  # not a dataset view: the relighting environments as synth writes them
             root, meta = pathlib.Path(tmp), {"envmaps": synth.write_envmaps(pathlib.Path(tmp))}
         else:
             meta = None
-        environments = viewer.load_environments(root, meta, samples=args.samples)
-        written = viewer.write_viewer(
-            args.materials, out, photo=args.photo, environments=environments
-        )
-    header = io.read_header(pathlib.Path(args.materials) / "normal.png")
+        environments = viewer.load_environments(root, meta, samples=samples)
+        written = viewer.write_viewer(materials, out, photo=photo, environments=environments)
+    header = io.read_header(pathlib.Path(materials) / "normal.png")
     height, width = header.height, header.width
     shown = viewer.page_size(height, width)
+    note = None
     if shown != (height, width):
-        print(
+        note = (
             f"the page shows the maps at {shown[0]}x{shown[1]} (the folder's are {height}x{width}; "
             f"a page embeds at most {viewer.MAX_PAGE_SIDE} px a side)"
         )
+    return written, note
+
+
+def _view(args: argparse.Namespace) -> int:
+    import pathlib
+
+    if args.samples is not None and args.samples < 1:
+        raise InputError(f"--samples must be >= 1, got {args.samples}")
+    if not pathlib.Path(args.materials).is_dir():
+        raise InputError(f"{args.materials}: no such folder of material maps")
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.materials) / "viewer.html"
+    written, note = _write_viewer_page(args.materials, out, args.photo, args.samples)
+    if note:
+        print(note)
     print(f"wrote {written}; open it in a browser: {written.resolve().as_uri()}")
     return 0
 
