@@ -80,5 +80,11 @@ def test_the_shipped_model_is_complete_and_needs_only_photo_guidance():
     size = (packaged.DEFAULT_MODEL / packaged.PARAMS_FILE).stat().st_size
     assert size == record["params"]["bytes"] < 8_000_000  # float16: about 5 MB
     table = record["record"]["table1"]
-    # The card's claim: the network beats the learning-free use of its own inputs.
-    assert table["packaged (float16)"]["Total"] > table["checkpoint (float32)"]["Total"] - 0.05
+    shipped = table["packaged (float16)"]
+    # float16 storage costs nothing measurable, and (the card's claim) the network beats the
+    # learning-free use of its own inputs in every material column.
+    assert abs(shipped["Total"] - table["checkpoint (float32)"]["Total"]) < 0.05
+    baseline = table["P-Nor + training means"]
+    for column in ("N", "D", "R", "S", "SSS", "Total"):
+        assert shipped[column] > baseline[column] + 1.0, column
+    assert record["record"]["convergence"]["converged"]
