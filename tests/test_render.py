@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import bsdf
+from tests.scenes import edge_materials
 
 
 def _scene(height, width, seed=0, batch=()):
@@ -250,25 +251,8 @@ def test_render_values_and_gradients_are_finite_at_the_edges():
     # float32, both BSDFs, point and directional lights, over maps that hit every edge: zero and
     # back-facing normals, grazing normals, roughness/specular/sss 0 and 1, a shaded point exactly
     # at a light, lights along the horizon and straight above (wi = wo = n).
-    rng = np.random.default_rng(11)
     height, width = 16, 16
-    normal = rng.normal(size=(height, width, 3))
-    normal[0] = 0.0  # zero vectors
-    normal[1] = [0.0, 0.0, 1.0]  # facing the camera
-    normal[2] = [1.0, 0.0, 0.0]  # grazing view
-    normal[3, :, 2] = -np.abs(normal[3, :, 2])  # facing away
-    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-30)
-
-    def channel():
-        pick = rng.integers(0, 3, size=(height, width, 1))
-        return np.where(pick == 0, 0.0, np.where(pick == 1, 1.0, rng.uniform(size=pick.shape)))
-
-    m = bsdf.Materials(
-        *(
-            jnp.asarray(x, jnp.float32)
-            for x in (normal, rng.uniform(size=(height, width, 3)), channel(), channel(), channel())
-        )
-    )
+    m = edge_materials(np.random.default_rng(11), height, width, jnp.float32)
     positions = np.asarray(bsdf.pixel_positions(height, width), np.float32)
     point = bsdf.PointLights(
         jnp.asarray(np.concatenate([positions[5, :3], [[0.0, 0.0, 2.0], [3.0, 0.0, 0.0]]])),

@@ -13,6 +13,7 @@ from jax.test_util import check_grads
 
 import bsdf
 from bsdf import disney, lobes_jvp
+from tests.scenes import edge_materials
 
 render_module = importlib.import_module("bsdf.render")
 
@@ -207,23 +208,7 @@ def _edge_scene(dtype):
     specular and sss at 0 and 1, and a mask."""
     rng = np.random.default_rng(11)
     height, width = 8, 8
-    normal = rng.normal(size=(height, width, 3))
-    normal[0] = 0.0  # zero vectors (a masked pixel's stored normal)
-    normal[1] = [0.0, 0.0, 1.0]  # facing the camera exactly: n.wo = 1, clip's tie
-    normal[2] = [1.0, 0.0, 0.0]  # grazing view
-    normal[3, :, 2] = -np.abs(normal[3, :, 2])  # facing away
-    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-30)
-
-    def channel():
-        pick = rng.integers(0, 3, size=(height, width, 1))
-        return np.where(pick == 0, 0.0, np.where(pick == 1, 1.0, rng.uniform(size=pick.shape)))
-
-    m = bsdf.Materials(
-        *(
-            jnp.asarray(x, dtype)
-            for x in (normal, rng.uniform(size=(height, width, 3)), channel(), channel(), channel())
-        )
-    )
+    m = edge_materials(rng, height, width, dtype)
     mask = jnp.asarray(rng.uniform(size=(height, width, 1)) > 0.3, dtype)
     positions = np.asarray(bsdf.pixel_positions(height, width))
     point = bsdf.PointLights(

@@ -600,10 +600,11 @@ def _predict_photo(args: argparse.Namespace) -> int:
     if args.guidance == "auto":
         photo_guidance.check_components(guidance.components_for(cfg))  # before the slow work
     layout = predict.plan_layout(*image.shape[:2], resolution)
+    model_size = predict.model_size(layout)  # what the model sees; written maps default to it
     record = {"model": predict.model_record(checkpoint, meta)}
     if args.guidance == "auto":
         made = photo_guidance.make_guidance(
-            image, guidance.components_for(cfg), predict.model_size(layout), mask,
+            image, guidance.components_for(cfg), model_size, mask,
             name=args.image,
         )  # fmt: skip
         mask, guidance_maps = made.mask, made.maps
@@ -615,26 +616,23 @@ def _predict_photo(args: argparse.Namespace) -> int:
     else:
         folder = None if args.guidance == "none" else args.guidance
         if mask is None and folder is not None:
-            mask = predict.guidance_mask(folder, image.shape[:2], predict.model_size(layout))
+            mask = predict.guidance_mask(folder, image.shape[:2], model_size)
         if mask is None:
             experiments.print_warning(
                 f"{args.image}: no --mask and no alpha channel; the whole frame is the person"
             )
             mask = np.ones((*image.shape[:2], 1), np.float32)
-        guidance_maps = predict.load_guidance(
-            folder, cfg, image.shape[:2], predict.model_size(layout)
-        )
+        guidance_maps = predict.load_guidance(folder, cfg, image.shape[:2], model_size)
         record["guidance"] = {"source": str(args.guidance), "components": sorted(guidance_maps)}
     if predict.dino_is_random(cfg, meta):  # said once the inputs are known to be good
         experiments.print_warning(predict.DINO_RANDOM_AT_INFERENCE)
     maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, resolution)
     # Guidance is written beside the maps at the model's size (what the model saw).
     guidance_maps = {
-        name: predict.resample(array, predict.model_size(layout), order=0)
-        for name, array in guidance_maps.items()
+        name: predict.resample(array, model_size, order=0) for name, array in guidance_maps.items()
     }
     # Everything runs at the model's resolution; --output-size original resamples at the end.
-    small_image, small_mask = predict.at_size(image, mask, predict.model_size(layout))
+    small_image, small_mask = predict.at_size(image, mask, model_size)
     light_fit = None
     if args.estimate_light:
         light_fit = predict.fit_light(
