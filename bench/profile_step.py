@@ -37,7 +37,7 @@ import optax
 import bsdf
 from hafmat_jax import config as config_lib
 from hafmat_jax import model
-from train import losses, step
+from train.training import losses, step
 
 
 def _maps_to_materials():

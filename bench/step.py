@@ -46,7 +46,7 @@ from bench import _common
 from hafmat_jax import config, model
 from hafmat_jax.errors import InputError
 from hafmat_jax.schema import GUIDANCE_COMPONENTS, MAP_CHANNELS
-from train import losses, step
+from train.training import losses, step
 
 DEFAULT_CASES = ("small:256:1", "paper:512:1")
 SCALING_CASES = tuple(f"small:{size}:{batch}" for size in (128, 256, 512) for batch in (1, 2, 4))

@@ -48,7 +48,7 @@ def tiny_config():
 
 def step_config(model_config):
     """The StepConfig of the step tests: 4 rig lights (not 37) keep CPU steps cheap."""
-    from train import losses, step
+    from train.training import losses, step
 
     return step.StepConfig(
         model=model_config, loss=losses.LossConfig(num_lights=4), learning_rate=3e-3
@@ -166,7 +166,7 @@ def run_steps(
     import jax
 
     from hafmat_jax import weights
-    from train import step
+    from train.training import step
 
     cfg = step_config(tiny_config())
     state = step.replicate(step.init_state(params, cfg, jax.random.key(SEED)), mesh)
@@ -203,7 +203,7 @@ def main(argv=None) -> int:
         initialization_timeout=120,
     )
     from hafmat_jax import model, weights
-    from train import step
+    from train.training import step
 
     assert jax.device_count() == 2 * args.num_processes, jax.devices()
     cfg = tiny_config()

@@ -111,8 +111,8 @@ def tiny_run_data(synth_dataset, tmp_path_factory):
     """`synth_dataset`, once `TINY_RUN`'s training step on it is compiled into the test run's
     cache (the first worker compiles it, the other then loads it). Tests that train `TINY_RUN`
     ask for this instead of `synth_dataset`: their first step is then a cache hit."""
-    from train import loop
-    from train.config import TrainConfig
+    from train.training import loop
+    from train.training.config import TrainConfig
 
     out = tmp_path_factory.mktemp("tiny_run") / "run"
     with once_per_test_run("tiny-run-step"):
@@ -128,7 +128,7 @@ def untrained_run(tmp_path_factory):
     import numpy as np
 
     from hafmat_jax import config, model
-    from train import checkpoint
+    from train.training import checkpoint
 
     run = tmp_path_factory.mktemp("run")
     cfg = config.ablation(config.preset("tiny"), "wo_pguid")

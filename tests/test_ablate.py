@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 from conftest import tiny_run_flags
 
-from train import cli, experiments, fig5
-from train.experiments import row_dir
+from train import cli
+from train.experiments import convergence, fig5, table1, workers
+from train.experiments import study as study_lib
+from train.experiments.study import row_dir
+from train.training import checkpoint
 
 COMMON = [
     *tiny_run_flags(),
@@ -159,8 +162,8 @@ def test_zeroing_a_component_equals_feeding_zeros_to_the_guidance_branch():
 
 
 def test_rows_plan_seeds_and_skips(tmp_path):
-    base = experiments.TrainConfig(data=tmp_path, out=tmp_path, preset="small")
-    plan = experiments.plan_rows(None, (0, 1), base=base)
+    base = study_lib.TrainConfig(data=tmp_path, out=tmp_path, preset="small")
+    plan = study_lib.plan_rows(None, (0, 1), base=base)
     seeds = {}
     for row in plan:
         seeds.setdefault(row.name, []).append(row.seed)
@@ -172,15 +175,15 @@ def test_rows_plan_seeds_and_skips(tmp_path):
     from hafmat_jax import config
 
     assert "eq8_residual" in config.VARIANTS and skips["eq8_residual"] is None
-    with pytest.raises(experiments.InputError, match="--rows"):
-        experiments.plan_rows(("full", "nope"), (0,), base=base)
+    with pytest.raises(study_lib.InputError, match="--rows"):
+        study_lib.plan_rows(("full", "nope"), (0,), base=base)
 
 
 def test_summarise_study_gives_mean_half_range_and_difference():
     def result(label, seed, total):
         return {"label": label, "seed": seed, "columns": {"Total": total, "N": total - 1}}
 
-    study = experiments.summarise_study(
+    study = study_lib.summarise_study(
         [
             result("HAFMat (full)", 0, 27.0),
             result("HAFMat (full)", 1, 28.0),
@@ -200,7 +203,7 @@ def test_convergence_rule(tmp_path):
         ]
         lines.insert(1, json.dumps({"step": 150, "loss": 1.0}))
         (tmp_path / "metrics.jsonl").write_text("\n".join(lines) + "\n")
-        return experiments.convergence(tmp_path)
+        return convergence.convergence(tmp_path)
 
     # 8 evaluations; the last quarter is steps >= 600 plus the one before (500).
     flat = write([20, 22, 23, 23.5, 24.0, 24.05, 24.1, 24.12])
@@ -210,11 +213,11 @@ def test_convergence_rule(tmp_path):
     assert not rising["converged"] and rising["moved_db"] == pytest.approx(3.0)
     assert rising["key"] == "Total"
     (tmp_path / "metrics.jsonl").write_text(json.dumps({"step": 1, "loss": 1.0}) + "\n")
-    assert experiments.convergence(tmp_path)["reason"].startswith("no held-out")
+    assert convergence.convergence(tmp_path)["reason"].startswith("no held-out")
 
 
 def test_results_page_is_built_from_the_json(tmp_path):
-    from train import evaluate, results
+    from train.experiments import evaluate, results
 
     columns = {c: 20.0 + i for i, c in enumerate(evaluate.COLUMNS)}
 
@@ -230,7 +233,7 @@ def test_results_page_is_built_from_the_json(tmp_path):
             "convergence": {"converged": True, "moved_db": 0.1, "key": "Total"},
         }
 
-    study = experiments.summarise_study(
+    study = study_lib.summarise_study(
         [
             result("full", "HAFMat (full)", 0, 0.0),
             result("full", "HAFMat (full)", 1, 0.2),
@@ -246,7 +249,7 @@ def test_results_page_is_built_from_the_json(tmp_path):
         command="hafmat ablate --data D --out S",
         settings={"lr": 1e-4},
     )
-    experiments.write_study(tmp_path / "residual" / "table2.json", study)
+    study_lib.write_study(tmp_path / "residual" / "table2.json", study)
     below = {c: v - 0.5 for c, v in columns.items()}
     evaluate.write_results(tmp_path / "table1.json", {"HM": below, "AFHR": below,
                            "Prior blend": columns, "HAFMat small": columns})  # fmt: skip
@@ -279,29 +282,29 @@ def test_results_page_is_built_from_the_json(tmp_path):
     assert "keep the paper head in this study too" in page  # the residual study's caveat
     assert "Table 2 with the paper's heads" in page and "Not run yet" in page  # no paper study
     out = tmp_path / "results.md"
-    assert results.main(["--results", str(tmp_path), "--out", str(out)]) == 0
+    assert cli.main(["results", "--results", str(tmp_path), "--out", str(out)]) == 0
     assert out.read_text() == page + "\n"
 
 
 def test_ablate_builds_every_row_config_before_training(tmp_path, monkeypatch):
-    from train import loop
+    from train.training import loop
 
     configs = []
 
-    def fake_run(config):
+    def fake_run(config, console=None):
         configs.append(config)
         config.out.mkdir(parents=True, exist_ok=True)
         return loop.RunResult(config.out, config.steps, None, {}, {}, 0)
 
     monkeypatch.setattr(loop, "run", fake_run)
-    monkeypatch.setattr(experiments, "load_model", lambda path: ({}, None, {}))
-    monkeypatch.setattr(experiments, "evaluate_model", lambda *a, **k: {"Total": 1.0})
+    monkeypatch.setattr(checkpoint, "load_model", lambda path: ({}, None, {}))
+    monkeypatch.setattr(table1, "evaluate_model", lambda *a, **k: {"Total": 1.0})
     options = dict(
         data_dir=tmp_path / "data", out_dir=tmp_path / "out", steps=3, preset="tiny",
         seeds=(5, 6), names=("wo_hm", "full"), progress=False, relit_lights=4, vgg_lights=2,
         lr=3e-4,
     )  # fmt: skip
-    study = experiments.ablate(**options)
+    study = study_lib.ablate(**options)
     assert [(c.out.parent.name, c.out.name, c.ablation, c.seed) for c in configs] == [
         ("full", "seed5", None, 5),
         ("full", "seed6", None, 6),
@@ -311,10 +314,10 @@ def test_ablate_builds_every_row_config_before_training(tmp_path, monkeypatch):
     assert study["spread"]["HAFMat (full)"]["Total"] == 0.0
     # A second run reuses every finished row; a bad option is refused before anything trains.
     configs.clear()
-    experiments.ablate(**options)
+    study_lib.ablate(**options)
     assert configs == []
-    with pytest.raises(experiments.InputError, match="--keep"):
-        experiments.ablate(tmp_path / "data", tmp_path / "o2", steps=3, names=("full",), keep=0)
+    with pytest.raises(study_lib.InputError, match="--keep"):
+        study_lib.ablate(tmp_path / "data", tmp_path / "o2", steps=3, names=("full",), keep=0)
     assert configs == []
 
 
@@ -336,20 +339,20 @@ def test_claim_row_is_exclusive_and_takes_over_a_dead_claim(tmp_path):
     import sys
 
     run_dir = tmp_path / "full" / "seed0"
-    with experiments.claim_row(run_dir) as first:
+    with workers.claim_row(run_dir) as first:
         assert first
-        lock = run_dir / experiments.LOCK_FILE
+        lock = run_dir / workers.LOCK_FILE
         assert lock.read_text() == f"{socket.gethostname()} {os.getpid()}"
-        with experiments.claim_row(run_dir) as second:
+        with workers.claim_row(run_dir) as second:
             assert not second  # this process is alive, so its claim holds
     assert not lock.exists()
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True, check=True)  # fmt: skip
     lock.write_text(f"{socket.gethostname()} {dead.stdout.strip()}")
-    with experiments.claim_row(run_dir) as taken:
+    with workers.claim_row(run_dir) as taken:
         assert taken
     lock.write_text(f"some-other-host {os.getpid()}")
-    with experiments.claim_row(run_dir) as other_host:
+    with workers.claim_row(run_dir) as other_host:
         assert not other_host  # cannot tell whether it runs: respected
     assert lock.exists()
 
@@ -359,7 +362,7 @@ def test_ablate_leaves_a_held_row_to_its_process_and_waits_for_it(tmp_path, monk
     calls, looks = [], []
     held = {"wo_hm"}
 
-    def fake_run_row(row, config, data_dir, progress):
+    def fake_run_row(row, config, data_dir, progress, console):
         looks.append(row.name)
         if row.name in held:
             held.clear()  # the other process finishes it before the next look
@@ -367,9 +370,9 @@ def test_ablate_leaves_a_held_row_to_its_process_and_waits_for_it(tmp_path, monk
         calls.append(row.name)
         return {"name": row.name, "label": row.label, "seed": row.seed, "columns": {"Total": 1.0}}
 
-    monkeypatch.setattr(experiments, "_run_row", fake_run_row)
-    monkeypatch.setattr(experiments, "WAIT_S", 0.0)
-    study = experiments.ablate(
+    monkeypatch.setattr(study_lib, "_run_row", fake_run_row)
+    monkeypatch.setattr(study_lib, "WAIT_S", 0.0)
+    study = study_lib.ablate(
         tmp_path / "data", tmp_path / "out", steps=2, preset="tiny", names=("full", "wo_hm"),
         progress=False,
     )  # fmt: skip
@@ -378,19 +381,17 @@ def test_ablate_leaves_a_held_row_to_its_process_and_waits_for_it(tmp_path, monk
 
 
 def test_results_curves_are_collected_from_each_rows_metrics(tmp_path):
-    """`python -m train.results --curves STUDY` reads STUDY/ROW/seedN/metrics.jsonl of every row."""
-    from train import results
-
+    """`hafmat results --curves STUDY` reads STUDY/ROW/seedN/metrics.jsonl of every row."""
     study, folder = tmp_path / "study", tmp_path / "results"
     folder.mkdir()
-    from train import evaluate
+    from train.experiments import evaluate
 
     def row(name, label, seed):
         return {"name": name, "label": label, "seed": seed, "steps": 10, "run": "elsewhere",
                 "train_wall_s": 1.0, "eval_wall_s": 1.0, "convergence": None,
                 "columns": dict.fromkeys(evaluate.COLUMNS, 20.0)}  # fmt: skip
 
-    table2 = experiments.summarise_study(
+    table2 = study_lib.summarise_study(
         [row("full", "HAFMat (full)", 0), row("wo_guid", "w/o Guid", 1)]
     )
     table2.update(steps=10, preset="tiny", seeds=[0, 1], machine={}, command="c", settings={})
@@ -403,33 +404,33 @@ def test_results_curves_are_collected_from_each_rows_metrics(tmp_path):
     (folder / "paper").mkdir()
     (folder / "paper" / "table2.json").write_text(json.dumps(table2))
     out = tmp_path / "results.md"
-    given = f"paper={study}"
-    assert results.main(["--results", str(folder), "--out", str(out), "--curves", given]) == 0
+    argv = ["results", "--results", str(folder), "--out", str(out), "--curves"]
+    assert cli.main([*argv, f"paper={study}"]) == 0
     curves = json.loads((folder / "paper" / "curves.json").read_text())
     assert [(r["label"], r["steps"], r["psnr"]) for r in curves["rows"]] == [
         ("HAFMat (full)", [5, 10], [20.0, 21.0]), ("w/o Guid", [5, 10], [19.0, 20.0])]  # fmt: skip
     assert (folder / "paper" / "curves.png").stat().st_size > 0
     assert "results/paper/curves.png" in out.read_text()
     for bad in (f"paper={tmp_path / 'none'}", str(study), f"other={study}"):
-        assert results.main(["--results", str(folder), "--out", str(out), "--curves", bad]) == 2
+        assert cli.main([*argv, bad]) == 2
 
 
 def test_the_machine_record_names_the_devices_the_rows_trained_on():
     kind = jax.devices()[0].device_kind
-    assert experiments.machine(1)["devices"] == f"1 x {kind}"
-    assert experiments.machine()["devices"] == f"{jax.local_device_count()} x {kind}"
+    assert study_lib.machine(1)["devices"] == f"1 x {kind}"
+    assert study_lib.machine()["devices"] == f"{jax.local_device_count()} x {kind}"
 
 
 def test_the_residual_study_takes_its_no_base_rows_from_the_paper_head_study():
-    from train import evaluate, results
+    from train.experiments import evaluate, results
 
     def row(name, label, total):
         return {"name": name, "label": label, "seed": 0, "steps": 10, "train_wall_s": 1.0,
                 "eval_wall_s": 1.0, "convergence": None,
                 "columns": dict.fromkeys(evaluate.COLUMNS, total)}  # fmt: skip
 
-    residual = experiments.summarise_study([row("full", "HAFMat (full)", 30.0)])
-    paper = experiments.summarise_study(
+    residual = study_lib.summarise_study([row("full", "HAFMat (full)", 30.0)])
+    paper = study_lib.summarise_study(
         [
             row("full", "HAFMat (full)", 25.0),
             row("wo_pguid", "w/o P-Guid", 20.0),

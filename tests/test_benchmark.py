@@ -142,11 +142,12 @@ def test_prior_rows_stay_near_the_paper_and_the_priors_share_their_errors(tmp_pa
     bounds here are wider than the calibration targets (1.5 dB band, 1 dB gain), which
     docs/data.md measures on 64 test subjects (tools/benchmark_difficulty.py)."""
     from hafmat_jax.metrics import masked_psnr
-    from train import blend, evaluate, experiments
+    from train.experiments import evaluate, table1
+    from train.training import blend
 
     root = synth.generate(tmp_path / "d", subjects=24, views=1, resolution=128, seed=0,
                           test_fraction=0.5, progress=False)  # fmt: skip
-    rows = experiments.evaluate_priors(root, "test", progress=False, with_blend=True)
+    rows = table1.evaluate_priors(root, "test", progress=False, with_blend=True)
     for prior, paper in evaluate.PAPER_PRIOR_ROWS.items():
         for column, value in paper.items():
             if column in evaluate.MATERIAL_COLUMNS:
@@ -157,7 +158,7 @@ def test_prior_rows_stay_near_the_paper_and_the_priors_share_their_errors(tmp_pa
     for name in ("normal", "diffuse", "roughness", "specular"):
         column = columns[name]
         better = max(rows["HM"][column], rows["AFHR"][column])
-        assert rows[experiments.BLEND_ROW][column] - better <= 1.5, column
+        assert rows[table1.BLEND_ROW][column] - better <= 1.5, column
         average = np.mean([
             masked_psnr(v[name], blend.blend_maps(name, (0.5, 0.5), (v[f"hm_{name}"],
                         v[f"afhr_{name}"]), v["mask"][..., 0] > 0.5), v["mask"]) for v in views
@@ -176,8 +177,9 @@ def test_prior_rows_stay_near_the_paper_and_the_priors_share_their_errors(tmp_pa
 
 
 def test_the_reader_says_when_a_dataset_predates_the_calibrated_generator(synth_dataset, tmp_path,
-                                                                          caplog):  # fmt: skip
+                                                                          capsys):  # fmt: skip
     from train import data
+    from train.console import Console
 
     meta = json.loads((synth_dataset / "meta.json").read_text())
     assert meta["generator"]["version"] == str(data.CALIBRATED_GENERATOR)
@@ -190,8 +192,8 @@ def test_the_reader_says_when_a_dataset_predates_the_calibrated_generator(synth_
     for name in (synth_dataset / "envmaps").iterdir():
         (root / "envmaps" / name.name).write_bytes(name.read_bytes())
     (root / "meta.json").write_text(json.dumps(old))
-    with caplog.at_level("WARNING", logger="train.data"):
-        data.read_meta(root)
-        data.read_meta(root)
-    notes = [r for r in caplog.records if "generator version 1" in r.getMessage()]
-    assert len(notes) == 1  # said once, and the dataset still loads
+    console = Console()
+    data.read_meta(root, console)
+    data.read_meta(root, console)
+    notes = [line for line in capsys.readouterr().err.splitlines() if "generator version 1" in line]
+    assert len(notes) == 1  # said once per console, and the dataset still loads

@@ -118,7 +118,7 @@ def test_help_shows_defaults(command, expected, capsys):
 def test_train_flags_are_the_train_config_fields(tmp_path):
     import dataclasses
 
-    from train.config import TrainConfig, flag
+    from train.training.config import TrainConfig, flag
 
     args = cli.build_parser("train").parse_args(["train", "--data", "d", "--out", "o"])
     assert cli.train_config(args) == TrainConfig(data="d", out="o")
@@ -283,14 +283,14 @@ def test_predict_passes_light_steps_to_the_solver(sphere_fit, tmp_path, monkeypa
     import numpy as np
 
     from hafmat_jax import config, io, lighting, predict, schema
-    from train import experiments
+    from train.training import checkpoint
 
     materials, sphere_photo, mask = sphere_fit
     maps = {k: np.asarray(v) for k, v in schema.encoded_from_materials(materials).items()}
     photo = tmp_path / "photo.png"
     io.write_png(photo, np.concatenate([np.asarray(sphere_photo), np.asarray(mask)], -1))
     model_config = config.preset("tiny")  # predict reads the model's resolution from it
-    monkeypatch.setattr(experiments, "load_model", lambda path: ({}, model_config, {}))
+    monkeypatch.setattr(checkpoint, "load_model", lambda path: ({}, model_config, {}))
     monkeypatch.setattr(predict, "dino_is_random", lambda cfg, meta: False)
     monkeypatch.setattr(predict, "load_guidance", lambda *args: {})
     monkeypatch.setattr(predict, "predict_photo", lambda *args: maps)
@@ -311,7 +311,7 @@ def test_predict_passes_light_steps_to_the_solver(sphere_fit, tmp_path, monkeypa
     err = capsys.readouterr().err
     assert "warning: light fit did not converge in 1 step; try --light-steps 4" in err
     assert cli.main([*argv[:-1], "0"]) == 2
-    assert "--light-steps must be >= 1" in capsys.readouterr().err
+    assert "--light-steps: must be an integer >= 1, got 0" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -322,7 +322,9 @@ def test_eval_names_checkpoint_step_split_and_samples(synth_dataset, tmp_path, m
     import numpy as np
 
     from hafmat_jax import config, model
-    from train import checkpoint, data, evaluate, experiments
+    from train import data
+    from train.experiments import evaluate, table1
+    from train.training import checkpoint
 
     cfg = config.ablation(config.preset("tiny"), "wo_pguid")
     meta = {
@@ -332,7 +334,7 @@ def test_eval_names_checkpoint_step_split_and_samples(synth_dataset, tmp_path, m
     params = model.init_params(jax.random.key(0), cfg)
     saved = checkpoint.save_checkpoint(tmp_path / "run", params, {"n": np.zeros(())}, meta)
     row = {column: 20.0 for column in evaluate.COLUMNS}
-    monkeypatch.setattr(experiments, "evaluate_model", lambda *args, **kwargs: row)
+    monkeypatch.setattr(table1, "evaluate_model", lambda *args, **kwargs: row)
     out = tmp_path / "t1.json"
     argv = ["eval", "--data", str(synth_dataset), "--checkpoint", str(tmp_path / "run"),
             "--json", str(out), "--no-progress"]  # fmt: skip

@@ -10,8 +10,9 @@ from skimage.transform import resize
 from hafmat_jax import config, io, model
 from hafmat_jax.relight import lights_from_meta
 from hafmat_jax.schema import MAP_CHANNELS
-from train import cli, data, evaluate
-from train.experiments import load_model
+from train import cli, data
+from train.experiments import evaluate
+from train.training.checkpoint import load_model
 
 PHOTO_SIZE = (96, 80)
 

@@ -1,7 +1,6 @@
 """The dataset reader (train/data.py) on tiny datasets written by tests/datasets.py."""
 
 import json
-import logging
 import re
 import shutil
 import struct
@@ -15,7 +14,7 @@ from datasets import GUIDANCE, KNOWN_AT, KNOWN_PIXEL, write_dataset, write_map
 from hafmat_jax import guidance, io, schema
 from hafmat_jax.errors import InputError
 from train import data
-from train.prefetch import Prefetcher
+from train.data.prefetch import Prefetcher
 
 ALL_COMPONENTS = tuple(guidance.COMPONENTS)
 TRAIN_VIEWS = 6  # 3 subjects x 2 views in the default write_dataset
@@ -328,20 +327,18 @@ def test_bad_arguments(base):
 # skip_bad, empty split, components
 
 
-def test_skip_bad_skips_and_logs_once(broken, caplog):
+def test_skip_bad_skips_and_logs_once(broken, capsys):
     (broken / VIEW / "normal.png").unlink()
-    caplog.set_level(logging.WARNING, logger="train.data")
     dataset = data.Dataset(broken, skip_bad=True)
     assert len(dataset) == TRAIN_VIEWS - 1
     assert str(broken / VIEW) not in [p for p, _ in dataset.samples]
-    skipped = [r for r in caplog.records if str(broken / VIEW) in r.getMessage()]
-    assert len(skipped) == 1 and "normal.png" in skipped[0].getMessage()
+    skipped = [line for line in capsys.readouterr().err.splitlines() if str(broken / VIEW) in line]
+    assert len(skipped) == 1 and "normal.png" in skipped[0] and skipped[0].startswith("warning: ")
 
 
-def test_skip_bad_at_load_time(broken, caplog):
-    """A sample that only fails to decode is replaced by the next one, and logged once."""
+def test_skip_bad_at_load_time(broken, capsys):
+    """A sample that only fails to decode is replaced by the next one, and reported once."""
     _corrupt_pixels(broken / VIEW / "diffuse.png")
-    caplog.set_level(logging.WARNING, logger="train.data")
     strict = data.Dataset(broken)
     with pytest.raises(InputError, match=r"diffuse\.png"):
         for _ in strict.batches(1, seed=0, prefetch=0):
@@ -354,7 +351,7 @@ def test_skip_bad_at_load_time(broken, caplog):
             seen = [b["path"][0] for b in dataset.batches(1, seed=0, epoch=epoch, prefetch=2)]
             expected = [paths[i if i != bad else (bad + 1) % len(paths)] for i in order]
             assert seen == expected
-    logged = [r for r in caplog.records if "diffuse.png" in r.getMessage()]
+    logged = [line for line in capsys.readouterr().err.splitlines() if "diffuse.png" in line]
     assert len(logged) == 1
 
 
@@ -573,12 +570,11 @@ def test_validate_false_defers_problems_to_load(broken):
         dataset.load(index)
 
 
-def test_unlisted_subject_is_ignored_with_a_warning(broken, caplog):
+def test_unlisted_subject_is_ignored_with_a_warning(broken, capsys):
     shutil.copytree(broken / "train" / "s0", broken / "train" / "extra")
-    caplog.set_level(logging.WARNING, logger="train.data")
     dataset = data.Dataset(broken)
     assert len(dataset) == TRAIN_VIEWS
-    assert any("extra is not listed" in r.getMessage() for r in caplog.records)
+    assert "extra is not listed" in capsys.readouterr().err
 
 
 def test_iterate_rolls_over_and_defaults_to_the_jax_process(base):

@@ -10,7 +10,7 @@ import pytest
 import bsdf
 from hafmat_jax import schema
 from hafmat_jax.errors import InputError
-from train import evaluate
+from train.experiments import evaluate
 
 
 def test_masked_psnr_matches_the_definition():

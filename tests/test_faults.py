@@ -67,9 +67,10 @@ import pytest
 from conftest import tiny_run_flags
 
 from hafmat_jax import config, io, model, weights
-from train import checkpoint, cli, loop
+from train import cli
 from train import data as data_lib
-from train.config import TrainConfig
+from train.training import checkpoint, loop
+from train.training.config import TrainConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 STEPS = 4

@@ -18,7 +18,7 @@ import time
 import pytest
 from conftest import tiny_run_flags
 
-from train import checkpoint
+from train.training import checkpoint
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")

@@ -3,6 +3,10 @@
 train -> hafmat_jax -> bsdf, the command line on top: `bsdf` imports nothing of the project,
 `hafmat_jax` nothing of `train`, none of the three `bench` or `tools` (they are not shipped), and
 nothing imports `train.cli` except `train/__main__.py`.
+
+Inside `train`, the rooms (docs/architecture.md): `train.console` at the bottom, then
+`train.data`, then `train.training`, then `train.experiments`; `train.synth` beside them, needing
+only the console; `train.demo` and `train.cli` on top.
 """
 
 import ast
@@ -59,6 +63,44 @@ def test_lower_layers_import_nothing_above_them(package, forbidden):
             if name.split(".")[0] in forbidden:
                 offenders.append(f"{path.relative_to(ROOT)} imports {name}")
     assert not offenders, "\n".join(offenders)
+
+
+def _room_files(room: str) -> list[pathlib.Path]:
+    path = ROOT / pathlib.Path(*room.split("."))
+    return [path.with_suffix(".py")] if path.with_suffix(".py").is_file() else _files(room)
+
+
+@pytest.mark.parametrize(
+    ("room", "forbidden"),
+    [
+        ("train.console", ("train.data", "train.training", "train.experiments", "train.synth",
+                           "train.demo")),
+        ("train.data", ("train.training", "train.experiments", "train.synth", "train.demo")),
+        ("train.synth", ("train.data", "train.training", "train.experiments", "train.demo")),
+        ("train.training", ("train.experiments", "train.synth", "train.demo")),
+        ("train.experiments", ("train.synth", "train.demo")),
+    ],
+)  # fmt: skip
+def test_each_room_of_train_imports_only_the_rooms_below_it(room, forbidden):
+    offenders = []
+    for path in _room_files(room):
+        for name in _imports(path, _package_of(path)):
+            if any(name == f or name.startswith(f + ".") for f in forbidden):
+                offenders.append(f"{path.relative_to(ROOT)} imports {name}")
+    assert not offenders, "\n".join(offenders)
+
+
+def test_every_package_is_installed():
+    """pyproject.toml lists every package (a clean `pip install -e .` finds only those)."""
+    import tomllib
+
+    listed = set(
+        tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    )
+    found = {
+        _package_of(init) for package in PACKAGES for init in (ROOT / package).rglob("__init__.py")
+    }
+    assert found == listed
 
 
 def test_nothing_imports_the_command_line():

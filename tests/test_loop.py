@@ -18,9 +18,11 @@ from conftest import TINY_RUN, tiny_run_flags
 import train
 from hafmat_jax import config, model, weights
 from hafmat_jax.errors import InputError
-from train import checkpoint, cli, devices, loop
-from train import step as step_lib
-from train.config import TrainConfig
+from train import cli
+from train.training import checkpoint, devices, loop
+from train.training import session as session_lib
+from train.training import step as step_lib
+from train.training.config import TrainConfig
 
 SEED = 0
 
@@ -309,7 +311,7 @@ def test_the_trained_resolution_is_recorded_and_the_difference_noted(
         devices=1,
         eval_every=0,
     )
-    session = loop.init_or_resume(config_)
+    session = session_lib.init_or_resume(config_)
     err = capsys.readouterr().err
     notes = [line for line in err.splitlines() if "resolution" in line]
     assert notes == [
@@ -320,7 +322,7 @@ def test_the_trained_resolution_is_recorded_and_the_difference_noted(
     # A checkpoint from before the fix (the preset's 256 recorded) still resumes; others do not.
     meta = checkpoint.read_meta(saved)
     meta["config"]["resolution"] = 256
-    loop._check_resumable(session, meta, saved)
+    session_lib._check_resumable(session, meta, saved)
     meta["config"]["widths"] = [8] * 8
     with pytest.raises(InputError, match="different config"):
-        loop._check_resumable(session, meta, saved)
+        session_lib._check_resumable(session, meta, saved)

@@ -8,7 +8,7 @@ from jax.test_util import check_grads
 
 import bsdf
 from hafmat_jax.errors import InputError
-from train import losses, vgg
+from train.training import losses, vgg
 
 CHANNELS = bsdf.MAP_CHANNELS
 

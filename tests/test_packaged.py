@@ -8,7 +8,7 @@ import pytest
 
 from hafmat_jax import config, model, packaged
 from hafmat_jax.errors import InputError
-from train import experiments
+from train.training import checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def test_round_trip_is_float16_for_large_tensors_float32_for_the_rest(tiny_model
 
 def test_experiments_load_model_takes_a_model_folder(tiny_model):
     folder, _, cfg = tiny_model
-    _, loaded_cfg, record = experiments.load_model(folder)
+    _, loaded_cfg, record = checkpoint.load_model(folder)
     assert loaded_cfg == cfg and record["step"] == 7
     assert packaged.is_model_folder(folder) and not packaged.is_model_folder(folder.parent)
 
@@ -67,7 +67,7 @@ def test_a_damaged_or_foreign_model_is_one_error(tiny_model, tmp_path):
     with pytest.raises(InputError, match="not a hafmat-model/1 file"):
         packaged.load_model(foreign)
     with pytest.raises(InputError, match="no checkpoint found"):
-        experiments.load_model(tmp_path)
+        checkpoint.load_model(tmp_path)
 
 
 def test_the_shipped_model_is_complete_and_needs_only_photo_guidance():

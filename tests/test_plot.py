@@ -7,7 +7,7 @@ import pytest
 
 from hafmat_jax import io
 from hafmat_jax.errors import InputError
-from train import plot
+from train.experiments import plot
 
 
 def _write_run(folder, lines):

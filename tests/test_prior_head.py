@@ -18,8 +18,8 @@ from jax.test_util import check_grads
 from bsdf import vec
 from hafmat_jax import config, model, prior_head, schema
 from hafmat_jax.errors import InputError
-from train import blend, step
-from train.config import TrainConfig
+from train.training import blend, step
+from train.training.config import TrainConfig
 
 
 def _residual(ablation="full"):

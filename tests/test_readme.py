@@ -46,7 +46,7 @@ def python_blocks() -> list[str]:
 @pytest.fixture(scope="module")
 def demo_root(tmp_path_factory, tiny_run_data, untrained_run):
     """A folder laid out like the repository root after `hafmat demo` (tiny stand-ins)."""
-    from train import experiments
+    from train.training import checkpoint
 
     root = tmp_path_factory.mktemp("readme_root")
     (root / "assets").symlink_to(ROOT / "assets")
@@ -58,7 +58,7 @@ def demo_root(tmp_path_factory, tiny_run_data, untrained_run):
     (demo / "run").symlink_to(untrained_run)
     photo = demo / "astronaut.png"
     io.write_png(photo, resize(skimage_data.astronaut() / 255.0, (96, 80), anti_aliasing=True))
-    params, cfg, _ = experiments.load_model(demo / "run")
+    params, cfg, _ = checkpoint.load_model(demo / "run")
     image, mask = predict.photo_and_mask(photo, warn=lambda message: None)
     maps = predict.predict_photo(params, cfg, image, mask)
     predict.write_prediction(demo / "astronaut", image, mask, maps)

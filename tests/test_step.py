@@ -30,7 +30,7 @@ from _distributed_worker import (
 )
 
 from hafmat_jax import model, weights
-from train import step
+from train.training import step
 
 OVERFIT_STEPS = 30
 

@@ -32,7 +32,9 @@ import numpy as np
 from hafmat_jax import figures, io, schema
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import lights_from_meta
-from train import blend, data, evaluate, experiments
+from train import data
+from train.experiments import evaluate, table1
+from train.training import blend
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -98,7 +100,7 @@ def fit_blend(root: pathlib.Path) -> dict[str, tuple[float, ...]]:
 
 def measure(root: pathlib.Path, split: str) -> dict:
     """Every row of the report, plus the split's size and the fitted blend weights."""
-    rows = experiments.evaluate_priors(root, split, progress=True)
+    rows = table1.evaluate_priors(root, split, progress=True)
     weights = fit_blend(root)
     components = (*schema.HM_COMPONENTS, *schema.AFHR_COMPONENTS)
     dataset = data.Dataset(root, split, components=components, with_relit=True)

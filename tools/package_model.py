@@ -24,7 +24,9 @@ import numpy as np
 from hafmat_jax import guidance, packaged
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import lights_from_meta
-from train import checkpoint, data, evaluate, experiments
+from train import data
+from train.experiments import convergence, evaluate, table1
+from train.training import checkpoint
 
 GENERATOR_KEYS = ("name", "version", "seed", "subjects", "views", "test_fraction")
 """What the record keeps of a synthetic dataset's generator entry (not its per-subject draws)."""
@@ -72,7 +74,7 @@ def package(run, out, data_dir, split="test", progress=True) -> dict:
     found = checkpoint.latest_checkpoint(run)
     if found is None:
         raise InputError(f"{run}: no checkpoint found")
-    params, cfg, meta = experiments.load_model(run)
+    params, cfg, meta = checkpoint.load_model(run)
     data_meta = data.read_meta(data_dir)
     generator = {key: value for key, value in data_meta.get("generator", {}).items()
                  if key in GENERATOR_KEYS}  # fmt: skip
@@ -84,7 +86,7 @@ def package(run, out, data_dir, split="test", progress=True) -> dict:
         "trained": meta.get("time"),
         "settings": settings,
         "prior_blend": meta.get("prior_blend"),
-        "convergence": experiments.convergence(run),
+        "convergence": convergence.convergence(run),
         "data": {
             "folder": str(data_dir),
             "resolution": data_meta.get("resolution"),
@@ -97,16 +99,16 @@ def package(run, out, data_dir, split="test", progress=True) -> dict:
     started = time.perf_counter()
     half_params, half_cfg, _ = packaged.load_model(out)
     rows = {
-        "packaged (float16)": experiments.evaluate_model(
+        "packaged (float16)": table1.evaluate_model(
             half_params, half_cfg, data_dir, split, progress=progress
         ),
-        "checkpoint (float32)": experiments.evaluate_model(
+        "checkpoint (float32)": table1.evaluate_model(
             params, cfg, data_dir, split, progress=progress
         ),
     }
     if "pnor" in guidance.components_for(cfg):
         rows[BASELINE_ROW] = pnor_baseline(data_dir, split)
-    rows.update(experiments.evaluate_priors(data_dir, split, progress=progress, with_blend=True))
+    rows.update(table1.evaluate_priors(data_dir, split, progress=progress, with_blend=True))
     record["table1"] = {name: dict(row) for name, row in rows.items()}
     record["eval_s"] = time.perf_counter() - started
     packaged.save_model(out, host, cfg, record)  # the same params file, the record with scores

@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 
 from hafmat_jax import __version__
 from hafmat_jax.errors import InputError
-from train.config import PAPER_EPOCHS, SCHEDULES, TrainConfig
+from train.training.config import PAPER_EPOCHS, SCHEDULES, TrainConfig
 
 
 class _Parser(argparse.ArgumentParser):
@@ -122,8 +122,6 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
 def _synth(args: argparse.Namespace) -> int:
     from train import synth
 
-    if args.preview_count < 1:
-        raise InputError(f"--preview-count must be >= 1, got {args.preview_count}")
     out = synth.generate(
         args.out, subjects=args.subjects, views=args.views, resolution=args.resolution,
         seed=args.seed, test_fraction=args.test_fraction, overwrite=args.overwrite,
@@ -254,16 +252,18 @@ def _check_data_args(p: argparse.ArgumentParser) -> None:
 
 
 def _check_data(args: argparse.Namespace) -> int:
-    from train import datacheck
+    from train.console import Console
+    from train.data import check
 
-    quiet = (lambda line: None) if args.no_progress else None
-    checked, problems = datacheck.check_dataset(
-        args.data, progress=False if args.no_progress else None, every=args.every, report=quiet
+    console = Console()
+    checked, problems = check.check_dataset(
+        args.data, console=console, progress=not args.no_progress, every=args.every
     )
     for problem in problems:
-        print(f"error: {problem}", file=sys.stderr)
+        console.error(problem)
     if problems:
-        print(f"{args.data}: {len(problems)} problems ({checked} files decoded)", file=sys.stderr)
+        count = f"{len(problems)} problem{'s' * (len(problems) != 1)}"
+        console.say(f"{args.data}: {count} ({checked} files decoded)")
         return 2
     print(f"{args.data}: all {checked} files decode and check out")
     return 0
@@ -294,92 +294,30 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
         help="write DIR/per_sample.csv (every column, one row per view) and sheets of prediction, "
         "ground truth and error for the first --figures-count views",
     )  # fmt: skip
-    p.add_argument("--figures-count", type=int, default=4, metavar="N", help="views with a sheet")
+    p.add_argument(
+        "--figures-count", type=_NON_NEGATIVE, default=4, metavar="N", help="views with a sheet"
+    )
     _light_steps_arg(p, "with --refine: ")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _eval_record(args: argparse.Namespace, found, step) -> dict:
-    """What a Table 1 was computed from: data, split, its sample count, checkpoint and step."""
-    from train import data
-
-    with data.Dataset(args.data, args.split, validate=False) as dataset:
-        samples = len(dataset)
-    return {
-        "data": str(args.data), "split": args.split, "samples": samples,
-        "checkpoint": None if found is None else str(found), "step": step,
-        "refine_steps": args.refine, "light_steps": args.light_steps if args.refine else None,
-    }  # fmt: skip
-
-
-def _eval_title(record: dict) -> str:
-    """The table's header: e.g. `Table 1: data/syn, split test, 4 samples; RUN/... (step 200)`."""
-    what = f"{record['data']}, split {record['split']}, {record['samples']} samples"
-    if record["checkpoint"] is None:
-        return f"Table 1: {what}; dataset priors only"
-    return f"Table 1: {what}; checkpoint {record['checkpoint']} (step {record['step']})"
-
-
 def _eval(args: argparse.Namespace) -> int:
-    from train import checkpoint, evaluate, experiments
+    from train.experiments import evaluate, table1
+    from train.experiments.eval_figures import CSV_FILE
 
-    if args.batch < 1 or args.refine < 0:
-        raise InputError("--batch must be >= 1 and --refine >= 0")
-    if args.light_steps < 1:
-        raise InputError(f"--light-steps must be >= 1, got {args.light_steps}")
-    if args.checkpoint is None and not args.priors:
-        raise InputError("eval needs --checkpoint RUN, --priors, or both")
-    if args.refine and args.checkpoint is None:
-        raise InputError("--refine refines a model's predictions: it needs --checkpoint")
-    if args.figures is not None and (args.checkpoint is None or args.figures_count < 0):
-        raise InputError("--figures draws a model's predictions: it needs --checkpoint, and "
-                         "--figures-count must be >= 0")  # fmt: skip
-    refine_steps = (0, args.refine) if args.refine else (0,)
-    figure_writers = dict.fromkeys(refine_steps)  # checked before anything is evaluated
-    if args.figures is not None:
-        import pathlib
-
-        from train.eval_figures import CSV_FILE, EvalFigures
-
-        for steps in refine_steps:
-            folder = pathlib.Path(args.figures) / (f"refine_{steps}" if steps else "")
-            figure_writers[steps] = EvalFigures(folder, args.figures_count)
-    found, params, cfg, meta = None, None, None, {}
-    if args.checkpoint is not None:
-        # The checkpoint folder itself, so the record names the one scored.
-        found = checkpoint.latest_checkpoint(args.checkpoint)
-        params, cfg, meta = experiments.load_model(found or args.checkpoint)
-    record = _eval_record(args, found, meta.get("step"))
-    rows = {}
-    if args.priors:
-        rows.update(
-            experiments.evaluate_priors(
-                args.data,
-                args.split,
-                batch_size=max(args.batch, 8),
-                progress=not args.no_progress,
-                with_blend=args.split != "train",
-            )
-        )
-    if params is not None:
-        name = f"HAFMat {meta.get('preset') or cfg.name}" + (
-            f" ({meta['ablation']})" if meta.get("ablation") else ""
-        )
-        if cfg.prior_head != "paper":  # a deviation from the paper: said in every table
-            name += f", {cfg.prior_head} head"
-        for steps in refine_steps:
-            label = name if not steps else f"{name} + refine {steps}"
-            figures = figure_writers[steps]
-            rows[label] = experiments.evaluate_model(
-                params, cfg, args.data, args.split, batch_size=args.batch,
-                progress=not args.no_progress, refine_steps=steps, light_steps=args.light_steps,
-                figures=figures,
-            )  # fmt: skip
-            if figures is not None:
-                print(f"wrote {figures.out_dir / CSV_FILE} and {len(figures.kept)} sheets there")
-    print(evaluate.format_table(rows, _eval_title(record)))
+    table = table1.table1(
+        args.data, args.split, checkpoint_path=args.checkpoint, priors=args.priors,
+        batch_size=args.batch, refine_steps=args.refine, light_steps=args.light_steps,
+        figures_dir=args.figures, figures_count=args.figures_count,
+        progress=not args.no_progress,
+    )  # fmt: skip
+    for figures in table.figures:
+        print(f"wrote {figures.out_dir / CSV_FILE} and {len(figures.kept)} sheets there")
+    print(evaluate.format_table(table.rows, table.title))
     if args.json:
-        print("wrote " + ", ".join(evaluate.write_results(args.json, rows, meta=record)))
+        print(
+            "wrote " + ", ".join(evaluate.write_results(args.json, table.rows, meta=table.record))
+        )
     return 0
 
 
@@ -409,7 +347,7 @@ _ABLATE_STEPS = 1000
 
 
 def _ablate_args(p: argparse.ArgumentParser) -> None:
-    from train.experiments import SPREAD_ROWS, STUDY_ROWS
+    from train.experiments.study import SPREAD_ROWS, STUDY_ROWS
 
     _train_args(
         _TrainFlags(
@@ -458,11 +396,30 @@ def _command_line(command: str, args: argparse.Namespace) -> str:
     return shlex.join(words)
 
 
+def _parse_list(text: str, flag: str, kind=str) -> tuple:
+    """A comma-separated flag value as a tuple (`kind` converts each item).
+
+    Raises:
+        InputError: an empty or unconvertible item, naming the flag.
+    """
+    items = tuple(item.strip() for item in str(text).split(","))
+    if not all(items):
+        raise InputError(f"{flag}: empty item in {text!r}")
+    try:
+        return tuple(kind(item) for item in items)
+    except ValueError:
+        raise InputError(
+            f"{flag}: expected comma-separated {kind.__name__}s, got {text!r}"
+        ) from None
+
+
 def _ablate(args: argparse.Namespace) -> int:
     import shlex
 
-    from train import experiments
+    from train.console import Console
+    from train.experiments import study, workers
 
+    console = Console()
     options = {
         field.name: getattr(args, field.name)
         for field in dataclasses.fields(TrainConfig)
@@ -471,20 +428,20 @@ def _ablate(args: argparse.Namespace) -> int:
     steps = None if args.epochs is not None else args.steps
     # Bad flags fail here, before any worker process is started or this one is pinned.
     TrainConfig(data=args.data, out=args.out, steps=steps, preset=args.preset, **options)
+    seeds = _parse_list(args.seeds, "--seeds", int)
+    names = _parse_list(args.rows, "--rows")
+    spread_rows = _parse_list(args.seed_rows, "--seed-rows")
     worker_argv = shlex.split(_command_line("ablate", args))[1:]
-    workers = experiments.start_workers(args.workers, worker_argv, args.out)
+    started = workers.start_workers(args.workers, worker_argv, args.out, console)
     json_path = args.json or f"{args.out}/table2.json"
-    study = experiments.ablate(
-        args.data, args.out, steps=steps, preset=args.preset,
-        seeds=experiments.parse_list(args.seeds, "--seeds", int),
-        names=experiments.parse_list(args.rows, "--rows"),
-        spread_rows=experiments.parse_list(args.seed_rows, "--seed-rows"),
-        progress=not args.no_progress, command=_command_line("ablate", args),
-        json_path=json_path, **options,
+    result = study.ablate(
+        args.data, args.out, steps=steps, preset=args.preset, seeds=seeds, names=names,
+        spread_rows=spread_rows, progress=not args.no_progress,
+        command=_command_line("ablate", args), json_path=json_path, console=console, **options,
     )  # fmt: skip
-    experiments.join_workers(workers)
-    print(experiments.format_study(study))
-    print("wrote " + ", ".join(experiments.write_study(json_path, study)))
+    workers.join_workers(started, console)
+    print(study.format_study(result))
+    print("wrote " + ", ".join(study.write_study(json_path, result)))
     return 0
 
 
@@ -496,7 +453,7 @@ def _light_steps_arg(p: argparse.ArgumentParser, when: str) -> None:
     from hafmat_jax.lighting import DEFAULT_MAX_STEPS
 
     p.add_argument(
-        "--light-steps", type=int, default=DEFAULT_MAX_STEPS, metavar="N",
+        "--light-steps", type=_POSITIVE, default=DEFAULT_MAX_STEPS, metavar="N",
         help=f"{when}most solver steps of the light fit (raise it when the fit does not converge)",
     )  # fmt: skip
 
@@ -583,17 +540,15 @@ def _predict_photo(args: argparse.Namespace) -> int:
     import numpy as np
 
     from hafmat_jax import guidance, packaged, photo_guidance, predict
-    from train import experiments
+    from train.console import Console
+    from train.training import checkpoint as checkpoint_lib
 
-    if args.refine < 0:
-        raise InputError(f"--refine must be >= 0, got {args.refine}")
+    console = Console()
     if args.refine and not args.estimate_light:
         raise InputError("--refine needs --estimate-light (it refines under the estimated light)")
-    if args.light_steps < 1:
-        raise InputError(f"--light-steps must be >= 1, got {args.light_steps}")
     predict.check_output_folder(args.out, args.overwrite)  # refuse before the slow work
     checkpoint = args.checkpoint or packaged.DEFAULT_MODEL
-    params, cfg, meta = experiments.load_model(checkpoint)
+    params, cfg, meta = checkpoint_lib.load_model(checkpoint)
     print(f"model: {predict.model_note(cfg, checkpoint, default=args.checkpoint is None)}")
     resolution = args.resolution or cfg.resolution
     image, mask = predict.read_photo(args.image, args.mask)
@@ -611,21 +566,21 @@ def _predict_photo(args: argparse.Namespace) -> int:
         for line in made.notes:
             print(line)
         for line in made.warnings:
-            experiments.print_warning(line)
+            console.warn(line)
         record["guidance"] = {"source": "auto", **made.record}
     else:
         folder = None if args.guidance == "none" else args.guidance
         if mask is None and folder is not None:
             mask = predict.guidance_mask(folder, image.shape[:2], model_size)
         if mask is None:
-            experiments.print_warning(
+            console.warn(
                 f"{args.image}: no --mask and no alpha channel; the whole frame is the person"
             )
             mask = np.ones((*image.shape[:2], 1), np.float32)
         guidance_maps = predict.load_guidance(folder, cfg, image.shape[:2], model_size)
         record["guidance"] = {"source": str(args.guidance), "components": sorted(guidance_maps)}
     if predict.dino_is_random(cfg, meta):  # said once the inputs are known to be good
-        experiments.print_warning(predict.DINO_RANDOM_AT_INFERENCE)
+        console.warn(predict.DINO_RANDOM_AT_INFERENCE)
     maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, resolution)
     # Guidance is written beside the maps at the model's size (what the model saw).
     guidance_maps = {
@@ -662,7 +617,7 @@ def _predict_photo(args: argparse.Namespace) -> int:
     if light_fit is not None:
         report = predict.light_report(light_fit)
         if not report["success"]:
-            experiments.print_warning(_light_fit_warning(light_fit.estimate, args.light_steps))
+            console.warn(_light_fit_warning(light_fit.estimate, args.light_steps))
         print(f"self-consistency PSNR (re-render vs photo): {report['psnr']:.2f} dB")
         if report["psnr_refined"] is not None:
             print(
@@ -695,7 +650,7 @@ def _relight_args(p: argparse.ArgumentParser) -> None:
 def _relight(args: argparse.Namespace) -> int:
     import os
 
-    from train import devices
+    from train.training import devices
 
     # One CPU device per core before JAX starts: relight.render_frames splits its tiles between
     # them (one XLA program runs on one core at a time).
@@ -703,8 +658,6 @@ def _relight(args: argparse.Namespace) -> int:
     from hafmat_jax import predict
     from hafmat_jax.relight import relight_files
 
-    if args.turntable < 0 or args.samples < 1:
-        raise InputError("--turntable must be >= 0 and --samples >= 1")
     if args.turntable and args.point:
         raise InputError("--turntable turns an --envmap; it has no meaning with --point")
     if not 0 < args.exposure < float("inf"):
@@ -733,9 +686,57 @@ def _plot_args(p: argparse.ArgumentParser) -> None:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from train import plot
+    from train.experiments import plot
 
     print(f"wrote {plot.plot_run(args.run_dir, args.out)}")
+    return 0
+
+
+def _fig5_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, help="run folder (its latest checkpoint)")
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--out", required=True, help="folder for fig5.png and fig5.json")
+    p.add_argument("--views", type=_POSITIVE, default=4, help="test views in the figure")
+    p.add_argument("--split", default="test", help="dataset split")
+
+
+def _fig5(args: argparse.Namespace) -> int:
+    from train.experiments import fig5
+
+    result = fig5.run(args.checkpoint, args.data, args.out, views=args.views, split=args.split)
+    for claim in result["claims"]:
+        print(f"{claim['claim']}: per-component {claim['agrees']}, raw w_g {claim['raw_agrees']}")
+    print(f"wrote {args.out}/fig5.png, {args.out}/fig5.json")
+    return 0
+
+
+def _results_args(p: argparse.ArgumentParser) -> None:
+    from train.experiments.results import STUDIES
+
+    p.add_argument("--results", default="docs/results", help="folder of the study JSON")
+    p.add_argument("--out", default="docs/results.md", help="the Markdown page to write")
+    p.add_argument(
+        "--curves", action="append", default=None, metavar="STUDY=DIR",
+        help="first collect every row's held-out PSNR series of study STUDY "
+        f"({', '.join(STUDIES)}) from its folder DIR into RESULTS/STUDY/curves.json and draw "
+        "RESULTS/STUDY/curves.png",
+    )  # fmt: skip
+
+
+def _results(args: argparse.Namespace) -> int:
+    from train.experiments import results
+
+    studies = []
+    for given in args.curves or ():  # every value is checked before anything is written
+        name, _, study_dir = given.partition("=")
+        if name not in results.STUDIES or not study_dir:
+            raise InputError(
+                f"--curves {given}: expected STUDY=DIR, STUDY one of {', '.join(results.STUDIES)}"
+            )
+        studies.append((name, study_dir))
+    for name, study_dir in studies:
+        print("wrote " + ", ".join(results.write_curves(args.results, name, study_dir)))
+    print(f"wrote {results.write_page(args.results, args.out)}")
     return 0
 
 
@@ -765,19 +766,16 @@ def _write_viewer_page(materials, out, photo=None, samples=None):
     """`hafmat view`'s page for a folder of maps (a dataset view's environments, else those synth
     writes); returns the path written and the note on the page's size, or None."""
     import pathlib
-    import tempfile
 
     from hafmat_jax import io, viewer
     from train import synth
 
     root = viewer.dataset_root(materials)
-    with tempfile.TemporaryDirectory() as tmp:
-        if root is None:  # not a dataset view: the relighting environments as synth writes them
-            root, meta = pathlib.Path(tmp), {"envmaps": synth.write_envmaps(pathlib.Path(tmp))}
-        else:
-            meta = None
-        environments = viewer.load_environments(root, meta, samples=samples)
-        written = viewer.write_viewer(materials, out, photo=photo, environments=environments)
+    if root is None:  # not a dataset view
+        environments = synth.relighting_environments(samples)
+    else:
+        environments = viewer.load_environments(root, samples=samples)
+    written = viewer.write_viewer(materials, out, photo=photo, environments=environments)
     header = io.read_header(pathlib.Path(materials) / "normal.png")
     height, width = header.height, header.width
     shown = viewer.page_size(height, width)
@@ -793,8 +791,6 @@ def _write_viewer_page(materials, out, photo=None, samples=None):
 def _view(args: argparse.Namespace) -> int:
     import pathlib
 
-    if args.samples is not None and args.samples < 1:
-        raise InputError(f"--samples must be >= 1, got {args.samples}")
     if not pathlib.Path(args.materials).is_dir():
         raise InputError(f"{args.materials}: no such folder of material maps")
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.materials) / "viewer.html"
@@ -814,7 +810,7 @@ def _convert_dinov2(args: argparse.Namespace) -> int:
 
 
 def _convert_vgg(args: argparse.Namespace) -> int:
-    from train import vgg
+    from train.training import vgg
 
     vgg.convert_file(args.input, args.output)
     print(f"wrote {args.output}")
@@ -829,6 +825,8 @@ COMMANDS: list[Command] = [
     ("eval", _eval_args, _eval),
     ("ablate", _ablate_args, _ablate),
     ("plot", _plot_args, _plot),
+    ("fig5", _fig5_args, _fig5),
+    ("results", _results_args, _results),
     ("predict", _predict_args, _predict),
     ("relight", _relight_args, _relight),
     ("view", _view_args, _view),
@@ -858,6 +856,8 @@ HELP = {
     "eval": "print Table 1 (masked PSNR of maps and relit images) of a checkpoint",
     "ablate": "train Full and the Table 2 ablations (resumable), print Table 2",
     "plot": "draw a run's training curves (loss terms, held-out PSNR) from RUN/metrics.jsonl",
+    "fig5": "Fig. 5: a checkpoint's MAFFM fusion weights and the per-component reading",
+    "results": "write docs/results.md from the committed study JSON (docs/results/)",
     "predict": "estimate the five material maps of a photo",
     "relight": "render material maps under an environment map or the point light",
     "view": "write an interactive relighting viewer (one offline HTML file)",
@@ -889,6 +889,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     (`hafmat_jax.interrupts`, `train.loop`).
     """
     from hafmat_jax import interrupts
+    from train.console import Console
 
     argv = list(sys.argv[1:] if argv is None else argv)
     selected = next((a for a in argv if not a.startswith("-")), None)
@@ -902,14 +903,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         return int(args.run(args) or 0)
     except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
+        Console().error(str(e))
         return 2
     except (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as e:
         # A path the user gave that the OS refused: still bad input, still one line.
-        print(f"error: {e.filename}: {e.strerror}", file=sys.stderr)
+        Console().error(f"{e.filename}: {e.strerror}")
         return 2
     except KeyboardInterrupt:  # only where the watcher could not be installed (not the main thread)
-        print("error: interrupted", file=sys.stderr)
+        Console().error("interrupted")
         return 130
     finally:
         interrupts.set_command(None)

@@ -11,17 +11,19 @@
 
 from __future__ import annotations
 
+import functools
 import pathlib
-import sys
 
 import numpy as np
 
 from hafmat_jax import figures, io, predict
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import environment_frames, render_frames, srgb_frames
-from train import checkpoint, evaluate, experiments, synth
-from train.config import TrainConfig
-from train.experiments import print_warning
+from train import synth
+from train.console import Console
+from train.experiments import evaluate, table1
+from train.training import checkpoint, loop
+from train.training.config import TrainConfig
 
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
 #: The two HDRIs the astronaut is relit under.
@@ -55,33 +57,35 @@ def demo(
     )  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, pathlib.Path] = {}
+    console = Console()
+    timed = functools.partial(console.timed, tag="demo")
 
-    with experiments.timed(f"synthesising {subjects} subjects x {views} views -> {data_dir}"):
+    with timed(f"synthesising {subjects} subjects x {views} views -> {data_dir}"):
         synth.generate(
             data_dir, subjects=subjects, views=views, resolution=resolution, seed=seed,
-            overwrite=True, progress=progress,
+            overwrite=True, progress=progress, console=console,
         )  # fmt: skip
         written["data_preview"] = synth.preview_sheet(data_dir, out / "data_preview.png", count=4)
-        print(f"[demo] wrote {written['data_preview']}", file=sys.stderr)
+        console.say(f"[demo] wrote {written['data_preview']}")
 
     label = evaluate.model_label(config.preset, config.ablation)
-    with experiments.timed(f"training {label} for {steps} steps -> {run_dir}"):
-        experiments.train_or_raise(config)
-    params, cfg, _ = experiments.load_model(run_dir)
+    with timed(f"training {label} for {steps} steps -> {run_dir}"):
+        loop.train_or_raise(config, console)
+    params, cfg, _ = checkpoint.load_model(run_dir)
 
-    with experiments.timed("evaluating on the test split (Table 1)"):
-        row = experiments.evaluate_model(params, cfg, data_dir, progress=progress)
+    with timed("evaluating on the test split (Table 1)"):
+        row = table1.evaluate_model(params, cfg, data_dir, progress=progress, console=console)
         table = evaluate.format_table({label: row}, f"Table 1: {split_title(data_dir)}")
         print(table)
         written["table1"] = out / "table1.json"
         evaluate.write_results(written["table1"], {label: row})
 
-    with experiments.timed("predicting the materials of the astronaut photo"):
+    with timed("predicting the materials of the astronaut photo"):
         from skimage import data as skimage_data
 
         photo_path = out / "astronaut.png"
         io.write_png(photo_path, skimage_data.astronaut() / 255.0)
-        image, mask = predict.photo_and_mask(photo_path, warn=print_warning)
+        image, mask = predict.photo_and_mask(photo_path, warn=console.warn)
         layout = predict.plan_layout(*image.shape[:2], resolution)
         maps = predict.predict_photo(params, cfg, image, mask, resolution=resolution)
         image, mask = predict.at_size(image, mask, predict.model_size(layout))
@@ -89,9 +93,9 @@ def demo(
             out / "astronaut", image, mask, maps, overwrite=True, layout=layout
         )
         written["astronaut"] = out / "astronaut"
-        print(f"[demo] {predict.size_note(layout, maps['normal'].shape[:2])}", file=sys.stderr)
+        console.say(f"[demo] {predict.size_note(layout, maps['normal'].shape[:2])}")
 
-    with experiments.timed("relighting the astronaut under two vendored HDRIs"):
+    with timed("relighting the astronaut under two vendored HDRIs"):
         relit = {}
         materials = predict.materials_of(maps)
         for relative in RELIGHT_HDRIS:
@@ -103,7 +107,7 @@ def demo(
             written[f"relit_{name}"] = out / f"astronaut_relit_{name}.png"
             io.write_png(written[f"relit_{name}"], relit[name])
 
-    with experiments.timed("writing an interactive viewer of the astronaut's materials"):
+    with timed("writing an interactive viewer of the astronaut's materials"):
         from hafmat_jax import viewer
 
         environments = viewer.load_environments(data_dir)
@@ -114,7 +118,7 @@ def demo(
     written["figure"] = out / "demo.png"
     io.write_png(written["figure"], demo_figure(image, maps, relit, out / "data_preview.png", mask))
     for name, path in written.items():
-        print(f"[demo] {name}: {path}", file=sys.stderr)
+        console.say(f"[demo] {name}: {path}")
     return written
 
 

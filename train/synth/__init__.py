@@ -27,7 +27,7 @@ DensePose drawing (`hafmat_jax.body_guidance`) live in `hafmat_jax`, which a pho
     synth.preview_sheet("data/synth", "sheet.png", count=4, split="train")
 """
 
-from train.synth.envmaps import ENV_SAMPLES, photo_hdris, write_envmaps
+from train.synth.envmaps import ENV_SAMPLES, photo_hdris, relighting_environments, write_envmaps
 from train.synth.generator import (
     TEST_FRACTION,
     check_arguments,
@@ -56,6 +56,7 @@ __all__ = [
     "photo_hdris",
     "presets_for",
     "preview_sheet",
+    "relighting_environments",
     "render_view",
     "sample_subject",
     "split_subjects",

@@ -171,3 +171,20 @@ def background(env: np.ndarray, exposure: float, yaw: float, size: int) -> np.nd
     top = env[r0, c0] * (1 - fc) + env[r0, c1] * fc
     bottom = env[r1, c0] * (1 - fc) + env[r1, c1] * fc
     return (top * (1 - fr) + bottom * fr) * exposure
+
+
+def relighting_environments(samples: int | None = None) -> dict:
+    """The viewer's environments (`hafmat_jax.viewer.load_environments`) of the five relighting
+    maps a dataset's envmaps/ holds, for maps that come with no dataset (`hafmat view` of a
+    prediction).
+
+    Args:
+        samples: lights per environment (None: each entry's own count).
+    """
+    import tempfile
+
+    from hafmat_jax import viewer
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = pathlib.Path(tmp)
+        return viewer.load_environments(root, {"envmaps": write_envmaps(root)}, samples=samples)

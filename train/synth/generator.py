@@ -15,7 +15,6 @@ import concurrent.futures
 import dataclasses
 import numbers
 import pathlib
-import sys
 from dataclasses import asdict
 
 import numpy as np
@@ -24,6 +23,7 @@ import bsdf
 from hafmat_jax import config, relight
 from hafmat_jax.errors import InputError
 from hafmat_jax.schema import DATASET_FORMAT, SPLITS
+from train.console import Console
 from train.synth import envmaps, view, writer
 from train.synth.subjects import sample_subject
 
@@ -102,6 +102,7 @@ def generate(
     test_fraction: float = TEST_FRACTION,
     overwrite: bool = False,
     progress: bool = True,
+    console: Console | None = None,
 ) -> pathlib.Path:
     """Write a whole synthetic dataset in the layout of docs/data.md#dataset-layout.
 
@@ -119,7 +120,8 @@ def generate(
             subject when there are two or more, none when there is one.
         overwrite: replace a hafmat dataset already in `out_dir` (other non-empty folders are
             always refused). The old dataset stays whole until the new one is complete.
-        progress: show a tqdm progress bar and the split line on stderr.
+        progress: show a progress bar (plain lines into a log) and the split line on stderr.
+        console: where they go.
 
     Returns:
         out_dir as a pathlib.Path.
@@ -134,7 +136,16 @@ def generate(
     created = not out_dir.exists()
     staging = writer.start(out_dir)
     try:
-        _write_dataset(staging, subjects, views, resolution, seed, test_fraction, progress)
+        _write_dataset(
+            staging,
+            subjects,
+            views,
+            resolution,
+            seed,
+            test_fraction,
+            progress,
+            console or Console(),
+        )
         writer.finish(out_dir, staging)
     except BaseException:
         writer.abandon(out_dir, staging, created)
@@ -142,7 +153,8 @@ def generate(
     return out_dir
 
 
-def _write_dataset(root, subject_count, views, resolution, seed, test_fraction, progress) -> None:
+def _write_dataset(root, subject_count, views, resolution, seed, test_fraction, progress,
+                   console: Console) -> None:  # fmt: skip
     """Everything of `generate` after the checks, written under `root` (meta.json last)."""
     point = bsdf.eval_point_light()
     meta = {
@@ -161,13 +173,9 @@ def _write_dataset(root, subject_count, views, resolution, seed, test_fraction, 
     for split in SPLITS:
         (root / split).mkdir(exist_ok=True)
 
-    from tqdm import tqdm
-
     if progress:
-        print(describe_split(meta["splits"]), file=sys.stderr)
-    bar = tqdm(
-        total=subject_count * views, unit="sample", disable=not progress, desc="hafmat synth"
-    )
+        console.say(describe_split(meta["splits"]))
+    bar = console.progress(subject_count * views, "hafmat synth", "sample", progress)
     subject_info = {}
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
         pending = []

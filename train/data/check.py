@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import concurrent.futures
 import os
-import sys
-from collections.abc import Callable
 from pathlib import Path
 
 from hafmat_jax import io, schema
 from hafmat_jax.errors import InputError
 from train import data
+from train.console import Console
 
 #: Without a terminal, one progress line per this many files.
 PROGRESS_EVERY = 500
@@ -83,31 +82,27 @@ def _files_to_check(root: Path, meta: dict, problems: list[str]) -> list[tuple[s
 def check_dataset(
     root,
     *,
-    progress: bool | None = None,
+    console: Console | None = None,
+    progress: bool = True,
     every: int = PROGRESS_EVERY,
     workers: int | None = None,
-    report: Callable[[str], None] | None = None,
 ) -> tuple[int, list[str]]:
     """Decode every file of a dataset; return how many were checked and every problem found.
 
     Args:
         root: the dataset folder (layout of docs/data.md#dataset-layout).
-        progress: a tqdm bar (None: only when stderr is a terminal); without one, a plain line
-            every `every` files goes to `report`.
+        console: where progress goes (a bar on a terminal, else a plain line every `every` files).
+        progress: report progress at all.
         every: files between plain progress lines.
         workers: decoding threads (default: min(8, CPU count)).
-        report: where plain progress lines go (default: stderr).
 
     Returns:
         (files checked, problems): each problem one line naming the file; empty when clean.
     """
-    from tqdm import tqdm
-
+    console = console or Console()
     root = Path(root)
-    if report is None:
-        report = lambda line: print(line, file=sys.stderr)  # noqa: E731
     try:
-        meta = data.read_meta(root)
+        meta = data.read_meta(root, console)
     except InputError as e:
         return 0, [str(e)]
     problems: list[str] = []
@@ -117,19 +112,13 @@ def check_dataset(
             problems.append(problem)
     files = _files_to_check(root, meta, problems)
     resolution = meta["resolution"]
-    if progress is None:
-        progress = sys.stderr.isatty()
-    bar = tqdm(total=len(files), unit="file", disable=not progress, dynamic_ncols=True)
     workers = workers or min(8, os.cpu_count() or 1)
-    try:
-        with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-            results = pool.map(lambda item: _check_file(*item, resolution), files)
-            for done, problem in enumerate(results, 1):
-                if problem:
-                    problems.append(problem)
-                bar.update(1)
-                if not progress and (done % every == 0 or done == len(files)):
-                    report(f"checked {done}/{len(files)} files, {len(problems)} problems")
-    finally:
-        bar.close()
+    with (
+        console.progress(len(files), "check-data", "file", progress, every=every) as bar,
+        concurrent.futures.ThreadPoolExecutor(workers) as pool,
+    ):
+        for problem in pool.map(lambda item: _check_file(*item, resolution), files):
+            if problem:
+                problems.append(problem)
+            bar.update(1, problems=len(problems))
     return len(files), problems

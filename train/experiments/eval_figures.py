@@ -24,7 +24,7 @@ import numpy as np
 from hafmat_jax import figures, io, schema
 from hafmat_jax.errors import InputError
 from hafmat_jax.weights import atomic_write
-from train import evaluate
+from train.experiments import evaluate
 
 CSV_FILE = "per_sample.csv"
 #: The error row is drawn over this fraction of each map's display range (1 for colour images).

@@ -16,6 +16,7 @@ import numpy as np
 from hafmat_jax import prior_head, schema
 from hafmat_jax.metrics import masked_psnr
 from train import data
+from train.console import Console
 
 GRID_STEPS = 20
 """The weight grid: 0, 1/20, ..., 1."""
@@ -103,16 +104,17 @@ def fit_weights(views: Sequence[Mapping[str, np.ndarray]], sources: Mapping[str,
     return fitted
 
 
-def load_views(root, split: str, components: Sequence[str]) -> list[dict[str, np.ndarray]]:
+def load_views(root, split: str, components: Sequence[str],
+               console: Console | None = None) -> list[dict[str, np.ndarray]]:  # fmt: skip
     """Every view of a split with its GT maps, mask and the given components (float arrays)."""
-    with data.Dataset(root, split, components=tuple(components)) as dataset:
+    with data.Dataset(root, split, components=tuple(components), console=console) as dataset:
         return [
             {k: np.asarray(v) for k, v in dataset.load(i).items() if isinstance(v, np.ndarray)}
             for i in range(len(dataset))
         ]
 
 
-def fit_for_config(root, cfg, split: str = "train") -> dict:
+def fit_for_config(root, cfg, split: str = "train", console: Console | None = None) -> dict:
     """The residual head's blend for a model config, fitted on a dataset split.
 
     Returns:
@@ -123,7 +125,7 @@ def fit_for_config(root, cfg, split: str = "train") -> dict:
     if not sources:
         return {}
     components = sorted({c for found in sources.values() for c in found})
-    views = load_views(root, split, components)
+    views = load_views(root, split, components, console)
     weights = fit_weights(views, sources)
     scale = {name: correction_scale(views, name, sources[name], weights[name]) for name in sources}
     return {"weights": weights, "scale": scale}

@@ -1,5 +1,5 @@
-"""Checkpoints of a run folder (docs/training.md#run-folder): save, find the latest, read, load,
-prune.
+"""Checkpoints of a run folder (docs/training.md#run-folder): what a checkpoint records, save,
+find the latest, read, verify, load (also as a model: `load_model`), prune.
 
 ``RUN/checkpoints/step_NNNNNNNN/`` holds ``params.safetensors`` (the full model params, DinoV2
 included, paths joined by "/"), ``opt_state.safetensors`` and ``meta.json`` (config, step, data
@@ -16,17 +16,21 @@ removing the temporary folder, so the previous checkpoint stays ``latest`` and l
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import hashlib
 import json
 import os
 import pathlib
 import shutil
-import sys
-from collections.abc import Callable
-from typing import Any
+import time
+from typing import TYPE_CHECKING, Any
 
 from hafmat_jax.errors import InputError
+from train.console import Console
+
+if TYPE_CHECKING:
+    from train.training.session import Session
 
 # hafmat_jax.weights (and so jax) is imported where it is used, so `import train` stays fast.
 
@@ -264,15 +268,15 @@ def checkpoints_newest_first(run_dir) -> list[pathlib.Path]:
     return sorted((p for p in root.glob("step_*") if p.is_dir()), reverse=True)
 
 
-def resume_checkpoint(run_dir, warn: Callable[[str], None] | None = None) -> pathlib.Path | None:
+def resume_checkpoint(run_dir, console: Console | None = None) -> pathlib.Path | None:
     """The newest intact checkpoint of a run, for ``--resume``.
 
     The checkpoint `latest` names is tried first, then the others newest first; each damaged one
-    is reported through `warn` (one line naming the file) and skipped.
+    is reported (one `warning:` line naming the file) and skipped.
 
     Args:
         run_dir: the run folder.
-        warn: called with one line per damaged checkpoint (default: print to stderr).
+        console: where the damaged checkpoints are reported.
 
     Returns:
         The checkpoint folder, or None when the run has no checkpoints at all.
@@ -280,8 +284,7 @@ def resume_checkpoint(run_dir, warn: Callable[[str], None] | None = None) -> pat
     Raises:
         DamagedCheckpointError: there are checkpoints, but none is intact.
     """
-    if warn is None:
-        warn = lambda line: print(f"warning: {line}", file=sys.stderr)  # noqa: E731
+    console = console or Console()
     root = pathlib.Path(run_dir) / CHECKPOINTS
     candidates = checkpoints_newest_first(run_dir)
     named = _named_by_latest(root)
@@ -295,7 +298,7 @@ def resume_checkpoint(run_dir, warn: Callable[[str], None] | None = None) -> pat
             verify_checkpoint(folder)
         except DamagedCheckpointError as e:
             damaged.append(e)
-            warn(f"skipping damaged checkpoint {folder.name}: {e}")
+            console.warn(f"skipping damaged checkpoint {folder.name}: {e}")
             continue
         return folder
     raise DamagedCheckpointError(
@@ -310,6 +313,14 @@ def set_latest(run_dir, folder) -> None:
 
     pointer = pathlib.Path(run_dir) / CHECKPOINTS / LATEST
     weights.atomic_write(pointer, pathlib.Path(folder).name + "\n")
+
+
+def repair_latest(run_dir, folder) -> None:
+    """Point RUN/checkpoints/latest at `folder` unless it does already (a resume that fell back
+    past a damaged checkpoint makes the intact one the latest again)."""
+    latest = pathlib.Path(run_dir) / CHECKPOINTS / LATEST
+    if not latest.is_file() or latest.read_text().strip() != pathlib.Path(folder).name:
+        set_latest(run_dir, folder)
 
 
 def load_checkpoint(checkpoint, params_like, opt_state_like=None) -> tuple[Any, Any, dict]:
@@ -349,3 +360,105 @@ def prune_checkpoints(run_dir, keep: int) -> None:
             shutil.rmtree(folder, ignore_errors=True)
     for stale in root.glob(".tmp-step_*"):  # left by an interrupted save
         shutil.rmtree(stale, ignore_errors=True)
+
+
+def load_model(path) -> tuple[dict, Any, dict]:
+    """Params, ModelConfig and metadata of a run folder's latest checkpoint, a checkpoint folder or
+    a packaged model folder (`hafmat_jax.packaged`; its metadata is model.json's record).
+
+    Raises:
+      InputError: no checkpoint or model there, or its files do not match its config.
+    """
+    import jax
+
+    from hafmat_jax import config as config_lib
+    from hafmat_jax import model, packaged
+
+    if packaged.is_model_folder(path):
+        return packaged.load_model(path)
+    found = latest_checkpoint(path)
+    if found is None:
+        raise InputError(
+            f"--checkpoint {path}: no checkpoint found (expected RUN/checkpoints/ or a packaged "
+            f"model's {packaged.MODEL_FILE})"
+        )
+    cfg = config_lib.from_dict(read_meta(found)["config"])
+    template = jax.eval_shape(lambda key: model.init_params(key, cfg), jax.random.key(0))
+    params, _, meta = load_checkpoint(found, template)
+    return params, cfg, meta
+
+
+# --- what a checkpoint records (meta.json) --------------------------------------------------------
+
+
+def checkpoint_meta(session: Session, step: int) -> dict:
+    """The meta.json of the checkpoint after `step` steps (docs/training.md#run-folder)."""
+    import jax
+
+    config = session.config
+    rng = session.state.rng
+    optional_path = lambda path: None if path is None else str(path)  # noqa: E731
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "step": step,
+        "seed": config.seed,
+        "preset": config.preset,
+        "ablation": config.ablation,
+        "config": config_record(session.model_config),
+        "loss": dataclasses.asdict(session.step_config.loss),
+        "optimizer": {
+            "name": "adamw",
+            "learning_rate": session.step_config.learning_rate,
+            "weight_decay": session.step_config.weight_decay,
+            **schedule_record(session.step_config),
+            "total_steps": session.total_steps,
+        },
+        "prior_blend": prior_blend_record(session.state.frozen, session.model_config),
+        "data": {
+            "epoch": step // session.steps_per_epoch,
+            "position": step % session.steps_per_epoch,
+            "steps_per_epoch": session.steps_per_epoch,
+            "global_batch": session.global_batch,
+            "samples_seen": step * session.global_batch,
+        },
+        "rng": [int(v) for v in to_host(rng).reshape(-1)],
+        "rng_impl": str(jax.random.key_impl(rng)),
+        "dino": optional_path(config.dino),
+        "init": optional_path(config.init),
+        "vgg": optional_path(config.vgg),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def config_record(cfg) -> dict:
+    """A ModelConfig as meta.json holds it (plain JSON values)."""
+    from hafmat_jax import config as config_lib
+
+    return json.loads(json.dumps(config_lib.to_dict(cfg)))
+
+
+def schedule_record(step_config) -> dict:
+    """The schedule's name and warm-up (what a resumed run must share)."""
+    return {"schedule": step_config.schedule, "warmup": step_config.warmup}
+
+
+def schedule_record_of_meta(meta: dict) -> dict:
+    """`schedule_record` of a checkpoint (runs from before schedules: constant, no warm-up)."""
+    optimizer = meta.get("optimizer", {})
+    return {"schedule": optimizer.get("schedule", "constant"), "warmup": optimizer.get("warmup", 0)}
+
+
+def prior_blend_record(params: dict, cfg) -> dict | None:
+    """meta.json's record of the blend: {map: {component: weight, ..., "scale": s}}, or None."""
+    from hafmat_jax import prior_head
+
+    blend = params.get(prior_head.BLEND_KEY)
+    if not blend:
+        return None
+    sources = prior_head.blend_sources(cfg)
+    record = {}
+    for name, values in blend["weights"].items():
+        weights = to_host(values)
+        record[name] = {c: round(float(w), 6) for c, w in zip(sources[name], weights, strict=True)}
+        record[name]["scale"] = round(float(to_host(blend["scale"][name])), 6)
+    return record

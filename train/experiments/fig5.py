@@ -8,16 +8,14 @@ on the guidance encoder's input: the component's input channels of its first con
 to zero, which equals feeding zeros for that component to the guidance branch only (the photo
 still reaches the feature encoder). The paper's two claims are checked against both readings.
 
-Command: ``python -m train.fig5 --checkpoint RUN --data DIR --out docs/results [--views 4]`` writes
+Command: ``hafmat fig5 --checkpoint RUN --data DIR --out docs/results [--views 4]`` writes
 OUT/fig5.png and OUT/fig5.json.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
-import sys
 
 import jax
 import numpy as np
@@ -216,7 +214,7 @@ def run(checkpoint_path, data_dir, out_dir, *, views: int = 4, split: str = "tes
     """
     from hafmat_jax import io
     from train import data
-    from train.experiments import load_model
+    from train.training.checkpoint import load_model
 
     if views < 1:
         raise InputError(f"--views must be >= 1, got {views}")
@@ -244,28 +242,3 @@ def run(checkpoint_path, data_dir, out_dir, *, views: int = 4, split: str = "tes
     )
     atomic_write(out / "fig5.json", json.dumps(result, indent=2) + "\n")
     return result
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m train.fig5", description=__doc__.split("\n")[0]
-    )
-    parser.add_argument("--checkpoint", required=True, help="run folder (its latest checkpoint)")
-    parser.add_argument("--data", required=True, help="dataset folder")
-    parser.add_argument("--out", required=True, help="folder for fig5.png and fig5.json")
-    parser.add_argument("--views", type=int, default=4, help="test views in the figure")
-    parser.add_argument("--split", default="test", help="dataset split")
-    args = parser.parse_args(argv)
-    try:
-        result = run(args.checkpoint, args.data, args.out, views=args.views, split=args.split)
-    except InputError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    for claim in result["claims"]:
-        print(f"{claim['claim']}: per-component {claim['agrees']}, raw w_g {claim['raw_agrees']}")
-    print(f"wrote {args.out}/fig5.png, {args.out}/fig5.json")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

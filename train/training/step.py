@@ -24,7 +24,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from hafmat_jax import model, prior_head
-from train import losses
+from train.training import losses
 
 FROZEN_MODEL_KEYS: tuple[str, ...] = ("dino", prior_head.BLEND_KEY)
 """Top-level model params that are never trained: the DinoV2 backbone and the residual head's

@@ -25,7 +25,7 @@ from jax import lax
 import bsdf
 from bsdf import vec
 from hafmat_jax.schema import MAP_NAMES
-from train import vgg
+from train.training import vgg
 
 DEFAULT_VGG_LIGHTS = 4
 """Rig lights the VGG term renders per step unless LossConfig says otherwise (at most M)."""

@@ -17,9 +17,10 @@ Validation happens in two stages so that thousands of samples open quickly:
 
 A problem is an `InputError` naming the file and the problem (on load a `BadSampleError`, which
 also names the sample and keeps ``file`` and ``sample``), unless ``skip_bad=True``: then the
-sample is logged once (``logging.warning``) and skipped. A sample found bad on construction leaves
-the dataset; one found bad while batching is replaced by the next loadable sample in dataset order
-(deterministic, so every process and every resumed run builds the same batches).
+sample is reported once (a `warning:` line on the `train.console.Console` given) and skipped.
+A sample found bad on construction leaves the dataset; one found bad while batching is replaced
+by the next loadable sample in dataset order (deterministic, so every process and every resumed
+run builds the same batches).
 
 Batching and multi-host sharding: ``batch_size`` is the per-process batch. With ``shard=(i, c)``
 (default ``(jax.process_index(), jax.process_count())``) the global batch is ``batch_size * c``
@@ -27,7 +28,7 @@ samples, the ``position``-th global batch of an epoch is the slice
 ``order[position * batch_size * c : (position + 1) * batch_size * c]`` of the epoch's permutation,
 and process ``i`` takes its ``i``-th contiguous sub-slice of ``batch_size`` samples. The epoch
 permutation depends only on ``(seed, epoch)``, so every process agrees on it. Batches are decoded
-ahead in background threads by `train.prefetch.Prefetcher`.
+ahead in background threads by `train.data.prefetch.Prefetcher`.
 
 File names, map names and channel counts come from `hafmat_jax.schema`.
 """
@@ -36,7 +37,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import json
-import logging
 import math
 import os
 import threading
@@ -48,9 +48,8 @@ import numpy as np
 
 from hafmat_jax import guidance, io, schema
 from hafmat_jax.errors import InputError
-from train.prefetch import Prefetcher
-
-log = logging.getLogger(__name__)
+from train.console import Console
+from train.data.prefetch import Prefetcher
 
 # Every sample has the photo, the mask and the five maps; the relit images only when asked for.
 _BASE_FILES = (schema.IMAGE, schema.MASK, *schema.MAP_NAMES)
@@ -140,10 +139,7 @@ def generator_note(meta: dict) -> str | None:
     )
 
 
-_NOTED: set[str] = set()
-
-
-def read_meta(root: str | os.PathLike) -> dict[str, Any]:
+def read_meta(root: str | os.PathLike, console: Console | None = None) -> dict[str, Any]:
     """Read and validate ``ROOT/meta.json`` (docs/data.md#dataset-layout); extra keys are allowed.
 
     Checks: valid JSON object; ``format`` is "hafmat-dataset/1"; ``resolution`` a positive integer;
@@ -152,8 +148,11 @@ def read_meta(root: str | os.PathLike) -> dict[str, Any]:
     ``point_light`` (if given) has 3-vectors ``position`` and ``intensity``; ``splits`` maps split
     names to lists of distinct subject names.
 
+    A dataset older than the calibrated generator is said so, once per dataset and console.
+
     Args:
         root: the dataset folder.
+        console: where that note goes.
 
     Returns:
         The parsed meta.json.
@@ -176,9 +175,8 @@ def read_meta(root: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(meta, dict):
         raise InputError(f"{meta_path}: must hold a JSON object, got {type(meta).__name__}")
     note = generator_note(meta)
-    if note and str(root.resolve()) not in _NOTED:  # once per dataset and process
-        _NOTED.add(str(root.resolve()))
-        log.warning("%s: %s", root, note)
+    if note:
+        (console or Console()).warn(f"{root}: {note}", once=True)
     if meta.get("format") != schema.DATASET_FORMAT:
         raise InputError(
             f"{meta_path}: format is {meta.get('format')!r}, expected {schema.DATASET_FORMAT!r}"
@@ -334,10 +332,11 @@ class Dataset:
             e.g. ``guidance.components_for(cfg)``). "image" is always loaded; each other component
             is loaded from ``VIEW/guidance/NAME.png|.exr`` and only then required.
         with_relit: also load the six relit images (relit_point, relit_real_1..4, relit_syn).
-        skip_bad: log a bad sample once and skip it instead of raising.
+        skip_bad: report a bad sample once and skip it instead of raising.
         validate: check every sample's files and headers now (cheap: no pixels are decoded). With
             False only the files are located; all other problems surface on load.
         workers: threads that decode samples for prefetching (default: min(8, CPU count)).
+        console: where skipped samples and other warnings are reported.
 
     Raises:
         InputError: naming the file or argument and the problem.
@@ -353,11 +352,13 @@ class Dataset:
         skip_bad: bool = False,
         validate: bool = True,
         workers: int | None = None,
+        console: Console | None = None,
     ):
         self.root = Path(root)
+        self.console = console or Console()
         self.split = split
         self.skip_bad = skip_bad
-        self.meta = read_meta(self.root)
+        self.meta = read_meta(self.root, self.console)
         self.resolution: int = self.meta["resolution"]
         self.components = self._check_components(components)
         self.with_relit = with_relit
@@ -391,14 +392,14 @@ class Dataset:
         return guidance.check_names(components, "components")
 
     def _bad(self, path: str | Path, error: InputError) -> None:
-        """Raise `error`, or with skip_bad log it (once per path) and return."""
+        """Raise `error`, or with skip_bad report it (once per path) and return."""
         if not self.skip_bad:
             raise error
         with self._bad_lock:
             first = str(path) not in self._reported
             self._reported.add(str(path))
         if first:
-            log.warning("skipping bad sample %s: %s", path, error)
+            self.console.warn(f"skipping bad sample {path}: {error}")
 
     def _collect(self, validate: bool) -> list[Sample]:
         meta_path = self.root / schema.META_FILE
@@ -413,11 +414,8 @@ class Dataset:
         listed = sorted(splits[self.split])
         for extra in sorted(set(os.listdir(split_dir)) - set(listed)):
             if (split_dir / extra).is_dir():
-                log.warning(
-                    "%s is not listed in %s splits.%s; ignored",
-                    split_dir / extra,
-                    meta_path,
-                    self.split,
+                self.console.warn(
+                    f"{split_dir / extra} is not listed in {meta_path} splits.{self.split}; ignored"
                 )
         views: list[str] = []
         for subject in listed:
@@ -433,7 +431,7 @@ class Dataset:
             with os.scandir(subject_dir) as entries:
                 found = sorted(entry.path for entry in entries if entry.is_dir())
             if not found:
-                log.warning("%s holds no view folders", subject_dir)
+                self.console.warn(f"{subject_dir} holds no view folders")
             views.extend(found)
 
         def inspect(view: str) -> Sample | InputError:
@@ -449,7 +447,7 @@ class Dataset:
                 return e
             return Sample(view, files)
 
-        # Threads overlap the file system's latency; results (and log lines) stay in order.
+        # Threads overlap the file system's latency; results (and warnings) stay in order.
         with concurrent.futures.ThreadPoolExecutor(max(8, self.workers)) as pool:
             inspected = list(pool.map(inspect, views))
         samples = []
@@ -461,7 +459,7 @@ class Dataset:
         if not samples:
             raise InputError(f"no samples in {split_dir}")
         if len(samples) < len(views):
-            log.warning("using %d of %d samples in %s", len(samples), len(views), split_dir)
+            self.console.warn(f"using {len(samples)} of {len(views)} samples in {split_dir}")
         return samples
 
     def _check_headers(self, files: Mapping[str, str]) -> None:

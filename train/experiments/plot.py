@@ -15,8 +15,8 @@ from collections.abc import Iterable
 
 from hafmat_jax import schema
 from hafmat_jax.errors import InputError
+from train.training.loop import METRICS_FILE
 
-METRICS_FILE = "metrics.jsonl"
 LOSS_TERMS = ("loss", "material", "relit", *(f"material_{name}" for name in schema.MAP_NAMES))
 """Loss keys of a logged step, in the order they are drawn."""
 PSNR_TERMS = (*(f"psnr_{name}" for name in schema.MAP_NAMES), "psnr_material")
