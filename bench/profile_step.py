@@ -10,7 +10,8 @@ calls after a warm-up):
 - `L_relit`: the value and gradient of the eq. 11 L1 term (M lights) with respect to fixed
   predicted materials: the shading of prediction and ground truth and its backward;
 - `optimiser`: the AdamW update applied to a gradient-shaped tree;
-- `step`: the whole jitted training step (`train.step.make_train_step`), which fuses across these.
+- `step`: the whole jitted training step (`train.training.step.make_train_step`), which fuses
+  across these.
 
 It only uses APIs that existed before issue 12, so the same module profiles an older checkout:
 run it from that checkout's root with this tree on PYTHONPATH. The working directory comes first

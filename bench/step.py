@@ -1,9 +1,9 @@
 """Training-step benchmark (issues 5, 12): JAX step time, images/s and peak memory; a torch peer.
 
-For each case (preset, resolution, batch, remat) the jitted `train.step` train step (AdamW, eq. 9
-loss with the M-light L_relit, VGG term off) is compiled from shapes alone and XLA's memory analysis
-gives the peak: arguments + temporaries + outputs not aliased to donated arguments. A case is then
-timed (median of --repeats steps after one warm-up step) only if that peak fits in --max-gb;
+For each case (preset, resolution, batch, remat) the jitted `train.training.step` train step (AdamW,
+eq. 9 loss with the M-light L_relit, VGG term off) is compiled from shapes alone and XLA's memory
+analysis gives the peak: arguments + temporaries + outputs not aliased to donated arguments. A case
+is then timed (median of --repeats steps after one warm-up step) only if that peak fits in --max-gb;
 otherwise only compile time and memory are reported. The same script runs on a GPU (it uses
 jax.devices()[0]).
 
@@ -346,10 +346,10 @@ def parity_float64(cfg, params, batch_arrays, lights, seed=0, grads=False, **opt
         batch_arrays: {name: [B, H, W, C]} numpy.
         lights: M of eq. 11.
         seed: the state key.
-        grads: also compare every gradient leaf with `jax.grad` of `train.step.loss_and_metrics`
-            (one more compile): "grads_rel" = max over leaves of max |torch - jax| / max |jax|,
-            leaves whose JAX gradient is below 1e-12 of the largest one skipped (exact zeros
-            such as the conv biases above).
+        grads: also compare every gradient leaf with `jax.grad` of
+            `train.training.step.loss_and_metrics` (one more compile): "grads_rel" = max over leaves
+            of max |torch - jax| / max |jax|, leaves whose JAX gradient is below 1e-12 of the
+            largest one skipped (exact zeros such as the conv biases above).
         **options: `torch_hafmat.PeerConfig` fields.
 
     Returns:

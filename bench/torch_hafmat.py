@@ -6,7 +6,7 @@ in plain torch ops, channels-first ([B, C, H, W], torch's own layout): two 8-blo
 the 8-head attention at H/128 (eq. 8) and MAFFM at H/16 and H/2 (eq. 5-7), the same heads; the eq. 9
 loss (masked L1 material terms, eq. 10, plus the L1 part of L_relit under the M-light rig, eq. 11,
 rendered with a torch version of the docs/conventions.md#lights shader; no VGG term); AdamW with the
-settings of `train.step`.
+settings of `train.training.step`.
 
 Params are the JAX param tree converted leaf by leaf (`from_jax`: conv kernels HWIO -> OIHW, every
 other leaf as is), so a peer starts from exactly the JAX initialisation and its updated params map
@@ -469,7 +469,7 @@ class PeerConfig:
         model: the hafmat_jax ModelConfig.
         num_lights: M of eq. 11.
         light_radius: the rig radius R.
-        learning_rate, weight_decay: AdamW (betas (0.9, 0.999), eps 1e-8 as in train.step).
+        learning_rate, weight_decay: AdamW (betas (0.9, 0.999), eps 1e-8 as in train.training.step).
         relit_chunk: lights shaded per chunk.
         relit_checkpoint: recompute each light chunk in the backward pass.
         channels_last: keep images and conv kernels in torch's channels_last memory format (the

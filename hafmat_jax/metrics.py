@@ -1,10 +1,10 @@
 """The masked PSNR of Table 1 (docs/training.md#metrics), also the self-consistency score of light
 estimation.
 
-One definition serves both readers: `train.evaluate` scores stored [0, 1] encodings (and sRGB
-relit images) per image in float64 NumPy, while `hafmat_jax.lighting` and `hafmat_jax.refine` score
-re-renders inside jitted, differentiated solvers. The function picks its array library from its
-inputs, so the formula is written once.
+One definition serves both readers: `train.experiments.evaluate` scores stored [0, 1] encodings (and
+sRGB relit images) per image in float64 NumPy, while `hafmat_jax.lighting` and `hafmat_jax.refine`
+score re-renders inside jitted, differentiated solvers. The function picks its array library from
+its inputs, so the formula is written once.
 """
 
 import jax

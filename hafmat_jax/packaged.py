@@ -9,8 +9,8 @@ A packaged model keeps what `hafmat predict` and `hafmat eval` need, compactly:
     MODEL/model.json           format, config, the params file's size and SHA-256, and `record`:
                                where it came from (run, step, data, command) and its scores
 
-`hafmat_jax.packaged.load_model` restores float32 params; `train.experiments.load_model` (what
-`--checkpoint` goes through) accepts a model folder as well as a run or checkpoint folder.
+`hafmat_jax.packaged.load_model` restores float32 params; `train.training.checkpoint.load_model`
+(what `--checkpoint` goes through) accepts a model folder as well as a run or checkpoint folder.
 `DEFAULT_MODEL` is the model the repository ships (its card: `assets/models/README.md`), used by
 `hafmat predict` when no `--checkpoint` is given; `tools/package_model.py` makes one from a run.
 """

@@ -12,11 +12,12 @@ them and learns what to change:
 
 with `head` the decoder's conv3x3 output, zero-initialised on these channels, so at step 0 the
 network outputs the blend exactly. The weights `w_{m,k}` (one set per map, summing to 1) are fitted
-on the training split when a run starts (`train.blend`), and so is `s_m`, the blend's RMS error on
-that split (in the correction's units): the head learns its correction in units of the error it
-has to fix. Without it AdamW's per-parameter steps of about `lr` turn into random corrections of
-the same size for every map, which for SSS and specular (blend errors under 0.01) is far more than
-the error itself (measured: SSS fell from 44 to 15 dB in 750 steps at lr 1e-3). Both are kept in
+on the training split when a run starts (`train.training.blend`), and so is `s_m`, the blend's RMS
+error on that split (in the correction's units): the head learns its correction in units of the
+error it has to fix. Without it AdamW's per-parameter steps of about `lr` turn into random
+corrections of the same size for every map, which for SSS and specular (blend errors under 0.01) is
+far more than the error itself (measured: SSS fell from 44 to 15 dB in 750 steps at lr 1e-3). Both
+are kept in
 the params under "prior_blend" (frozen: no gradient, no optimiser state, no weight decay) and used
 unchanged by eval and predict.
 

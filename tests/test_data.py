@@ -1,4 +1,4 @@
-"""The dataset reader (train/data.py) on tiny datasets written by tests/datasets.py."""
+"""The dataset reader (train/data/reader.py) on tiny datasets written by tests/datasets.py."""
 
 import json
 import re

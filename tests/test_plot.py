@@ -1,4 +1,4 @@
-"""`train.plot`: training curves from metrics.jsonl."""
+"""`train.experiments.plot`: training curves from metrics.jsonl."""
 
 import json
 

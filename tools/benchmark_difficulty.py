@@ -8,8 +8,9 @@ Measures on a dataset split (made by `hafmat synth`):
 - three learning-free combinations of the two priors (SSS, which AFHR lacks, is HM's in each):
   "AFHR fit to HM", per view and channel the least-squares affine map of the AFHR map onto the HM
   map (AFHR's detail at HM's level); "50/50 average"; and "best fixed blend", the per-map weight
-  of `w HM + (1 - w) AFHR` with the best mean PSNR on the *training* split (`train.blend`, the
-  residual head's starting point), scored on this split. Normals are renormalised after blending;
+  of `w HM + (1 - w) AFHR` with the best mean PSNR on the *training* split
+  (`train.training.blend`, the residual head's starting point), scored on this split. Normals are
+  renormalised after blending;
 - "GT, no shadows": the ground-truth maps rendered by `bsdf` (shadowless, as training and scoring
   are) against the shadowed relit ground truth: the relit PSNR no prediction can exceed;
 and draws one figure (photo, GT, HM and AFHR maps, the shadowed relit image under real_1 next to a
@@ -84,7 +85,7 @@ def combinations(batch: dict, b: int, weights: dict) -> dict[str, dict[str, np.n
 
 
 def fit_blend(root: pathlib.Path) -> dict[str, tuple[float, ...]]:
-    """The best fixed per-map HM/AFHR weights on the training split (`train.blend`)."""
+    """The best fixed per-map HM/AFHR weights on the training split (`train.training.blend`)."""
     sources = {
         name: tuple(
             f"{p}_{name}"

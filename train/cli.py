@@ -886,7 +886,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     SIGINT (Ctrl-C) and SIGTERM end the process at once with one `stopped by SIGINT` line (exit
     130 / 143), also while XLA compiles, except in a training loop with a step to save
-    (`hafmat_jax.interrupts`, `train.loop`).
+    (`hafmat_jax.interrupts`, `train.training.stop`).
     """
     from hafmat_jax import interrupts
     from train.console import Console

@@ -1,8 +1,8 @@
 """`hafmat eval --figures DIR`: a per-sample CSV of every Table 1 column and per-sample sheets.
 
-The evaluation (`train.experiments.evaluate_model`) hands every scored batch and its predicted maps
-to an `EvalFigures`, which keeps the first few views; once the split is scored, `write` puts into
-DIR:
+The evaluation (`train.experiments.table1.evaluate_model`) hands every scored batch and its
+predicted maps to an `EvalFigures`, which keeps the first few views; once the split is scored,
+`write` puts into DIR:
 
 - `per_sample.csv`: one row per test view (subject, view, then every column of Table 1, the means
   of that view included), in evaluation order;
@@ -79,7 +79,8 @@ class EvalFigures:
         """Write the CSV (one row per recorded view) and the sheets; returns the paths.
 
         Args:
-          per_image: the per-view columns from `train.evaluate.evaluate`, in the order of `add`.
+          per_image: the per-view columns from `train.experiments.evaluate.evaluate`, in the order
+            of `add`.
           lights: the dataset's relit conditions (`hafmat_jax.relight.lights_from_meta`).
         """
         if len(per_image) != len(self.names):

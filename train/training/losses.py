@@ -147,7 +147,7 @@ def perceptual_loss(vgg_params: dict, predicted: jax.Array, target: jax.Array) -
     """The VGG term of eq. 11: mean over relu1_2/2_2/3_3/4_3 of the mean |phi(pred) - phi(gt)|.
 
     Args:
-        vgg_params: VGG16 trunk weights (train.vgg).
+        vgg_params: VGG16 trunk weights (train.training.vgg).
         predicted: [N, H, W, 3] sRGB renders of the prediction.
         target: [N, H, W, 3] sRGB renders of the ground truth.
 

@@ -33,7 +33,7 @@ class Session:
         local_batch, global_batch: samples per step on this process / on all of them.
         shard: (process index, process count) for the data order.
         steps_per_epoch, total_steps: the run's length.
-        train_step: the jitted step (train.step.make_train_step).
+        train_step: the jitted step (train.training.step.make_train_step).
         state: the current TrainState (replicated over the mesh).
         is_main: True on process 0 (the one that writes).
         console: where the run reports (its notes and summary only on process 0).
