@@ -15,8 +15,8 @@ from pathlib import Path
 
 from hafmat_jax import io, schema
 from hafmat_jax.errors import InputError
-from train import data
 from train.console import Console
+from train.data import reader
 
 #: Without a terminal, one progress line per this many files.
 PROGRESS_EVERY = 500
@@ -41,9 +41,9 @@ def _check_file(name: str, path: str, resolution: int) -> str | None:
         channels = schema.FILE_CHANNELS[name]
         if header.channels != channels:
             return f"{path}: {header.channels} channels, expected {channels} for {name}"
-        array = data._check_pixels(path, data._decode(path), resolution, channels)
+        array = reader._check_pixels(path, reader._decode(path), resolution, channels)
         if name == schema.MASK:
-            data._binary_mask(path, array)
+            reader._binary_mask(path, array)
     except InputError as e:
         return str(e)
     return None
@@ -71,10 +71,10 @@ def _files_to_check(root: Path, meta: dict, problems: list[str]) -> list[tuple[s
             if not views:
                 problems.append(f"{subject_dir}: holds no view folders")
             for view in views:
-                required, missing = data._find_files(view, _REQUIRED)
+                required, missing = reader._find_files(view, _REQUIRED)
                 for name in missing:
                     problems.append(f"{os.path.join(view, name)}.png: missing (no .png or .exr)")
-                optional, _ = data._find_files(view, _OPTIONAL)
+                optional, _ = reader._find_files(view, _OPTIONAL)
                 files.extend({**required, **optional}.items())
     return files
 
@@ -102,7 +102,7 @@ def check_dataset(
     console = console or Console()
     root = Path(root)
     try:
-        meta = data.read_meta(root, console)
+        meta = reader.read_meta(root, console)
     except InputError as e:
         return 0, [str(e)]
     problems: list[str] = []

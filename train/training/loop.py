@@ -215,20 +215,10 @@ def train_steps(session: Session) -> RunResult:
                 stepping.window_steps += 1
                 stop.arm()  # from here on there is a step to save
                 if not math.isfinite(loss):
-                    kept = ckpt.latest_checkpoint(run_dir)
-                    console.error(
-                        f"loss is {loss} at step {stepping.current} (epoch {epoch}, batch "
-                        f"{position}); stopping. Last good checkpoint: {kept or 'none'}"
-                    )
-                    return stepping.result(EXIT_NONFINITE_LOSS)
+                    return _stop_at_non_finite_loss(stepping, loss, epoch, position)
                 _after_step(stepping, metrics, loss, epoch, bar)
                 if stop.requested:
-                    name = signal.Signals(stop.signal).name
-                    console.say(
-                        f"stopped by {name}: saved step {stepping.current} to "
-                        f"{stepping.save_unsaved()}; " + stop_lib.resume_hint(run_dir)
-                    )
-                    return stepping.result(_EXIT_FOR_SIGNAL[stop.signal])
+                    return _stop_on_signal(stepping, stop.signal)
     except ckpt.CheckpointWriteError as e:
         console.error(f"{e}; stopping at step {stepping.current}")
         return stepping.result(EXIT_WRITE_FAILED)
@@ -251,6 +241,26 @@ def _stop_at_bad_data(stepping: _Stepping, error: Exception) -> RunResult:
     kept = f"saved step {current} to {stepping.save_unsaved()}" if current else "no step ran"
     session.console.error(f"bad data at {where}: {error}; {kept}")
     return stepping.result(EXIT_BAD_DATA)
+
+
+def _stop_at_non_finite_loss(stepping: _Stepping, loss: float, epoch: int, position: int):
+    """Stop without saving: the last good checkpoint stays the latest."""
+    kept = ckpt.latest_checkpoint(stepping.session.run_dir)
+    stepping.session.console.error(
+        f"loss is {loss} at step {stepping.current} (epoch {epoch}, batch {position}); stopping. "
+        f"Last good checkpoint: {kept or 'none'}"
+    )
+    return stepping.result(EXIT_NONFINITE_LOSS)
+
+
+def _stop_on_signal(stepping: _Stepping, signum: int) -> RunResult:
+    """Save the step just finished and stop: SIGINT or SIGTERM asked for it."""
+    name = signal.Signals(signum).name
+    stepping.session.console.say(
+        f"stopped by {name}: saved step {stepping.current} to {stepping.save_unsaved()}; "
+        + stop_lib.resume_hint(stepping.session.run_dir)
+    )
+    return stepping.result(_EXIT_FOR_SIGNAL[signum])
 
 
 def _after_step(stepping: _Stepping, metrics: dict, loss: float, epoch: int, bar) -> None:
