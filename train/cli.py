@@ -537,8 +537,6 @@ def _predict(args: argparse.Namespace) -> int:
 def _predict_photo(args: argparse.Namespace) -> int:
     import pathlib
 
-    import numpy as np
-
     from hafmat_jax import guidance, packaged, photo_guidance, predict
     from train.console import Console
     from train.training import checkpoint as checkpoint_lib
@@ -557,28 +555,9 @@ def _predict_photo(args: argparse.Namespace) -> int:
     layout = predict.plan_layout(*image.shape[:2], resolution)
     model_size = predict.model_size(layout)  # what the model sees; written maps default to it
     record = {"model": predict.model_record(checkpoint, meta)}
-    if args.guidance == "auto":
-        made = photo_guidance.make_guidance(
-            image, guidance.components_for(cfg), model_size, mask,
-            name=args.image,
-        )  # fmt: skip
-        mask, guidance_maps = made.mask, made.maps
-        for line in made.notes:
-            print(line)
-        for line in made.warnings:
-            console.warn(line)
-        record["guidance"] = {"source": "auto", **made.record}
-    else:
-        folder = None if args.guidance == "none" else args.guidance
-        if mask is None and folder is not None:
-            mask = predict.guidance_mask(folder, image.shape[:2], model_size)
-        if mask is None:
-            console.warn(
-                f"{args.image}: no --mask and no alpha channel; the whole frame is the person"
-            )
-            mask = np.ones((*image.shape[:2], 1), np.float32)
-        guidance_maps = predict.load_guidance(folder, cfg, image.shape[:2], model_size)
-        record["guidance"] = {"source": str(args.guidance), "components": sorted(guidance_maps)}
+    mask, guidance_maps, record["guidance"] = _photo_guidance(
+        args, cfg, image, mask, model_size, console
+    )
     if predict.dino_is_random(cfg, meta):  # said once the inputs are known to be good
         console.warn(predict.DINO_RANDOM_AT_INFERENCE)
     maps = predict.predict_photo(params, cfg, image, mask, guidance_maps, resolution)
@@ -615,17 +594,50 @@ def _predict_photo(args: argparse.Namespace) -> int:
     else:
         print(f"relight it interactively: hafmat view {args.out}")
     if light_fit is not None:
-        report = predict.light_report(light_fit)
-        if not report["success"]:
-            console.warn(_light_fit_warning(light_fit.estimate, args.light_steps))
-        print(f"self-consistency PSNR (re-render vs photo): {report['psnr']:.2f} dB")
-        if report["psnr_refined"] is not None:
-            print(
-                f"after {args.refine} refinement steps: {report['psnr_before_refinement']:.2f} dB "
-                f"-> {report['psnr_refined']:.2f} dB (maps in {args.out}/refined)"
-            )
-        print(f"wrote {args.out}/light.json, {args.out}/light.exr, {args.out}/rerender.png")
+        _print_light_report(args, light_fit, console)
     return 0
+
+
+def _photo_guidance(args: argparse.Namespace, cfg, image, mask, model_size, console):
+    """`--guidance`'s mask and maps for the photo, and its record for prediction.json: made from
+    the photo (auto), read from a folder, or none (the mask then defaults to the whole frame)."""
+    import numpy as np
+
+    from hafmat_jax import guidance, photo_guidance, predict
+
+    if args.guidance == "auto":
+        made = photo_guidance.make_guidance(
+            image, guidance.components_for(cfg), model_size, mask, name=args.image
+        )
+        for line in made.notes:
+            print(line)
+        for line in made.warnings:
+            console.warn(line)
+        return made.mask, made.maps, {"source": "auto", **made.record}
+    folder = None if args.guidance == "none" else args.guidance
+    if mask is None and folder is not None:
+        mask = predict.guidance_mask(folder, image.shape[:2], model_size)
+    if mask is None:
+        console.warn(f"{args.image}: no --mask and no alpha channel; the whole frame is the person")
+        mask = np.ones((*image.shape[:2], 1), np.float32)
+    guidance_maps = predict.load_guidance(folder, cfg, image.shape[:2], model_size)
+    return mask, guidance_maps, {"source": str(args.guidance), "components": sorted(guidance_maps)}
+
+
+def _print_light_report(args: argparse.Namespace, light_fit, console) -> None:
+    """How well the fitted light re-renders the photo (and what refinement gained), its files."""
+    from hafmat_jax import predict
+
+    report = predict.light_report(light_fit)
+    if not report["success"]:
+        console.warn(_light_fit_warning(light_fit.estimate, args.light_steps))
+    print(f"self-consistency PSNR (re-render vs photo): {report['psnr']:.2f} dB")
+    if report["psnr_refined"] is not None:
+        print(
+            f"after {args.refine} refinement steps: {report['psnr_before_refinement']:.2f} dB "
+            f"-> {report['psnr_refined']:.2f} dB (maps in {args.out}/refined)"
+        )
+    print(f"wrote {args.out}/light.json, {args.out}/light.exr, {args.out}/rerender.png")
 
 
 def _relight_args(p: argparse.ArgumentParser) -> None:
