@@ -114,7 +114,7 @@ def check_dataset(
     resolution = meta["resolution"]
     workers = workers or min(8, os.cpu_count() or 1)
     with (
-        console.progress(len(files), "check-data", "file", progress, every=every) as bar,
+        console.progress(len(files), "checked", "file", progress, every=every) as bar,
         concurrent.futures.ThreadPoolExecutor(workers) as pool,
     ):
         for problem in pool.map(lambda item: _check_file(*item, resolution), files):
