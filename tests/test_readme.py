@@ -3,12 +3,14 @@
 The blocks run in one subprocess, each in a fresh namespace (so a block that uses a name it does
 not define fails), with the working directory laid out like the repository root after
 `hafmat demo` and the README's `hafmat synth data/syn ...`: `assets/` (the vendored files),
-`data/syn` (the session's synthetic set, made by that same command) and a tiny `demo_out/` (a
-checkpoint of the tiny preset, w/o P-Guid as the demo trains it, untrained: the session's
-`untrained_run`; and one photo predicted with it).
+`data/syn` (the session's synthetic set, made by that same command) and a tiny `demo_out/` (an
+untrained checkpoint of the tiny preset, w/o material priors with the residual head as the demo
+trains it, and one photo predicted with it, with P-Nor and DensePose guidance taken from a view of
+the synthetic set instead of the body fit).
 The paths the blocks use are the README's own; nothing else points them anywhere.
 """
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -44,8 +46,32 @@ def python_blocks() -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def demo_root(tmp_path_factory, tiny_run_data, untrained_run):
+def demo_run(tmp_path_factory):
+    """A run folder with one checkpoint of the tiny preset as `hafmat demo` configures it
+    (untrained weights)."""
+    import jax
+    import numpy as np
+
+    from hafmat_jax import config, model
+    from train import checkpoint, demo
+
+    run = tmp_path_factory.mktemp("demo_run")
+    ablation = demo.DEMO_MODEL["ablation"]
+    cfg = config.ablation(config.preset("tiny"), ablation)
+    cfg = dataclasses.replace(cfg, prior_head=demo.DEMO_MODEL["prior_head"])
+    params = model.init_params(jax.random.key(0), cfg)
+    meta = {
+        "format": checkpoint.CHECKPOINT_FORMAT, "step": 0, "preset": "tiny",
+        "ablation": ablation, "config": config.to_dict(cfg),
+    }  # fmt: skip
+    checkpoint.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
+    return run
+
+
+@pytest.fixture(scope="module")
+def demo_root(tmp_path_factory, tiny_run_data, demo_run):
     """A folder laid out like the repository root after `hafmat demo` (tiny stand-ins)."""
+    from hafmat_jax import model
     from train import experiments
 
     root = tmp_path_factory.mktemp("readme_root")
@@ -55,13 +81,24 @@ def demo_root(tmp_path_factory, tiny_run_data, untrained_run):
     demo = root / "demo_out"
     demo.mkdir()
     (demo / "data").symlink_to(tiny_run_data)
-    (demo / "run").symlink_to(untrained_run)
+    (demo / "run").symlink_to(demo_run)
     photo = demo / "astronaut.png"
-    io.write_png(photo, resize(skimage_data.astronaut() / 255.0, (96, 80), anti_aliasing=True))
+    size = (96, 80)
+    io.write_png(photo, resize(skimage_data.astronaut() / 255.0, size, anti_aliasing=True))
     params, cfg, _ = experiments.load_model(demo / "run")
     image, mask = predict.photo_and_mask(photo, warn=lambda message: None)
-    maps = predict.predict_photo(params, cfg, image, mask)
-    predict.write_prediction(demo / "astronaut", image, mask, maps)
+    layout = predict.plan_layout(*size, cfg.resolution)
+    seen = predict.model_size(layout)  # the demo makes its guidance at the model's size
+    view = sorted((tiny_run_data / "test").glob("*/view_*"))[0]
+    found = {
+        name: predict.resample(io.read_image(predict.find_guidance_file(view, name)), seen, 0)
+        for name in model.guidance_inputs(cfg)
+    }
+    maps = predict.predict_photo(params, cfg, image, mask, found)
+    image, mask = predict.at_size(image, mask, seen)
+    predict.write_prediction(
+        demo / "astronaut", image, mask, maps, layout=layout, guidance_maps=found
+    )
     return root
 
 
@@ -99,7 +136,8 @@ def test_every_python_block_of_the_readme_runs_as_written(demo_root):
     maps_size = io.read_image(demo_root / "demo_out" / "astronaut" / "normal.png").shape[:2]
     assert maps_size == (128, 107)
     assert relit.shape == (*maps_size, 3) and relit.max() > 0.0
-    assert "tiny+wo_pguid step 0 guidance: ('image',)" in out  # the untrained stand-in
+    # The untrained stand-in, as the demo configures it:
+    assert "tiny+wo_mprior step 0 guidance: ('image', 'pnor', 'densepose')" in out
     assert "'normal': (1, 128, 128, 3)" in out
 
 

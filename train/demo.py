@@ -1,10 +1,13 @@
 """`hafmat demo`: the README's main job, end to end on a CPU in a few minutes.
 
 1. synthesise a small dataset from the vendored body and HDRIs (`hafmat synth`),
-2. train the small preset on it (`hafmat train`), with image-only guidance (the w/o P-Guid config of
-   Table 2) so the model applies to a real photo, for which no SMPL fit or prior maps exist,
+2. train the small preset on it (`hafmat train`) as the shipped model is trained: w/o material
+   priors (image, P-Nor and DensePose guidance: what a real photo can be given, since no material
+   estimator's maps exist for it) with the prior-residual head (its normal map a correction on
+   P-Nor; a labelled deviation from the paper, docs/model.md),
 3. print Table 1 on its test split (`hafmat eval`),
-4. predict the materials of scikit-image's astronaut photo (a real person) (`hafmat predict`),
+4. predict the materials of scikit-image's astronaut photo (a real person) as `hafmat predict`
+   does by default: the person's mask found and the body fitted to make P-Nor and DensePose,
 5. relight them under two vendored HDRIs (`hafmat relight`),
 6. write a figure of it all (demo.png).
 """
@@ -16,7 +19,7 @@ import sys
 
 import numpy as np
 
-from hafmat_jax import figures, io, predict
+from hafmat_jax import figures, guidance, io, photo_guidance, predict
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import environment_frames, render_frames, srgb_frames
 from train import checkpoint, evaluate, experiments, synth
@@ -24,6 +27,8 @@ from train.config import TrainConfig
 from train.experiments import print_warning
 
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
+#: What the demo trains: the shipped model's recipe (assets/models/README.md), shorter.
+DEMO_MODEL = {"ablation": "wo_mprior", "prior_head": "residual", "schedule": "cosine", "warmup": 20}
 #: The two HDRIs the astronaut is relit under.
 RELIGHT_HDRIS = ("hdri/pmndrs/sunset.exr", "hdri/blender/studio.exr")
 DEFAULTS = {"subjects": 10, "views": 2, "resolution": 128, "steps": 200, "seed": 0}
@@ -49,7 +54,7 @@ def demo(
     data_dir, run_dir = out / "data", out / "run"
     # Built first, so a bad setting is refused before anything is written.
     config = TrainConfig(
-        data=data_dir, out=run_dir, preset="small", ablation="wo_pguid", steps=steps, seed=seed,
+        data=data_dir, out=run_dir, preset="small", **DEMO_MODEL, steps=steps, seed=seed,
         checkpoint_every=steps, eval_every=0, relit_lights=DEMO_RELIT_LIGHTS, lr=1e-3,
         log_every=10, progress=progress, resume=checkpoint.latest_checkpoint(run_dir) is not None,
     )  # fmt: skip
@@ -65,7 +70,8 @@ def demo(
         print(f"[demo] wrote {written['data_preview']}", file=sys.stderr)
 
     label = evaluate.model_label(config.preset, config.ablation)
-    with experiments.timed(f"training {label} for {steps} steps -> {run_dir}"):
+    head = "the prior-residual head (normal: a correction on P-Nor; not the paper's heads)"
+    with experiments.timed(f"training {label} with {head} for {steps} steps -> {run_dir}"):
         experiments.train_or_raise(config)
     params, cfg, _ = experiments.load_model(run_dir)
 
@@ -81,13 +87,22 @@ def demo(
 
         photo_path = out / "astronaut.png"
         io.write_png(photo_path, skimage_data.astronaut() / 255.0)
-        image, mask = predict.photo_and_mask(photo_path, warn=print_warning)
+        image, _ = predict.read_photo(photo_path)
         layout = predict.plan_layout(*image.shape[:2], resolution)
-        maps = predict.predict_photo(params, cfg, image, mask, resolution=resolution)
-        image, mask = predict.at_size(image, mask, predict.model_size(layout))
-        predict.write_prediction(
-            out / "astronaut", image, mask, maps, overwrite=True, layout=layout
+        size = predict.model_size(layout)
+        made = photo_guidance.make_guidance(
+            image, guidance.components_for(cfg), size, name=str(photo_path)
         )
+        for line in made.notes:
+            print(f"[demo] {line}", file=sys.stderr)
+        for line in made.warnings:
+            print_warning(line)
+        maps = predict.predict_photo(params, cfg, image, made.mask, made.maps, resolution)
+        image, mask = predict.at_size(image, made.mask, size)
+        predict.write_prediction(
+            out / "astronaut", image, mask, maps, overwrite=True, layout=layout,
+            guidance_maps=made.maps, record={"guidance": {"source": "auto", **made.record}},
+        )  # fmt: skip
         written["astronaut"] = out / "astronaut"
         print(f"[demo] {predict.size_note(layout, maps['normal'].shape[:2])}", file=sys.stderr)
 
