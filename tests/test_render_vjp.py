@@ -140,11 +140,12 @@ def test_rule_passes_check_grads(x64):
     # lights (the rule's own path), and the maps, point lights and shaded points together.
     m = _scene(3, 4, seed=5)
     environment = _lights("environment", num=3)
-    check_grads(lambda m: bsdf.render(m, environment), (m,), order=1, modes=("rev",))
+    # Jitted: one compile of each function and of its VJP, not one per eager op.
+    check_grads(jax.jit(lambda m: bsdf.render(m, environment)), (m,), order=1, modes=("rev",))
     point = _lights("point", num=3)
     positions = bsdf.pixel_positions(3, 4) + 0.02
     check_grads(
-        lambda m, lights, p: bsdf.render(m, lights, p, brdf=bsdf.disney_bsdf),
+        jax.jit(lambda m, lights, p: bsdf.render(m, lights, p, brdf=bsdf.disney_bsdf)),
         (m, point, positions),
         order=1,
         modes=("rev",),
@@ -160,8 +161,10 @@ def _float32_errors(kind, size=(24, 20)):
     with jax.enable_x64(True):
         m64 = _scene(height, width, seed=7)
         lights64 = _lights(kind, num=37 if kind == "point" else 16)
-        truth = jax.grad(
-            _loss(render_module._render_autodiff, bsdf.hafmat_bsdf, lights64, None, weights)
+        truth = jax.jit(
+            jax.grad(
+                _loss(render_module._render_autodiff, bsdf.hafmat_bsdf, lights64, None, weights)
+            )
         )(m64)
         truth = [np.asarray(x) for x in truth]
         m32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), m64)
@@ -275,8 +278,8 @@ def test_rule_under_vmap(x64):
     m = _scene(3, 4, seed=12, batch=(2,))
     lights = _lights("point", num=3)
     loss = _loss(bsdf.render, bsdf.hafmat_bsdf, lights)
-    batched = jax.grad(loss)(m)
-    each = jax.vmap(jax.grad(loss), in_axes=(bsdf.Materials(0, 0, None, None, None),))(m)
+    batched = jax.jit(jax.grad(loss))(m)
+    each = jax.jit(jax.vmap(jax.grad(loss), in_axes=(bsdf.Materials(0, 0, None, None, None),)))(m)
     # vmap's per-sample gradients of the shared maps sum to the batched gradient.
     np.testing.assert_allclose(each.normal, batched.normal, rtol=1e-12)
     np.testing.assert_allclose(each.roughness.sum(0), batched.roughness, rtol=1e-12)
