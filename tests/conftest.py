@@ -31,6 +31,13 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # JAX would also point XLA's GPU autotune cache into that folder (a compile option, so part of the
 # cache key). No GPU here: leave XLA's own caches off.
 os.environ.setdefault("JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES", "none")
+# XLA's backend (LLVM) optimisation level 1 instead of the default 2: the same HLO programs (XLA's
+# own passes are unchanged, floating-point semantics too: no fast-math either way), compiled about
+# 15% faster, and the test run is mostly compiling (a tiny training step takes 5% longer to run).
+# Through the environment, so `hafmat` subprocesses compile (and cache) the same executables.
+_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")
+if "xla_backend_optimization_level" not in _XLA_FLAGS:
+    os.environ["XLA_FLAGS"] = f"{_XLA_FLAGS} --xla_backend_optimization_level=1".strip()
 SIMULATED_DEVICES = 4
 os.environ["JAX_NUM_CPU_DEVICES"] = str(SIMULATED_DEVICES)
 

@@ -88,6 +88,7 @@ def test_skinning_gradients(x64):
     weights = jnp.asarray(tables.group_weights[:40], jnp.float64)
     rotations = body_fit.rotation(jnp.asarray(rng.normal(0, 0.5, (11, 3))))
 
+    @jax.jit  # one compile per derivative, not one per op
     def posed(points, joints, rotations):
         return body_fit.pose_points(points, joints, weights, rotations)
 
