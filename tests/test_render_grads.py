@@ -146,6 +146,9 @@ def test_plane_path_matches_vector_path(x64, brdf, kind):
     def loss(which):
         return lambda m, lights: jnp.sum(jnp.sin(images(m, lights)[which]))
 
-    grads = [jax.jit(jax.grad(loss(which), argnums=(0, 1)))(m, lights) for which in (0, 1)]
+    # Both gradients in one program: one compile (two would each trace and compile both renders).
+    grads = jax.jit(
+        lambda m, lights: [jax.grad(loss(which), argnums=(0, 1))(m, lights) for which in (0, 1)]
+    )(m, lights)
     for got, expected in zip(*(jax.tree_util.tree_leaves(g) for g in grads)):
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-14)

@@ -116,22 +116,21 @@ def test_rule_equals_autodiff_float64(x64, brdf, kind):
     rng = np.random.default_rng(3)
     positions = bsdf.pixel_positions(4, 5) + jnp.asarray(rng.normal(scale=0.05, size=(4, 5, 3)))
     args = (m, lights, positions)
-
-    def grads(render):
-        loss = _loss(render, brdf, lights)
-        return jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*args)
-
-    _assert_trees_close(grads(bsdf.render), grads(render_module._render_autodiff), rtol=1e-11)
-
     direction = jax.tree_util.tree_map(lambda x: jnp.asarray(rng.normal(size=x.shape)), args)
 
-    def tangent(render):
+    def gradient_and_tangent(render, args, direction):
         loss = _loss(render, brdf, lights)
-        return jax.jit(lambda a, t: jax.jvp(loss, a, t)[1])(args, direction)
+        return jax.grad(loss, argnums=(0, 1, 2))(*args), jax.jvp(loss, args, direction)[1]
 
-    np.testing.assert_allclose(
-        tangent(bsdf.render), tangent(render_module._render_autodiff), rtol=1e-11
-    )
+    # The rule's and autodiff's gradients and tangents in one program: one compile, not four.
+    (grads, tangent), (expected_grads, expected_tangent) = jax.jit(
+        lambda args, direction: [
+            gradient_and_tangent(render, args, direction)
+            for render in (bsdf.render, render_module._render_autodiff)
+        ]
+    )(args, direction)
+    _assert_trees_close(grads, expected_grads, rtol=1e-11)
+    np.testing.assert_allclose(tangent, expected_tangent, rtol=1e-11)
 
 
 @pytest.mark.slow
@@ -170,9 +169,15 @@ def _float32_errors(kind, size=(24, 20)):
         m32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), m64)
         lights32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), lights64)
         weights32 = jnp.asarray(weights, jnp.float32)
-        for name, render in (("rule", bsdf.render), ("autodiff", render_module._render_autodiff)):
-            loss = _loss(render, bsdf.hafmat_bsdf, lights32, None, weights32)
-            got = jax.jit(jax.grad(loss))(m32)
+        renders = {"rule": bsdf.render, "autodiff": render_module._render_autodiff}
+        # Both float32 gradients in one program: one compile, not two.
+        grads = jax.jit(
+            lambda m: {
+                name: jax.grad(_loss(render, bsdf.hafmat_bsdf, lights32, None, weights32))(m)
+                for name, render in renders.items()
+            }
+        )(m32)
+        for name, got in grads.items():
             assert all(x.dtype == jnp.float32 for x in got)
             errors[name] = [
                 float(np.max(np.abs(np.asarray(g, np.float64) - t)) / np.max(np.abs(t)))
@@ -201,9 +206,8 @@ def test_tiles_with_padding_equal_autodiff(x64, monkeypatch):
     lights = _lights("point", num=4)
     loss_rule = _loss(bsdf.render, bsdf.hafmat_bsdf, lights)
     loss_autodiff = _loss(render_module._render_autodiff, bsdf.hafmat_bsdf, lights)
-    _assert_trees_close(
-        jax.jit(jax.grad(loss_rule))(m), jax.jit(jax.grad(loss_autodiff))(m), rtol=1e-11
-    )
+    rule, autodiff = jax.jit(lambda m: (jax.grad(loss_rule)(m), jax.grad(loss_autodiff)(m)))(m)
+    _assert_trees_close(rule, autodiff, rtol=1e-11)
 
 
 def _edge_scene(dtype):
@@ -256,8 +260,12 @@ def test_other_lobes_take_jax_jvp(x64):
     other = bsdf.Bsdf(bsdf.hafmat_bsdf.reflectance, lobes, "other")
     m = _scene(3, 4, seed=9)
     lights = _lights("environment", num=3)
-    got = jax.jit(jax.grad(_loss(bsdf.render, other, lights)))(m)
-    expected = jax.jit(jax.grad(_loss(render_module._render_autodiff, bsdf.hafmat_bsdf, lights)))(m)
+    got, expected = jax.jit(
+        lambda m: (
+            jax.grad(_loss(bsdf.render, other, lights))(m),
+            jax.grad(_loss(render_module._render_autodiff, bsdf.hafmat_bsdf, lights))(m),
+        )
+    )(m)
     _assert_trees_close(got, expected, rtol=1e-11)
 
 
