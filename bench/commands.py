@@ -37,6 +37,7 @@ def run_once(tree: pathlib.Path, argv: list[str]) -> dict:
     _, status, usage = os.wait4(process.pid, 0)
     wall = time.perf_counter() - start
     process.returncode = os.waitstatus_to_exitcode(status)
+    assert process.stderr is not None  # stderr=subprocess.PIPE
     error = process.stderr.read().decode(errors="replace").strip().splitlines()
     process.stderr.close()
     return {

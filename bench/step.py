@@ -37,6 +37,7 @@ import gc
 import os
 import sys
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -409,7 +410,7 @@ def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[d
         "relit_checkpoint": not args.torch_no_checkpoint,
         "channels_last": args.torch_channels_last,
     }
-    check = {"impl": impl}
+    check: dict[str, Any] = {"impl": impl}
     if impl == "torch" and not args.no_parity64:
         # First, so that its float64 copies of the model are freed before the timed peer exists.
         side = args.parity_size or batch_arrays["image"].shape[1]
@@ -420,7 +421,7 @@ def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[d
         check["float64"]["size"] = side
         print(f"parity {impl} " + _format_check("float64", check["float64"]), flush=True)
         gc.collect()
-    row = {"impl": impl}
+    row: dict[str, Any] = {"impl": impl}
     start = time.perf_counter()
     peer, metrics, batch = first_torch_step(
         cfg, first["params"], batch_arrays, args.lights, compile=impl == "torch.compile", **options

@@ -10,6 +10,7 @@ import math
 import numbers
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -27,8 +28,9 @@ class PointLights(NamedTuple):
         intensity: [K, 3] radiant intensity per colour channel; E = intensity / distance^2.
     """
 
-    position: jnp.ndarray
-    intensity: jnp.ndarray
+    # JAX or NumPy leaves: the shader takes either (the viewer and the CLI keep lights in NumPy).
+    position: jax.Array | np.ndarray
+    intensity: jax.Array | np.ndarray
 
 
 class DirectionalLights(NamedTuple):
@@ -39,8 +41,8 @@ class DirectionalLights(NamedTuple):
         radiance: [K, 3] irradiance each delivers to a surface facing it, per colour channel.
     """
 
-    direction: jnp.ndarray
-    radiance: jnp.ndarray
+    direction: jax.Array | np.ndarray
+    radiance: jax.Array | np.ndarray
 
 
 def _check_radius(radius):

@@ -80,7 +80,7 @@ is the MakeHuman blend exactly."""
 # right as mirror images (2.4-4.5 px mean distance at 256², 1.3-1.5 px the nose and eyes). The hips
 # keep the rig's hip joint (pelvis.L's tail, the calibration's pick, is the same point). The
 # surface points suit views from the front half (the synthetic views turn up to 45°).
-KEYPOINT_ANCHORS = {
+KEYPOINT_ANCHORS: dict[str, tuple[str, int] | tuple[str, str]] = {
     "nose": ("vertex", 201),
     "left_eye": ("vertex", 7792),
     "right_eye": ("vertex", 1100),
@@ -376,7 +376,7 @@ def _tables() -> _Tables:
     anchor_points, anchor_groups = [], []
     for name in KEYPOINT_NAMES:
         kind, where = KEYPOINT_ANCHORS.get(name, ("vertex", 0))
-        if kind == "vertex":
+        if isinstance(where, int):  # ("vertex", index); the rig's anchors name a bone
             anchor_points.append([shaped[where] for shaped in node_shapes])
             anchor_groups.append(group_of_vertex[where])
         else:

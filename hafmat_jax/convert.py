@@ -70,7 +70,7 @@ def _fused_part(index, dim):
     return part
 
 
-def _common_entries(cfg, names):
+def _common_entries(cfg: DinoConfig, names: Mapping[str, str]) -> Table:
     """Entries shared by both layouts, with layout-specific names from ``names``."""
     dim, grid, patch = cfg.dim, cfg.base_grid, cfg.patch
     table: Table = {

@@ -30,7 +30,8 @@ import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
 
-EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+# Keyed by int: the watcher reads signal numbers back from the wake-up fd as plain bytes.
+EXIT_CODES: dict[int, int] = {signal.SIGINT: 130, signal.SIGTERM: 143}
 """The exit code of a process ended by each signal (128 + the signal's number, as a shell says)."""
 SIGNALS = tuple(EXIT_CODES)
 
@@ -58,7 +59,7 @@ class Deferral:
 class _Watcher:
     """The installed state: the wake-up pipe, the thread, what to say and to clean up."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.read_fd, self.write_fd = os.pipe()
         os.set_blocking(self.write_fd, False)
         self.previous_handlers = {signum: signal.getsignal(signum) for signum in SIGNALS}

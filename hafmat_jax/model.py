@@ -18,6 +18,7 @@ Param tree::
 """
 
 import functools
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -116,13 +117,13 @@ def head_init(key, cfg: ModelConfig, decoder_name: str, dtype=jnp.float32) -> di
     """
     params = nn.conv2d_init(key, cfg.widths[0], DECODER_CHANNELS[decoder_name], 3, dtype=dtype)
     residual = prior_head.blend_sources(cfg)
-    keep = []
+    keep: list[bool] = []
     for name in DECODER_MAPS[decoder_name]:
         keep += [name not in residual] * MAP_CHANNELS[name]
     if all(keep):
         return params
-    keep = jnp.asarray(keep, dtype)
-    return {"w": params["w"] * keep, "b": params["b"] * keep}
+    mask = jnp.asarray(keep, dtype)
+    return {"w": params["w"] * mask, "b": params["b"] * mask}
 
 
 def decoder_init(key, cfg: ModelConfig, decoder_name: str, dtype=jnp.float32) -> dict:
@@ -175,7 +176,7 @@ def decoder(params: dict, bottleneck, skips: list, guidance_features, cfg: Model
         x = conv_block(params[f"up{level}"], x, 1, groups, cfg.remat)
         if guidance_features is not None and level in (MEDIUM_LEVEL, SHALLOW_LEVEL):
             stage = "medium" if level == MEDIUM_LEVEL else "shallow"
-            maffm = functools.partial(fusion.maffm, groups=groups)
+            maffm: Callable = functools.partial(fusion.maffm, groups=groups)
             if cfg.remat:
                 maffm = jax.checkpoint(maffm)
             x, weights[stage] = maffm(params[f"{stage}_fusion"], guidance_features[level - 1], x)
@@ -212,6 +213,7 @@ def init_params(key, cfg: ModelConfig, dtype=jnp.float32) -> dict:
         )
     bottleneck = {}
     if cfg.use_dino:
+        assert cfg.dino is not None  # ModelConfig checks that use_dino comes with a DinoConfig
         params["dino"] = dinov2.init_params(keys[2], cfg.dino)
         bottleneck["dino_proj"] = nn.conv2d_init(keys[3], cfg.dino.dim, widths[-1], 1, dtype=dtype)
     if _bottleneck_inputs(cfg) > widths[-1]:
@@ -278,6 +280,7 @@ def _check_inputs(params: dict, inputs: dict, cfg: ModelConfig):
 
 def _dino_features(params: dict, foreground, size, cfg: ModelConfig):
     """DinoV2 patch features of the foreground, area-averaged to the bottleneck: [B, h, w, dim]."""
+    assert cfg.dino is not None  # ModelConfig checks that use_dino comes with a DinoConfig
     side = cfg.dino_resolution
     images = nn.resize_bilinear(foreground, side, side)
     mean = jnp.asarray(IMAGENET_MEAN, foreground.dtype)

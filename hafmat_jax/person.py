@@ -103,7 +103,8 @@ class Person(NamedTuple):
     keypoints: np.ndarray
     visibility: np.ndarray
     world: np.ndarray
-    count: int
+    # The public name (docs/person.md) shadows tuple.count(), which no caller of a Person uses.
+    count: int  # type: ignore[assignment]
 
 
 # -------------------------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from PIL import Image
@@ -91,7 +91,9 @@ def make_guidance(
     from hafmat_jax import body_fit, person
 
     wanted = check_components(needed)
-    notes, warned, record = [], [], {"components": wanted}
+    notes: list[str] = []
+    warned: list[str] = []
+    record: dict[str, Any] = {"components": wanted}
     if not wanted and mask is not None:
         record["mask"] = "given"
         return MadeGuidance(mask, {}, notes, warned, record)

@@ -25,7 +25,7 @@ import shutil
 import tempfile
 import warnings
 from collections.abc import Mapping
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +38,9 @@ from hafmat_jax import config as config_lib
 from hafmat_jax import figures, guidance, interrupts, io, model, schema
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import point_lights, render_frames, srgb_frames
+
+if TYPE_CHECKING:  # imported where used: they import optimistix, seconds of start-up
+    from hafmat_jax import lighting, refine
 
 MULTIPLE = 128
 MIN_SIZE = 16
@@ -72,12 +75,12 @@ class LightFit(NamedTuple):
 
     Attributes:
         estimate: `hafmat_jax.lighting.Estimate`.
-        refinement: `hafmat_jax.lighting.Refinement`, or None without refinement.
+        refinement: `hafmat_jax.refine.Refinement`, or None without refinement.
         refined: the refined maps [H, W, C] in stored encodings, or None.
     """
 
-    estimate: object
-    refinement: object | None
+    estimate: lighting.Estimate
+    refinement: refine.Refinement | None
     refined: dict[str, np.ndarray] | None
 
 
@@ -517,6 +520,7 @@ def _write_light_files(out: pathlib.Path, mask: np.ndarray, light_fit: LightFit)
     io.write_png(rerender, np.asarray(estimate.render))
     written = [light_json, light_exr, rerender]
     if refinement is not None:
+        assert refined is not None  # fit_light returns both or neither
         refined_dir = out / REFINED_DIR
         refined_dir.mkdir()
         for name, array in masked_maps(refined, mask).items():

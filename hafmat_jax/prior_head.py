@@ -133,6 +133,7 @@ def maps_from_heads(head_maps: dict, inputs: dict, blend: dict | None, cfg) -> d
     maps = {}
     for name, raw in head_maps.items():
         if name in sources:
+            assert blend is not None  # model.apply checks params have it when maps have sources
             priors = [jnp.asarray(inputs[c], raw.dtype) for c in sources[name]]
             fixed = jax.lax.stop_gradient(blend)
             base = blend_base(fixed["weights"][name].astype(raw.dtype), priors)

@@ -56,8 +56,8 @@ def environment_lights(
     Returns:
       DirectionalLights with [K, 3] leaves.
     """
-    env = jnp.asarray(env, jnp.float32) * exposure
-    return sample_envmap(env, samples, jax.random.key(seed), math.radians(yaw_deg))
+    scaled = jnp.asarray(env, jnp.float32) * exposure
+    return sample_envmap(scaled, samples, jax.random.key(seed), math.radians(yaw_deg))
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -312,6 +312,7 @@ def relight_files(
     out.parent.mkdir(parents=True, exist_ok=True)
     frames = max(turntable, 1)
     angles = [yaw + 360.0 * frame / frames for frame in range(frames)]
+    lights: bsdf.PointLights | bsdf.DirectionalLights
     if env is None:
         lights = bsdf.PointLights(*(leaf[None] for leaf in point_lights(exposure)))
     else:

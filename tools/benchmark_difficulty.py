@@ -208,7 +208,8 @@ def figure(root: pathlib.Path, split: str, out: pathlib.Path) -> pathlib.Path:
     meta = data.read_meta(root)
     lights = lights_from_meta(root, meta)
     views = sorted((root / split).glob("*/*"))[:2]
-    rows, labels = [], None
+    rows: list[list] = []
+    labels: list[str] = []
     for view in views:
         read = io.read_image
         mask = read(view / "mask.png")[..., :1]

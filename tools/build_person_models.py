@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import importlib.metadata
+import os
 import pathlib
 import subprocess
 import sys
@@ -61,6 +62,11 @@ def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def _installed(dist: importlib.metadata.Distribution, name: str | os.PathLike[str]) -> pathlib.Path:
+    """A file of an installed distribution: a wheel's files are plain files under site-packages."""
+    return pathlib.Path(str(dist.locate_file(name)))
+
+
 def read_sources() -> dict[str, bytes]:
     """The model files and the licence of the installed mediapipe 0.10.21, sha256-checked."""
     try:
@@ -71,15 +77,16 @@ def read_sources() -> dict[str, bytes]:
         found = "no mediapipe" if dist is None else f"mediapipe {dist.version}"
         raise SystemExit(f"error: {sys.executable} has {found}; run this tool in a venv with "
                          f"{REQUIREMENT} (--venv DIR makes one)")  # fmt: skip
-    sources = {name: pathlib.Path(dist.locate_file(name)).read_bytes() for name in SOURCE_SHA256}
+    sources = {name: _installed(dist, name).read_bytes() for name in SOURCE_SHA256}
     for name, expected in SOURCE_SHA256.items():
         if sha256(sources[name]) != expected:
             raise SystemExit(f"error: {name} has sha256 {sha256(sources[name])}, "
                              f"expected {expected}")  # fmt: skip
-    licence = [f for f in dist.files if f.name == "LICENSE" and ".dist-info" in str(f)]
+    # dist.files is None without a RECORD: then no LICENSE either.
+    licence = [f for f in dist.files or [] if f.name == "LICENSE" and ".dist-info" in str(f)]
     if len(licence) != 1:
         raise SystemExit(f"error: mediapipe {VERSION}'s dist-info has no single LICENSE file")
-    sources[LICENSE_FILE] = pathlib.Path(dist.locate_file(licence[0])).read_bytes()
+    sources[LICENSE_FILE] = _installed(dist, licence[0]).read_bytes()
     if b"Apache License\n                           Version 2.0" not in sources[LICENSE_FILE]:
         raise SystemExit(f"error: {licence[0]} is not the Apache License 2.0")
     return sources

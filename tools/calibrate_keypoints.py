@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     seed = int(meta["generator"]["seed"])
     assets = body.load_assets()
     table = candidates(assets, args.radius)
-    errors = {name: [] for name in table}
+    errors: dict[str, list[np.ndarray]] = {name: [] for name in table}
     for folder in sorted((args.data / args.split).glob("subject_*/view_*")):
         subject_index, view_index = int(folder.parent.name[-4:]), int(folder.name[-2:])
         photo = io.read_image(folder / "image.png", channels=3)

@@ -32,6 +32,7 @@ import platform
 import subprocess
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -87,7 +88,7 @@ def measure_view(folder: pathlib.Path, seed: int) -> tuple[dict, dict]:
     mask = io.read_image(folder / "mask.png")[..., 0] > 0.5
     pnor = io.read_image(folder / "guidance" / "pnor.png", channels=3)
     densepose = io.read_image(folder / "guidance" / "densepose.png", channels=3)
-    row = {"view": f"{folder.parent.name}/{folder.name}"}
+    row: dict[str, Any] = {"view": f"{folder.parent.name}/{folder.name}"}
     start = time.perf_counter()
     person = find_person(photo, name=row["view"])
     row["find_person_s"] = time.perf_counter() - start
@@ -171,7 +172,9 @@ def measure(root: pathlib.Path, split: str, limit: int | None) -> tuple[dict, li
     folders = sorted((root / split).glob("subject_*/view_*"))[:limit]
     if not folders:
         raise InputError(f"{root}: split {split!r} has no views")
-    rows, failures, shown = [], [], []
+    rows: list[dict] = []
+    failures: list[dict[str, str]] = []
+    shown: list[dict[str, np.ndarray]] = []
     for folder in folders:
         try:
             row, maps = measure_view(folder, seed)

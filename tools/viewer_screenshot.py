@@ -100,8 +100,8 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=5, help="frames per timing")
     parser.add_argument("--no-timing", action="store_true")
     args = parser.parse_args(argv)
-    with tempfile.TemporaryDirectory(prefix="hafmat-viewer-") as tmp:
-        tmp = pathlib.Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="hafmat-viewer-") as tmp_name:
+        tmp = pathlib.Path(tmp_name)
         view = make_view(tmp / "shot", args.resolution)
         page = viewer.write_viewer(view, tmp / "shot.html")
         screenshot(page, args.resolution, args.out)
