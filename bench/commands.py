@@ -31,9 +31,12 @@ def run_once(tree: pathlib.Path, argv: list[str]) -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree))
     start = time.perf_counter()
     process = subprocess.Popen(
-        [sys.executable, "-c", _CLI, *argv], cwd=tree, env=env,
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+        [sys.executable, "-c", _CLI, *argv],
+        cwd=tree,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     _, status, usage = os.wait4(process.pid, 0)
     wall = time.perf_counter() - start
     process.returncode = os.waitstatus_to_exitcode(status)

@@ -114,11 +114,17 @@ def profile(preset: str, size: int, batch: int, lights: int, repeats: int, seed:
     }
     rows["backward"] = {"ms": rows["forward+backward"]["ms"] - rows["forward"]["ms"]}
     return {
-        "preset": preset, "size": size, "batch": batch, "lights": lights, "repeats": repeats,
-        "checkout": str(pathlib.Path.cwd()), "machine": platform.processor() or platform.machine(),
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "jax": jax.__version__,
+        "preset": preset,
+        "size": size,
+        "batch": batch,
+        "lights": lights,
+        "repeats": repeats,
+        "checkout": str(pathlib.Path.cwd()),
+        "machine": platform.processor() or platform.machine(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "jax": jax.__version__,
         "parts_ms": {name: round(row["ms"], 1) for name, row in rows.items()},
-    }  # fmt: skip
+    }
 
 
 def main(argv=None) -> int:

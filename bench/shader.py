@@ -600,8 +600,15 @@ def main(argv=None):
             timings[("numpy", "fwd")] = numpy_forward
             timings[("numpy", "fwd+bwd")] = functools.partial(
                 numpy_forward_backward,
-                maps, positions, kind, first, second, args.chunk, mask, target,
-            )  # fmt: skip
+                maps,
+                positions,
+                kind,
+                first,
+                second,
+                args.chunk,
+                mask,
+                target,
+            )
             numpy_loss, numpy_grads = timings[("numpy", "fwd+bwd")]()
             check["numpy_loss_abs_diff"] = abs(float(numpy_loss) - float(reference_loss))
             check["numpy_grad_max_rel_diff"] = _max_relative_difference(
@@ -676,11 +683,20 @@ def main(argv=None):
             rows.append(row)
 
     columns = [
-        ("case", "case"), ("mode", "mode"), ("impl", "impl"), ("ms", "ms"), ("cpu_ms", "cpu ms"),
-        ("bwd_over_fwd", "bwd/fwd"), ("cpu_bwd_over_fwd", "cpu bwd/fwd"),
-        ("evals_per_s", "pixel-light evals/s"), ("x_jax", "vs jax"), ("x_numpy", "vs numpy"),
-        ("x_torch", "vs torch"), ("gflops", "GFLOP/s"), ("bound_fraction", "of matmul bound"),
-    ]  # fmt: skip
+        ("case", "case"),
+        ("mode", "mode"),
+        ("impl", "impl"),
+        ("ms", "ms"),
+        ("cpu_ms", "cpu ms"),
+        ("bwd_over_fwd", "bwd/fwd"),
+        ("cpu_bwd_over_fwd", "cpu bwd/fwd"),
+        ("evals_per_s", "pixel-light evals/s"),
+        ("x_jax", "vs jax"),
+        ("x_numpy", "vs numpy"),
+        ("x_torch", "vs torch"),
+        ("gflops", "GFLOP/s"),
+        ("bound_fraction", "of matmul bound"),
+    ]
     print()
     print(
         f"size {args.size}x{args.size}, median of {args.repeats} after warm-up "

@@ -58,10 +58,24 @@ PARITY_TOLERANCE = 1e-4
 GATED = ("loss_rel", "grad_norm_rel", "params_rel")
 """The float64 parity differences that must be below the tolerance."""
 COLUMNS = [
-    "impl", "preset", "size", "batch", "lights", "head", "remat", "data", "trainable_M",
-    "compile_s", "peak_gb", "temporaries_gb", "gflop", "step_ms", "cpu_ms", "images_per_s",
+    "impl",
+    "preset",
+    "size",
+    "batch",
+    "lights",
+    "head",
+    "remat",
+    "data",
+    "trainable_M",
+    "compile_s",
+    "peak_gb",
+    "temporaries_gb",
+    "gflop",
+    "step_ms",
+    "cpu_ms",
+    "images_per_s",
     "vs_torch",
-]  # fmt: skip
+]
 
 
 # ------------------------------------------------------------------------------------- batches
@@ -479,9 +493,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--remat", choices=("both", "on", "off"), default="both")
     parser.add_argument(
-        "--prior-head", choices=("paper", "residual", "both"), default="paper",
+        "--prior-head",
+        choices=("paper", "residual", "both"),
+        default="paper",
         help="the model's heads: the paper's, the prior-residual one, or both (same batch)",
-    )  # fmt: skip
+    )
     parser.add_argument("--repeats", type=int, default=3, help="timed steps (0: compile only)")
     parser.add_argument("--lights", type=int, default=37, help="M of L_relit (default 37)")
     parser.add_argument("--seed", type=int, default=0, help="init seed")

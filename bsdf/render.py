@@ -134,9 +134,18 @@ def _incidence_planes(is_point, first, point_planes):
 
 
 def _radiance_from_cosines(
-    lobes, albedo, roughness, specular, sss, cos_in_signed, cos_out_signed, cos_in_out, falloff,
-    second, albedo_partial=False,
-):  # fmt: skip
+    lobes,
+    albedo,
+    roughness,
+    specular,
+    sss,
+    cos_in_signed,
+    cos_out_signed,
+    cos_in_out,
+    falloff,
+    second,
+    albedo_partial=False,
+):
     """One light's radiance on channel planes, eq. 12 from the three dot products.
 
     `L_c = (d_c * diffuse + specular) max(n.wi, 0) [falloff] E_c` with `f_r = d * diffuse +
@@ -194,9 +203,18 @@ def _plane_light_radiance(m, is_point, positions, view, lobes, albedo_partial=Fa
         wi, falloff = _incidence_planes(is_point, first, points)
         cos_in_signed = vec.plane_dot(normal, wi)
         return _radiance_from_cosines(
-            lobes, albedo, roughness, specular, sss, cos_in_signed, cos_out_signed,
-            vec.plane_dot(wi, view), falloff, second, albedo_partial,
-        )  # fmt: skip
+            lobes,
+            albedo,
+            roughness,
+            specular,
+            sss,
+            cos_in_signed,
+            cos_out_signed,
+            vec.plane_dot(wi, view),
+            falloff,
+            second,
+            albedo_partial,
+        )
 
     return light_radiance
 

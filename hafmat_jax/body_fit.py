@@ -54,10 +54,18 @@ from hafmat_jax.person import KEYPOINT_NAMES, VISIBLE, find_person
 # The fitted body
 
 POSED_BONES = (
-    "spine04", "spine02", "neck01",
-    "upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R",
-    "upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R",
-)  # fmt: skip
+    "spine04",
+    "spine02",
+    "neck01",
+    "upperarm01.L",
+    "upperarm01.R",
+    "lowerarm01.L",
+    "lowerarm01.R",
+    "upperleg01.L",
+    "upperleg01.R",
+    "lowerleg01.L",
+    "lowerleg01.R",
+)
 """The bones the fit rotates: those `train.synth.subjects.pose_rotations` poses."""
 _AXIS_JOINTS = ("wrist.L", "wrist.R", "foot.L", "foot.R")
 """Bone heads that, with the elbows and knees, give the hinges' flexion axes."""
@@ -110,18 +118,31 @@ KEYPOINT_ANCHORS: dict[str, tuple[str, int] | tuple[str, str]] = {
     "right_foot_index": ("vertex", 5838),
 }
 """The fitted keypoints (the others, the eyes' corners and the mouth, are not used)."""
-KEYPOINT_WEIGHTS = {"left_pinky": 0.3, "right_pinky": 0.3, "left_index": 0.3,
-                    "right_index": 0.3, "left_thumb": 0.3, "right_thumb": 0.3}  # fmt: skip
+KEYPOINT_WEIGHTS = {
+    "left_pinky": 0.3,
+    "right_pinky": 0.3,
+    "left_index": 0.3,
+    "right_index": 0.3,
+    "left_thumb": 0.3,
+    "right_thumb": 0.3,
+}
 """Keypoints trusted less than the others (weight 1): the hand points, as the hands do not move."""
 LIMBS = (
-    ("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"),
-    ("right_shoulder", "right_elbow"), ("right_elbow", "right_wrist"),
-    ("left_hip", "left_knee"), ("left_knee", "left_ankle"),
-    ("right_hip", "right_knee"), ("right_knee", "right_ankle"),
-    ("right_shoulder", "left_shoulder"), ("right_hip", "left_hip"),
-    ("left_hip", "left_shoulder"), ("right_hip", "right_shoulder"),
-    ("left_ankle", "left_foot_index"), ("right_ankle", "right_foot_index"),
-)  # fmt: skip
+    ("left_shoulder", "left_elbow"),
+    ("left_elbow", "left_wrist"),
+    ("right_shoulder", "right_elbow"),
+    ("right_elbow", "right_wrist"),
+    ("left_hip", "left_knee"),
+    ("left_knee", "left_ankle"),
+    ("right_hip", "right_knee"),
+    ("right_knee", "right_ankle"),
+    ("right_shoulder", "left_shoulder"),
+    ("right_hip", "left_hip"),
+    ("left_hip", "left_shoulder"),
+    ("right_hip", "right_shoulder"),
+    ("left_ankle", "left_foot_index"),
+    ("right_ankle", "right_foot_index"),
+)
 """Keypoint pairs whose 3D direction is fitted to mediapipe's world keypoints."""
 HINGE_RANGE_DEG = {"elbow": (-5.0, 150.0), "knee": (-5.0, 150.0)}
 """Allowed flexion of the hinges; outside it a steep penalty (hyperextension a little)."""
@@ -356,8 +377,9 @@ def silhouette_vertices() -> np.ndarray:
     )
     vertex_area = np.bincount(tri.reshape(-1), np.repeat(area, 3), minlength=len(v))
     rng = np.random.default_rng(20261217)
-    return np.sort(rng.choice(len(v), SILHOUETTE_POINTS, replace=False,
-                              p=vertex_area / vertex_area.sum()))  # fmt: skip
+    return np.sort(
+        rng.choice(len(v), SILHOUETTE_POINTS, replace=False, p=vertex_area / vertex_area.sum())
+    )
 
 
 @functools.cache
@@ -384,8 +406,9 @@ def _tables() -> _Tables:
             anchor_points.append([ends[0 if kind == "head" else 1][b] for ends in heads_tails])
             anchor_groups.append(np.eye(1 + len(POSED_BONES))[groups[b]])
     node_points = np.concatenate(
-        [np.stack([shaped[chosen] for shaped in node_shapes]),
-         np.stack(anchor_points, axis=1)], axis=1)  # fmt: skip
+        [np.stack([shaped[chosen] for shaped in node_shapes]), np.stack(anchor_points, axis=1)],
+        axis=1,
+    )
     joint_index = [assets.bone_index(n) for n in POSED_BONES + _AXIS_JOINTS]
     index = {name: i for i, name in enumerate(KEYPOINT_NAMES)}
     return _Tables(
@@ -489,8 +512,13 @@ def _summary(params, data):
     sliders = slider_values(params["shape"])
     joints = jnp.einsum("n,njc->jc", node_weights(sliders), _tables().node_joints)
     grid, camera = fitted_points(params, data)
-    return {"grid": grid, "camera": camera, "rotations": bone_rotations(params, joints),
-            "global": rotation(params["global"]), "sliders": sliders}  # fmt: skip
+    return {
+        "grid": grid,
+        "camera": camera,
+        "rotations": bone_rotations(params, joints),
+        "global": rotation(params["global"]),
+        "sliders": sliders,
+    }
 
 
 def _sample(image, grid):
@@ -581,8 +609,12 @@ def _mask_grid(mask, height, width):
     """
     _, (columns, rows) = _frame(height, width)
     rows, columns = max(1, round(rows)), max(1, round(columns))
-    small = skimage.transform.resize(np.asarray(mask, np.float32), (rows, columns), order=1,
-                                     anti_aliasing=True) > 0.5  # fmt: skip
+    small = (
+        skimage.transform.resize(
+            np.asarray(mask, np.float32), (rows, columns), order=1, anti_aliasing=True
+        )
+        > 0.5
+    )
     allowed = np.ones((FIT_GRID + 2, FIT_GRID + 2), bool)
     allowed[1 : rows + 1, 1 : columns + 1] = small
     return allowed, small
@@ -639,10 +671,16 @@ def _zero_params():
     """The solver's unknowns at the rest pose, average shape, identity camera."""
     zeros = functools.partial(np.zeros, dtype=np.float32)
     return {
-        "camera": zeros(3), "global": zeros(3), "spine": zeros(3), "neck": zeros(3),
-        "shoulder": zeros((2, 3)), "elbow": zeros(2), "hip": zeros((2, 3)), "knee": zeros(2),
+        "camera": zeros(3),
+        "global": zeros(3),
+        "spine": zeros(3),
+        "neck": zeros(3),
+        "shoulder": zeros((2, 3)),
+        "elbow": zeros(2),
+        "hip": zeros((2, 3)),
+        "knee": zeros(2),
         "shape": zeros(3),
-    }  # fmt: skip
+    }
 
 
 def _kabsch(source, target, weight):
@@ -660,8 +698,9 @@ def _axis_angle(matrix):
     angle = math.acos(float(np.clip((np.trace(matrix) - 1) / 2, -1.0, 1.0)))
     if angle < 1e-6:
         return np.zeros(3)
-    axis = np.asarray([matrix[2, 1] - matrix[1, 2], matrix[0, 2] - matrix[2, 0],
-                       matrix[1, 0] - matrix[0, 1]]) / (2 * math.sin(angle))  # fmt: skip
+    axis = np.asarray(
+        [matrix[2, 1] - matrix[1, 2], matrix[0, 2] - matrix[2, 0], matrix[1, 0] - matrix[0, 1]]
+    ) / (2 * math.sin(angle))
     return axis * angle
 
 
@@ -720,8 +759,9 @@ def solve_stage(params, data, weights, steps):
         (params, optimistix RESULTS, steps taken).
     """
     solver = optx.LevenbergMarquardt(rtol=1e-4, atol=1e-4)
-    sol = optx.least_squares(residuals, solver, params, (data, weights), max_steps=steps,
-                             throw=False)  # fmt: skip
+    sol = optx.least_squares(
+        residuals, solver, params, (data, weights), max_steps=steps, throw=False
+    )
     return sol.value, sol.result, sol.stats["num_steps"]
 
 
@@ -731,12 +771,16 @@ def _check_person(person, height, width):
     for field, shape in shapes.items():
         value = np.asarray(getattr(person, field, None))
         if value.shape != shape or not np.all(np.isfinite(value)):
-            raise InputError(f"person.{field}: expected finite {list(shape)} values "
-                             f"(a find_person result), got shape {list(value.shape)}")  # fmt: skip
+            raise InputError(
+                f"person.{field}: expected finite {list(shape)} values "
+                f"(a find_person result), got shape {list(value.shape)}"
+            )
     mask = np.asarray(person.mask)
     if mask.shape != (height, width):
-        raise InputError(f"person.mask: expected the photo's size {height} x {width}, got shape "
-                         f"{list(mask.shape)}")  # fmt: skip
+        raise InputError(
+            f"person.mask: expected the photo's size {height} x {width}, got shape "
+            f"{list(mask.shape)}"
+        )
     if not (mask > 0.5).any():
         raise InputError("person.mask: empty (no pixel above 0.5)")
 
@@ -771,8 +815,9 @@ def fit_body(image, person=None, *, name="image", steps=DEFAULT_STEPS):
     params, data = _start(data, person)
     results, counts = [], []
     for weights in STAGES:
-        params, result, count = solve_stage(params, data, jnp.asarray(weights, jnp.float32),
-                                            int(steps))  # fmt: skip
+        params, result, count = solve_stage(
+            params, data, jnp.asarray(weights, jnp.float32), int(steps)
+        )
         # Plain float32 arrays again: the solver hands back weakly typed leaves, which would make
         # the next stage a second program.
         params = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
@@ -823,8 +868,13 @@ def posed_vertices(fit: BodyFit):
     pixel_y = -fit.scale * camera[:, 1] + fit.offset[1]
     # Photo pixels to the [-1, 1]^2 frame: the frame's edges are 0 and W (H), as for keypoints.
     points = np.stack(
-        [2 * pixel_x / fit.width - 1, 1 - 2 * pixel_y / fit.height,
-         camera[:, 2] * fit.scale / max(fit.width, fit.height)], axis=1)  # fmt: skip
+        [
+            2 * pixel_x / fit.width - 1,
+            1 - 2 * pixel_y / fit.height,
+            camera[:, 2] * fit.scale / max(fit.width, fit.height),
+        ],
+        axis=1,
+    )
     return points, normals
 
 

@@ -105,6 +105,7 @@ def as_rgb(image: np.ndarray) -> np.ndarray:
 
 
 # matplotlib's viridis sampled at 17 evenly spaced points (perceptually uniform, readable in grey).
+# A numeric table, four colours to a row (the formatter would give each of the 17 its own line).
 VIRIDIS = np.array([
     (0.267, 0.005, 0.329), (0.282, 0.095, 0.417), (0.279, 0.175, 0.483), (0.259, 0.252, 0.525),
     (0.230, 0.322, 0.546), (0.199, 0.388, 0.555), (0.173, 0.449, 0.558), (0.149, 0.508, 0.557),
@@ -225,9 +226,12 @@ def fit_cell(image, size: tuple[int, int]) -> np.ndarray:
         return image
     enlarge = size[0] >= image.shape[0] and size[1] >= image.shape[1]
     return resize(
-        image, (*size, image.shape[-1]), order=0 if enlarge else 1, anti_aliasing=not enlarge,
+        image,
+        (*size, image.shape[-1]),
+        order=0 if enlarge else 1,
+        anti_aliasing=not enlarge,
         preserve_range=True,
-    ).astype(np.float32)  # fmt: skip
+    ).astype(np.float32)
 
 
 def letterbox(image, height: int, width: int, background: float = 0.0) -> np.ndarray:

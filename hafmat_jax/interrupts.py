@@ -96,8 +96,10 @@ class _Watcher:
         if deferral is not None and deferral.armed:
             if deferral.signal is None:
                 deferral.signal = signum
-                _say(f"{name}: finishing the step in flight, saving and stopping ({name} again "
-                     "stops at once)")  # fmt: skip
+                _say(
+                    f"{name}: finishing the step in flight, saving and stopping ({name} again "
+                    "stops at once)"
+                )
                 return
             self._end(signum, f"stopped by {name} again, at once", deferral.note)
         self._end(signum, f"stopped by {name}", self.notes[-1] if self.notes else None)

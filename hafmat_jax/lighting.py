@@ -527,8 +527,17 @@ def light_to_json(estimate):
     }
     if estimate.model == "sh9":
         entry["sh9_coefficients"] = np.asarray(estimate.light, np.float64).tolist()
-        entry["sh9_order"] = ["Y00", "Y1-1 (y)", "Y10 (z)", "Y11 (x)", "Y2-2 (xy)", "Y2-1 (yz)",
-                              "Y20 (3z^2-1)", "Y21 (xz)", "Y22 (x^2-y^2)"]  # fmt: skip
+        entry["sh9_order"] = [
+            "Y00",
+            "Y1-1 (y)",
+            "Y10 (z)",
+            "Y11 (x)",
+            "Y2-2 (xy)",
+            "Y2-1 (yz)",
+            "Y20 (3z^2-1)",
+            "Y21 (xz)",
+            "Y22 (x^2-y^2)",
+        ]
         entry["num_samples"] = estimate.num_samples
     else:
         entry["directions"] = np.asarray(estimate.directions, np.float64).tolist()

@@ -56,13 +56,40 @@ POSE_MODEL = MODEL_DIR / "pose_landmarker_full.task"
 """BlazePose detector + "full" landmarker as one mediapipe Tasks bundle (docs/person.md)."""
 
 KEYPOINT_NAMES = (
-    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
-    "right_eye_outer", "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder",
-    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_pinky",
-    "right_pinky", "left_index", "right_index", "left_thumb", "right_thumb", "left_hip",
-    "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle", "left_heel",
-    "right_heel", "left_foot_index", "right_foot_index",
-)  # fmt: skip
+    "nose",
+    "left_eye_inner",
+    "left_eye",
+    "left_eye_outer",
+    "right_eye_inner",
+    "right_eye",
+    "right_eye_outer",
+    "left_ear",
+    "right_ear",
+    "mouth_left",
+    "mouth_right",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+    "left_pinky",
+    "right_pinky",
+    "left_index",
+    "right_index",
+    "left_thumb",
+    "right_thumb",
+    "left_hip",
+    "right_hip",
+    "left_knee",
+    "right_knee",
+    "left_ankle",
+    "right_ankle",
+    "left_heel",
+    "right_heel",
+    "left_foot_index",
+    "right_foot_index",
+)
 """BlazePose's 33 keypoints in output order; left and right are the person's own."""
 FIRST_BODY_KEYPOINT = KEYPOINT_NAMES.index("left_shoulder")
 """Keypoints 0-10 are the face; 11-32 (shoulders down) are the body."""
@@ -122,8 +149,9 @@ def _as_rgb8(image, name):
     elif array.ndim == 2:
         array, channels = array[..., None], 1
     else:
-        raise InputError(f"{name}: expected an [H, W] or [H, W, C] image with C in 1-4, "
-                         f"got shape {array.shape}")  # fmt: skip
+        raise InputError(
+            f"{name}: expected an [H, W] or [H, W, C] image with C in 1-4, got shape {array.shape}"
+        )
     if array.shape[0] == 0 or array.shape[1] == 0:
         raise InputError(f"{name}: the image is empty (shape {array.shape})")
     colour = array[..., :3] if channels >= 3 else np.repeat(array[..., :1], 3, axis=-1)
@@ -134,8 +162,9 @@ def _as_rgb8(image, name):
             raise InputError(f"{name}: the image holds NaN or infinite values")
         low, high = float(colour.min()), float(colour.max())
         if low < 0.0 or high > 1.0:
-            raise InputError(f"{name}: float pixels must lie in [0, 1], got [{low:.4g}, "
-                             f"{high:.4g}]")  # fmt: skip
+            raise InputError(
+                f"{name}: float pixels must lie in [0, 1], got [{low:.4g}, {high:.4g}]"
+            )
         rgb = np.rint(colour * 255.0).astype(np.uint8)
     else:
         raise InputError(f"{name}: pixels must be uint8 or float in [0, 1], got {colour.dtype}")
@@ -202,8 +231,9 @@ def _landmarker(min_detection_confidence):
     """A mediapipe PoseLandmarker on `POSE_MODEL` (IMAGE mode, up to `MAX_PEOPLE`, masks on)."""
     _, base_options, vision = _mediapipe()
     if not POSE_MODEL.is_file():
-        raise InputError(f"{POSE_MODEL} is missing: run tools/build_person_models.py "
-                         "(docs/person.md)")  # fmt: skip
+        raise InputError(
+            f"{POSE_MODEL} is missing: run tools/build_person_models.py (docs/person.md)"
+        )
     options = vision.PoseLandmarkerOptions(
         base_options=base_options(model_asset_path=str(POSE_MODEL)),
         running_mode=vision.RunningMode.IMAGE,
@@ -313,8 +343,9 @@ def find_person(image, *, name="image", allow_several=False, min_body_keypoints=
     needed = MIN_BODY_KEYPOINTS if min_body_keypoints is None else int(min_body_keypoints)
     found = _distinct(_detect(rgb, DETECTION_CONFIDENCE))
     if not found:
-        raise InputError(f"{name}: no person found (the pose detector looks for a person "
-                         "with the face in view)")  # fmt: skip
+        raise InputError(
+            f"{name}: no person found (the pose detector looks for a person with the face in view)"
+        )
     if len(found) < MAX_PEOPLE:
         found = _distinct(found + _detect(rgb, SECOND_PERSON_CONFIDENCE))
         found.sort(key=_area, reverse=True)
@@ -323,16 +354,22 @@ def find_person(image, *, name="image", allow_several=False, min_body_keypoints=
         centres = ", ".join(f"x = {p.keypoints[0, 0]:.0f}" for p in found)
         message = f"{name}: {len(found)} people found (noses at {centres} px)"
         if not allow_several:
-            raise InputError(f"{message}; crop the photo to one person, or pass "
-                             "allow_several=True to keep the larger")  # fmt: skip
-        warnings.warn(f"{message}; keeping the larger, nose at x = {person.keypoints[0, 0]:.0f} px",
-                      stacklevel=2)  # fmt: skip
+            raise InputError(
+                f"{message}; crop the photo to one person, or pass "
+                "allow_several=True to keep the larger"
+            )
+        warnings.warn(
+            f"{message}; keeping the larger, nose at x = {person.keypoints[0, 0]:.0f} px",
+            stacklevel=2,
+        )
     body = visible_body_keypoints(person, height, width)
     if len(body) < needed:
         seen = ", ".join(KEYPOINT_NAMES[i] for i in body) or "none"
-        raise InputError(f"{name}: too little body in view for a body photo: visible body "
-                         f"keypoints (shoulders down): {seen}; at least {needed} are needed "
-                         "(a face or head-and-shoulders close-up is not enough)")  # fmt: skip
+        raise InputError(
+            f"{name}: too little body in view for a body photo: visible body "
+            f"keypoints (shoulders down): {seen}; at least {needed} are needed "
+            "(a face or head-and-shoulders close-up is not enough)"
+        )
     if not (person.mask > 0.5).any():
         raise InputError(f"{name}: a person was found but the segmentation mask is empty")
     return person._replace(count=len(found))

@@ -96,9 +96,15 @@ def plan_layout(height: int, width: int, resolution: int, multiple: int = MULTIP
     canvas_h = -(-scaled_h // multiple) * multiple
     canvas_w = -(-scaled_w // multiple) * multiple
     return Layout(
-        height, width, scaled_h, scaled_w,
-        (canvas_h - scaled_h) // 2, (canvas_w - scaled_w) // 2, canvas_h, canvas_w,
-    )  # fmt: skip
+        height,
+        width,
+        scaled_h,
+        scaled_w,
+        (canvas_h - scaled_h) // 2,
+        (canvas_w - scaled_w) // 2,
+        canvas_h,
+        canvas_w,
+    )
 
 
 def model_size(layout: Layout) -> tuple[int, int]:
@@ -127,8 +133,10 @@ def to_canvas(image: np.ndarray, layout: Layout, order: int = 1) -> np.ndarray:
     """[H, W, C] at the photo's size -> [canvas_h, canvas_w, C], zero padded."""
     scaled = resample(image, model_size(layout), order)
     canvas = np.zeros((layout.canvas_height, layout.canvas_width, image.shape[-1]), np.float32)
-    canvas[layout.top : layout.top + layout.scaled_height,
-           layout.left : layout.left + layout.scaled_width] = scaled  # fmt: skip
+    canvas[
+        layout.top : layout.top + layout.scaled_height,
+        layout.left : layout.left + layout.scaled_width,
+    ] = scaled
     return canvas
 
 
@@ -137,8 +145,10 @@ def from_canvas(
 ) -> np.ndarray:
     """[canvas_h, canvas_w, C] -> [H, W, C]: the photo's crop, at the photo's size ("original")
     or at the model's resolution ("model", `model_size`)."""
-    crop = canvas[layout.top : layout.top + layout.scaled_height,
-                  layout.left : layout.left + layout.scaled_width]  # fmt: skip
+    crop = canvas[
+        layout.top : layout.top + layout.scaled_height,
+        layout.left : layout.left + layout.scaled_width,
+    ]
     if output_size == "model":
         return np.array(crop, np.float32)
     return resample(crop, (layout.height, layout.width), order)
@@ -849,9 +859,11 @@ def light_report(light_fit: LightFit) -> dict:
     """
     estimate, refinement, _ = light_fit
     report = {
-        "psnr": float(estimate.psnr), "psnr_refined": None,
-        "success": bool(estimate.success), "message": estimate.message,
-    }  # fmt: skip
+        "psnr": float(estimate.psnr),
+        "psnr_refined": None,
+        "success": bool(estimate.success),
+        "message": estimate.message,
+    }
     if refinement is not None:
         report["psnr_refined"] = float(refinement.psnr_after)
         report["psnr_before_refinement"] = float(refinement.psnr_before)

@@ -192,10 +192,12 @@ def _tile_renderer(devices: tuple):
     def render(tiles, positions, lights, brdf):
         # check_vma=False: bsdf.render's scan starts its sums from constants (not per device).
         per_device = jax.shard_map(
-            functools.partial(_shade_tiles, brdf=brdf), mesh=mesh,
-            in_specs=(split, split, jax.sharding.PartitionSpec()), out_specs=split,
+            functools.partial(_shade_tiles, brdf=brdf),
+            mesh=mesh,
+            in_specs=(split, split, jax.sharding.PartitionSpec()),
+            out_specs=split,
             check_vma=False,
-        )  # fmt: skip
+        )
         return per_device(tiles, positions, lights)
 
     return render
@@ -420,8 +422,12 @@ def write_gif(path, images, seconds_per_frame: float = GIF_FRAME_SECONDS) -> pat
         )
     encoded = bytes_io.BytesIO()
     frames[0].save(
-        encoded, format="GIF", save_all=True, append_images=frames[1:], loop=0,
+        encoded,
+        format="GIF",
+        save_all=True,
+        append_images=frames[1:],
+        loop=0,
         duration=round(seconds_per_frame * 1000),
-    )  # fmt: skip
+    )
     atomic_write(path, encoded.getvalue())
     return pathlib.Path(path)

@@ -123,11 +123,17 @@ def measure(root: pathlib.Path, split: str) -> dict:
         rows[row] = {k: v for k, v in summary.items() if k in evaluate.MATERIAL_COLUMNS}
     gap = evaluate.summarise(ceiling)
     rows["GT, no shadows"] = {k: v for k, v in gap.items() if k in evaluate.RELIT_COLUMNS}
-    return {"dataset": str(root), "split": split, "views": len(ceiling),
-            "resolution": dataset.resolution,
-            "generator": dataset.meta.get("generator", {}).get("version"),
-            "blend_weights": {k: list(v) for k, v in weights.items()},
-            "rows": rows, "paper": evaluate.PAPER_PRIOR_ROWS, "checks": checks(rows)}  # fmt: skip
+    return {
+        "dataset": str(root),
+        "split": split,
+        "views": len(ceiling),
+        "resolution": dataset.resolution,
+        "generator": dataset.meta.get("generator", {}).get("version"),
+        "blend_weights": {k: list(v) for k, v in weights.items()},
+        "rows": rows,
+        "paper": evaluate.PAPER_PRIOR_ROWS,
+        "checks": checks(rows),
+    }
 
 
 def checks(rows: dict) -> dict:
@@ -214,12 +220,18 @@ def figure(root: pathlib.Path, split: str, out: pathlib.Path) -> pathlib.Path:
         read = io.read_image
         mask = read(view / "mask.png")[..., :1]
         truth = {n: read(view / f"{n}.png") for n in schema.MAP_NAMES}
-        bare = render_srgb(schema.materials_from_maps({k: v[None] for k, v in truth.items()}),
-                           mask[None], lights["real_1"])  # fmt: skip
+        bare = render_srgb(
+            schema.materials_from_maps({k: v[None] for k, v in truth.items()}),
+            mask[None],
+            lights["real_1"],
+        )
         cells = {"PHOTO": read(view / "image.png")}
         for name, short in (("normal", "N"), ("diffuse", "D"), ("roughness", "R")):
-            for source, folder, prefix in (("GT", "", ""), ("HM", "guidance", "hm_"),
-                                           ("AFHR", "guidance", "afhr_")):  # fmt: skip
+            for source, folder, prefix in (
+                ("GT", "", ""),
+                ("HM", "guidance", "hm_"),
+                ("AFHR", "guidance", "afhr_"),
+            ):
                 cells[f"{source} {short}"] = figures.map_cell(
                     name, read(view / folder / f"{prefix}{name}.png"), mask
                 )

@@ -75,13 +75,16 @@ def read_sources() -> dict[str, bytes]:
         dist = None
     if dist is None or dist.version != VERSION:
         found = "no mediapipe" if dist is None else f"mediapipe {dist.version}"
-        raise SystemExit(f"error: {sys.executable} has {found}; run this tool in a venv with "
-                         f"{REQUIREMENT} (--venv DIR makes one)")  # fmt: skip
+        raise SystemExit(
+            f"error: {sys.executable} has {found}; run this tool in a venv with "
+            f"{REQUIREMENT} (--venv DIR makes one)"
+        )
     sources = {name: _installed(dist, name).read_bytes() for name in SOURCE_SHA256}
     for name, expected in SOURCE_SHA256.items():
         if sha256(sources[name]) != expected:
-            raise SystemExit(f"error: {name} has sha256 {sha256(sources[name])}, "
-                             f"expected {expected}")  # fmt: skip
+            raise SystemExit(
+                f"error: {name} has sha256 {sha256(sources[name])}, expected {expected}"
+            )
     # dist.files is None without a RECORD: then no LICENSE either.
     licence = [f for f in dist.files or [] if f.name == "LICENSE" and ".dist-info" in str(f)]
     if len(licence) != 1:
@@ -98,8 +101,10 @@ def with_image_metadata(model: bytes, name: str, mean: float, std: float) -> byt
 
     writer = metadata_writer.MetadataWriter.create(bytearray(model))
     # Apache-2.0 asks modified files to say so: the description does.
-    description = (f"BlazePose from {REQUIREMENT}'s wheel, weights unchanged; input metadata "
-                   "added by hafmat_jax's tools/build_person_models.py")  # fmt: skip
+    description = (
+        f"BlazePose from {REQUIREMENT}'s wheel, weights unchanged; input metadata "
+        "added by hafmat_jax's tools/build_person_models.py"
+    )
     writer.add_general_info(name, description)
     writer.add_image_input(norm_mean=[mean], norm_std=[std])
     tflite, _ = writer.populate()
@@ -157,8 +162,12 @@ def build(out: pathlib.Path) -> dict[str, str]:
         data = (out / name).read_bytes()
         written[name] = sha256(data)
         expected = EXPECTED_OUTPUTS.get(name)
-        match = "" if expected is None else (" (as vendored)" if expected == written[name]
-                                             else " (DIFFERS from the vendored file)")  # fmt: skip
+        if expected is None:
+            match = ""
+        elif expected == written[name]:
+            match = " (as vendored)"
+        else:
+            match = " (DIFFERS from the vendored file)"
         print(f"  {out / name}: {len(data)} bytes, sha256 {written[name]}{match}")
     return written
 
@@ -166,8 +175,11 @@ def build(out: pathlib.Path) -> dict[str, str]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("assets/models"))
-    parser.add_argument("--venv", type=pathlib.Path, help="make this venv (python3.11, "
-                        f"{REQUIREMENT}) if it is missing and run the tool in it")  # fmt: skip
+    parser.add_argument(
+        "--venv",
+        type=pathlib.Path,
+        help=f"make this venv (python3.11, {REQUIREMENT}) if it is missing and run the tool in it",
+    )
     args = parser.parse_args(argv)
     if args.venv is not None:
         python = args.venv / "bin" / "python"

@@ -104,8 +104,15 @@ def main(argv=None) -> int:
         subject_index, view_index = int(folder.parent.name[-4:]), int(folder.name[-2:])
         photo = io.read_image(folder / "image.png", channels=3)
         person = find_person(photo)
-        projected = project_candidates(assets, table, subjects.sample_subject(seed, subject_index),
-                                       seed, subject_index, view_index, photo.shape[0])  # fmt: skip
+        projected = project_candidates(
+            assets,
+            table,
+            subjects.sample_subject(seed, subject_index),
+            seed,
+            subject_index,
+            view_index,
+            photo.shape[0],
+        )
         for name, points in projected.items():
             k = KEYPOINT_NAMES.index(name)
             if person.visibility[k] > VISIBLE:
@@ -124,11 +131,17 @@ def main(argv=None) -> int:
         for key in (name, twin) if twin else (name,):
             current = options.index(body_fit.KEYPOINT_ANCHORS[name])
             chosen = table[key][best]
-            report[key] = {"current": list(body_fit.KEYPOINT_ANCHORS[key]),
-                           "current_px": float(mean[current]), "best": list(chosen),
-                           "best_px": float(mean[best]), "views": len(pooled)}  # fmt: skip
-            print(f'    "{key}": {tuple(chosen)!r},  # {mean[best]:.2f} px (pair mean; was '
-                  f"{body_fit.KEYPOINT_ANCHORS[key]}: {mean[current]:.2f} px)")  # fmt: skip
+            report[key] = {
+                "current": list(body_fit.KEYPOINT_ANCHORS[key]),
+                "current_px": float(mean[current]),
+                "best": list(chosen),
+                "best_px": float(mean[best]),
+                "views": len(pooled),
+            }
+            print(
+                f'    "{key}": {tuple(chosen)!r},  # {mean[best]:.2f} px (pair mean; was '
+                f"{body_fit.KEYPOINT_ANCHORS[key]}: {mean[current]:.2f} px)"
+            )
     if args.json:
         args.json.write_text(json.dumps(report, indent=1) + "\n")
     return 0

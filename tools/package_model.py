@@ -74,8 +74,9 @@ def package(run, out, data_dir, split="test", progress=True) -> dict:
         raise InputError(f"{run}: no checkpoint found")
     params, cfg, meta = experiments.load_model(run)
     data_meta = data.read_meta(data_dir)
-    generator = {key: value for key, value in data_meta.get("generator", {}).items()
-                 if key in GENERATOR_KEYS}  # fmt: skip
+    generator = {
+        key: value for key, value in data_meta.get("generator", {}).items() if key in GENERATOR_KEYS
+    }
     settings = {key: meta.get(key) for key in ("preset", "ablation", "seed", "optimizer", "loss")}
     record = {
         "run": str(run),
