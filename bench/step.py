@@ -101,7 +101,7 @@ def open_dataset(path):
     """The train split of a dataset folder, with every guidance component (train.data.Dataset)."""
     from train import data
 
-    dataset = data.Dataset(path, "train", components=GUIDANCE_COMPONENTS)
+    dataset = data.Dataset(path, "train", components=tuple(GUIDANCE_COMPONENTS))
     if not len(dataset):
         raise InputError(f"--data {path}: the train split has no samples")
     return dataset

@@ -49,6 +49,7 @@ def stage_times(size, repeats):
         files, _ = synth.make_view(subject, built, 0, 0, size, lights)
         assets = body.load_assets()
         rng = np.random.default_rng(0)
+        shared_rng = np.random.default_rng(1)  # the subject's shared prior error (view.make_view)
         camera = subjects.frame_camera(built.posed, 20.0, rng)
         points = camera.points(built.posed)
         normals = camera.directions(body.vertex_normals(built.posed, assets.triangles))
@@ -56,7 +57,7 @@ def stage_times(size, repeats):
         mask = fragments.triangle >= 0
         gt = {name: files[name] for name in MAP_NAMES}
         environment = envmaps.photo_hdris()[0]
-        photo_lights = render.photo_lights(environment[1], envmaps.ENV_SAMPLES, _key(), 0.0)
+        photo_lights = relight.sample_envmap(environment[1], envmaps.ENV_SAMPLES, _key(), 0.0)
         background = envmaps.background(environment[2], 1.0, 0.0, size)
 
         classes = maps.material_maps(assets, built.fields, built.look, fragments, normals)[1]
@@ -85,7 +86,7 @@ def stage_times(size, repeats):
             ),
             "DensePose + HM + AFHR priors": lambda: (
                 body_guidance.densepose_map(fragments),
-                priors.priors(gt, classes, photo, mask, photo_lights, rng),
+                priors.priors(gt, classes, photo, mask, photo_lights, rng, shared_rng),
             ),
             "render photo + 6 relit (shadowed)": lambda: render.render_view(
                 gt, mask, photo_lights, lights, background, visibility
