@@ -37,6 +37,7 @@ import gc
 import os
 import sys
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -57,10 +58,24 @@ PARITY_TOLERANCE = 1e-4
 GATED = ("loss_rel", "grad_norm_rel", "params_rel")
 """The float64 parity differences that must be below the tolerance."""
 COLUMNS = [
-    "impl", "preset", "size", "batch", "lights", "head", "remat", "data", "trainable_M",
-    "compile_s", "peak_gb", "temporaries_gb", "gflop", "step_ms", "cpu_ms", "images_per_s",
+    "impl",
+    "preset",
+    "size",
+    "batch",
+    "lights",
+    "head",
+    "remat",
+    "data",
+    "trainable_M",
+    "compile_s",
+    "peak_gb",
+    "temporaries_gb",
+    "gflop",
+    "step_ms",
+    "cpu_ms",
+    "images_per_s",
     "vs_torch",
-]  # fmt: skip
+]
 
 
 # ------------------------------------------------------------------------------------- batches
@@ -86,7 +101,7 @@ def open_dataset(path):
     """The train split of a dataset folder, with every guidance component (train.data.Dataset)."""
     from train import data
 
-    dataset = data.Dataset(path, "train", components=GUIDANCE_COMPONENTS)
+    dataset = data.Dataset(path, "train", components=tuple(GUIDANCE_COMPONENTS))
     if not len(dataset):
         raise InputError(f"--data {path}: the train split has no samples")
     return dataset
@@ -409,7 +424,7 @@ def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[d
         "relit_checkpoint": not args.torch_no_checkpoint,
         "channels_last": args.torch_channels_last,
     }
-    check = {"impl": impl}
+    check: dict[str, Any] = {"impl": impl}
     if impl == "torch" and not args.no_parity64:
         # First, so that its float64 copies of the model are freed before the timed peer exists.
         side = args.parity_size or batch_arrays["image"].shape[1]
@@ -420,7 +435,7 @@ def torch_case(impl: str, cfg, first: dict, batch_arrays: dict, args) -> tuple[d
         check["float64"]["size"] = side
         print(f"parity {impl} " + _format_check("float64", check["float64"]), flush=True)
         gc.collect()
-    row = {"impl": impl}
+    row: dict[str, Any] = {"impl": impl}
     start = time.perf_counter()
     peer, metrics, batch = first_torch_step(
         cfg, first["params"], batch_arrays, args.lights, compile=impl == "torch.compile", **options
@@ -478,9 +493,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--remat", choices=("both", "on", "off"), default="both")
     parser.add_argument(
-        "--prior-head", choices=("paper", "residual", "both"), default="paper",
+        "--prior-head",
+        choices=("paper", "residual", "both"),
+        default="paper",
         help="the model's heads: the paper's, the prior-residual one, or both (same batch)",
-    )  # fmt: skip
+    )
     parser.add_argument("--repeats", type=int, default=3, help="timed steps (0: compile only)")
     parser.add_argument("--lights", type=int, default=37, help="M of L_relit (default 37)")
     parser.add_argument("--seed", type=int, default=0, help="init seed")

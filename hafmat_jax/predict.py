@@ -25,7 +25,7 @@ import shutil
 import tempfile
 import warnings
 from collections.abc import Mapping
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +38,9 @@ from hafmat_jax import config as config_lib
 from hafmat_jax import figures, guidance, interrupts, io, model, schema
 from hafmat_jax.errors import InputError
 from hafmat_jax.relight import point_lights, render_frames, srgb_frames
+
+if TYPE_CHECKING:  # imported where used: they import optimistix, seconds of start-up
+    from hafmat_jax import lighting, refine
 
 MULTIPLE = 128
 MIN_SIZE = 16
@@ -72,12 +75,12 @@ class LightFit(NamedTuple):
 
     Attributes:
         estimate: `hafmat_jax.lighting.Estimate`.
-        refinement: `hafmat_jax.lighting.Refinement`, or None without refinement.
+        refinement: `hafmat_jax.refine.Refinement`, or None without refinement.
         refined: the refined maps [H, W, C] in stored encodings, or None.
     """
 
-    estimate: object
-    refinement: object | None
+    estimate: lighting.Estimate
+    refinement: refine.Refinement | None
     refined: dict[str, np.ndarray] | None
 
 
@@ -93,9 +96,15 @@ def plan_layout(height: int, width: int, resolution: int, multiple: int = MULTIP
     canvas_h = -(-scaled_h // multiple) * multiple
     canvas_w = -(-scaled_w // multiple) * multiple
     return Layout(
-        height, width, scaled_h, scaled_w,
-        (canvas_h - scaled_h) // 2, (canvas_w - scaled_w) // 2, canvas_h, canvas_w,
-    )  # fmt: skip
+        height,
+        width,
+        scaled_h,
+        scaled_w,
+        (canvas_h - scaled_h) // 2,
+        (canvas_w - scaled_w) // 2,
+        canvas_h,
+        canvas_w,
+    )
 
 
 def model_size(layout: Layout) -> tuple[int, int]:
@@ -124,8 +133,10 @@ def to_canvas(image: np.ndarray, layout: Layout, order: int = 1) -> np.ndarray:
     """[H, W, C] at the photo's size -> [canvas_h, canvas_w, C], zero padded."""
     scaled = resample(image, model_size(layout), order)
     canvas = np.zeros((layout.canvas_height, layout.canvas_width, image.shape[-1]), np.float32)
-    canvas[layout.top : layout.top + layout.scaled_height,
-           layout.left : layout.left + layout.scaled_width] = scaled  # fmt: skip
+    canvas[
+        layout.top : layout.top + layout.scaled_height,
+        layout.left : layout.left + layout.scaled_width,
+    ] = scaled
     return canvas
 
 
@@ -134,8 +145,10 @@ def from_canvas(
 ) -> np.ndarray:
     """[canvas_h, canvas_w, C] -> [H, W, C]: the photo's crop, at the photo's size ("original")
     or at the model's resolution ("model", `model_size`)."""
-    crop = canvas[layout.top : layout.top + layout.scaled_height,
-                  layout.left : layout.left + layout.scaled_width]  # fmt: skip
+    crop = canvas[
+        layout.top : layout.top + layout.scaled_height,
+        layout.left : layout.left + layout.scaled_width,
+    ]
     if output_size == "model":
         return np.array(crop, np.float32)
     return resample(crop, (layout.height, layout.width), order)
@@ -517,6 +530,7 @@ def _write_light_files(out: pathlib.Path, mask: np.ndarray, light_fit: LightFit)
     io.write_png(rerender, np.asarray(estimate.render))
     written = [light_json, light_exr, rerender]
     if refinement is not None:
+        assert refined is not None  # fit_light returns both or neither
         refined_dir = out / REFINED_DIR
         refined_dir.mkdir()
         for name, array in masked_maps(refined, mask).items():
@@ -845,9 +859,11 @@ def light_report(light_fit: LightFit) -> dict:
     """
     estimate, refinement, _ = light_fit
     report = {
-        "psnr": float(estimate.psnr), "psnr_refined": None,
-        "success": bool(estimate.success), "message": estimate.message,
-    }  # fmt: skip
+        "psnr": float(estimate.psnr),
+        "psnr_refined": None,
+        "success": bool(estimate.success),
+        "message": estimate.message,
+    }
     if refinement is not None:
         report["psnr_refined"] = float(refinement.psnr_after)
         report["psnr_before_refinement"] = float(refinement.psnr_before)

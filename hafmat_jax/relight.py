@@ -56,8 +56,8 @@ def environment_lights(
     Returns:
       DirectionalLights with [K, 3] leaves.
     """
-    env = jnp.asarray(env, jnp.float32) * exposure
-    return sample_envmap(env, samples, jax.random.key(seed), math.radians(yaw_deg))
+    scaled = jnp.asarray(env, jnp.float32) * exposure
+    return sample_envmap(scaled, samples, jax.random.key(seed), math.radians(yaw_deg))
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -192,10 +192,12 @@ def _tile_renderer(devices: tuple):
     def render(tiles, positions, lights, brdf):
         # check_vma=False: bsdf.render's scan starts its sums from constants (not per device).
         per_device = jax.shard_map(
-            functools.partial(_shade_tiles, brdf=brdf), mesh=mesh,
-            in_specs=(split, split, jax.sharding.PartitionSpec()), out_specs=split,
+            functools.partial(_shade_tiles, brdf=brdf),
+            mesh=mesh,
+            in_specs=(split, split, jax.sharding.PartitionSpec()),
+            out_specs=split,
             check_vma=False,
-        )  # fmt: skip
+        )
         return per_device(tiles, positions, lights)
 
     return render
@@ -312,6 +314,7 @@ def relight_files(
     out.parent.mkdir(parents=True, exist_ok=True)
     frames = max(turntable, 1)
     angles = [yaw + 360.0 * frame / frames for frame in range(frames)]
+    lights: bsdf.PointLights | bsdf.DirectionalLights
     if env is None:
         lights = bsdf.PointLights(*(leaf[None] for leaf in point_lights(exposure)))
     else:
@@ -419,8 +422,12 @@ def write_gif(path, images, seconds_per_frame: float = GIF_FRAME_SECONDS) -> pat
         )
     encoded = bytes_io.BytesIO()
     frames[0].save(
-        encoded, format="GIF", save_all=True, append_images=frames[1:], loop=0,
+        encoded,
+        format="GIF",
+        save_all=True,
+        append_images=frames[1:],
+        loop=0,
         duration=round(seconds_per_frame * 1000),
-    )  # fmt: skip
+    )
     atomic_write(path, encoded.getvalue())
     return pathlib.Path(path)
