@@ -222,7 +222,10 @@ def test_devices_flag_asks_xla_for_host_devices_before_jax_starts():
     import subprocess
     import sys
 
-    code = "from train import devices; devices.start_jax(3); import jax; print(len(jax.devices()))"
+    code = (
+        "from train.training import devices; devices.start_jax(3); import jax; "
+        "print(len(jax.devices()))"
+    )
     # A bare process: without the test run's request for simulated devices (tests/conftest.py).
     env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
     env["JAX_PLATFORMS"] = "cpu"
