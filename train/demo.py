@@ -87,40 +87,12 @@ def demo(
         evaluate.write_results(written["table1"], {label: row})
 
     with timed("predicting the materials of the astronaut photo"):
-        from skimage import data as skimage_data
-
-        photo_path = out / "astronaut.png"
-        io.write_png(photo_path, skimage_data.astronaut() / 255.0)
-        image, _ = predict.read_photo(photo_path)
-        layout = predict.plan_layout(*image.shape[:2], resolution)
-        size = predict.model_size(layout)
-        made = photo_guidance.make_guidance(
-            image, guidance.components_for(cfg), size, name=str(photo_path)
-        )
-        for line in made.notes:
-            console.say(f"[demo] {line}")
-        for line in made.warnings:
-            console.warn(line)
-        maps = predict.predict_photo(params, cfg, image, made.mask, made.maps, resolution)
-        image, mask = predict.at_size(image, made.mask, size)
-        predict.write_prediction(
-            out / "astronaut", image, mask, maps, overwrite=True, layout=layout,
-            guidance_maps=made.maps, record={"guidance": {"source": "auto", **made.record}},
-        )  # fmt: skip
+        image, mask, maps = predict_astronaut(params, cfg, out, resolution, console)
         written["astronaut"] = out / "astronaut"
-        console.say(f"[demo] {predict.size_note(layout, maps['normal'].shape[:2])}")
 
     with timed("relighting the astronaut under two vendored HDRIs"):
-        relit = {}
-        materials = predict.materials_of(maps)
-        for relative in RELIGHT_HDRIS:
-            env = io.read_exr(ASSETS / relative)[..., :3]
-            env = env / max(float(np.mean(env)), 1e-6) * 0.6  # a comparable exposure for both
-            lights = environment_frames(env, [0.0], samples=512, seed=seed)
-            name = pathlib.Path(relative).stem
-            relit[name] = srgb_frames(render_frames(materials, mask, lights)[0])
-            written[f"relit_{name}"] = out / f"astronaut_relit_{name}.png"
-            io.write_png(written[f"relit_{name}"], relit[name])
+        relit = relight_astronaut(maps, mask, out, seed)
+        written.update({f"relit_{name}": out / f"astronaut_relit_{name}.png" for name in relit})
 
     with timed("writing an interactive viewer of the astronaut's materials"):
         from hafmat_jax import viewer
@@ -135,6 +107,52 @@ def demo(
     for name, path in written.items():
         console.say(f"[demo] {name}: {path}")
     return written
+
+
+def predict_astronaut(params, cfg, out: pathlib.Path, resolution: int, console: Console):
+    """scikit-image's astronaut predicted as `hafmat predict` does by default (the person's mask
+    found, the body fitted for the guidance the model needs), written to `out/astronaut/`.
+
+    Returns:
+      (image [h, w, 3], mask [h, w, 1], maps): at the model's size.
+    """
+    from skimage import data as skimage_data
+
+    photo_path = out / "astronaut.png"
+    io.write_png(photo_path, skimage_data.astronaut() / 255.0)
+    image, _ = predict.read_photo(photo_path)
+    layout = predict.plan_layout(*image.shape[:2], resolution)
+    size = predict.model_size(layout)
+    made = photo_guidance.make_guidance(
+        image, guidance.components_for(cfg), size, name=str(photo_path)
+    )
+    for line in made.notes:
+        console.say(f"[demo] {line}")
+    for line in made.warnings:
+        console.warn(line)
+    maps = predict.predict_photo(params, cfg, image, made.mask, made.maps, resolution)
+    image, mask = predict.at_size(image, made.mask, size)
+    predict.write_prediction(
+        out / "astronaut", image, mask, maps, overwrite=True, layout=layout,
+        guidance_maps=made.maps, record={"guidance": {"source": "auto", **made.record}},
+    )  # fmt: skip
+    console.say(f"[demo] {predict.size_note(layout, maps['normal'].shape[:2])}")
+    return image, mask, maps
+
+
+def relight_astronaut(maps, mask, out: pathlib.Path, seed: int) -> dict[str, np.ndarray]:
+    """The maps relit under each of `RELIGHT_HDRIS` (its mean radiance scaled to 0.6, a comparable
+    exposure for both), written as `out/astronaut_relit_NAME.png`; {NAME: [h, w, 3] sRGB}."""
+    relit = {}
+    materials = predict.materials_of(maps)
+    for relative in RELIGHT_HDRIS:
+        env = io.read_exr(ASSETS / relative)[..., :3]
+        env = env / max(float(np.mean(env)), 1e-6) * 0.6
+        lights = environment_frames(env, [0.0], samples=512, seed=seed)
+        name = pathlib.Path(relative).stem
+        relit[name] = srgb_frames(render_frames(materials, mask, lights)[0])
+        io.write_png(out / f"astronaut_relit_{name}.png", relit[name])
+    return relit
 
 
 #: The headings of demo.png's two halves.
