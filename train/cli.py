@@ -135,7 +135,7 @@ def _synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train_args(p: argparse.ArgumentParser) -> None:
+def _train_args(p: argparse.ArgumentParser | _TrainFlags) -> None:
     """The `hafmat train` flags (README.md "Commands" and the training extras): one per TrainConfig
     field."""
     d = _TRAIN_DEFAULTS
@@ -552,7 +552,8 @@ def _predict_photo(args: argparse.Namespace) -> int:
     image, mask = predict.read_photo(args.image, args.mask)
     if args.guidance == "auto":
         photo_guidance.check_components(guidance.components_for(cfg))  # before the slow work
-    layout = predict.plan_layout(*image.shape[:2], resolution)
+    height, width = image.shape[:2]
+    layout = predict.plan_layout(height, width, resolution)
     model_size = predict.model_size(layout)  # what the model sees; written maps default to it
     record = {"model": predict.model_record(checkpoint, meta)}
     mask, guidance_maps, record["guidance"] = _photo_guidance(

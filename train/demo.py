@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import pathlib
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +31,12 @@ from train.training.config import TrainConfig
 
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
 #: What the demo trains: the shipped model's recipe (assets/models/README.md), shorter.
-DEMO_MODEL = {"ablation": "wo_mprior", "prior_head": "residual", "schedule": "cosine", "warmup": 20}
+DEMO_MODEL: dict[str, Any] = {
+    "ablation": "wo_mprior",
+    "prior_head": "residual",
+    "schedule": "cosine",
+    "warmup": 20,
+}
 #: The two HDRIs the astronaut is relit under.
 RELIGHT_HDRIS = ("hdri/pmndrs/sunset.exr", "hdri/blender/studio.exr")
 DEFAULTS = {"subjects": 10, "views": 2, "resolution": 128, "steps": 200, "seed": 0}
@@ -92,7 +98,8 @@ def demo(
         photo_path = out / "astronaut.png"
         io.write_png(photo_path, skimage_data.astronaut() / 255.0)
         image, _ = predict.read_photo(photo_path)
-        layout = predict.plan_layout(*image.shape[:2], resolution)
+        height, width = image.shape[:2]
+        layout = predict.plan_layout(height, width, resolution)
         size = predict.model_size(layout)
         made = photo_guidance.make_guidance(
             image, guidance.components_for(cfg), size, name=str(photo_path)

@@ -59,7 +59,7 @@ def _check_envmap(path: Path) -> str | None:
 
 def _files_to_check(root: Path, meta: dict, problems: list[str]) -> list[tuple[str, str]]:
     """(map name, path) of every file of every split; missing folders and files are problems."""
-    files = []
+    files: list[tuple[str, str]] = []
     for split, subjects in meta["splits"].items():
         for subject in subjects:
             subject_dir = root / split / subject
@@ -117,7 +117,7 @@ def check_dataset(
         console.progress(len(files), "checked", "file", progress, every=every) as bar,
         concurrent.futures.ThreadPoolExecutor(workers) as pool,
     ):
-        for problem in pool.map(lambda item: _check_file(*item, resolution), files):
+        for problem in pool.map(lambda item: _check_file(item[0], item[1], resolution), files):
             if problem:
                 problems.append(problem)
             bar.update(1, problems=len(problems))

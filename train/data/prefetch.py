@@ -8,9 +8,10 @@ on any plan of jobs; `train.data.Dataset` gives it planned batches of sample ind
 from __future__ import annotations
 
 import concurrent.futures
+import enum
 import threading
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterable, Sequence
 from typing import TypeVar
 
 Job = TypeVar("Job")
@@ -19,7 +20,12 @@ Loaded = TypeVar("Loaded")
 Batch = TypeVar("Batch")
 
 THREAD_PREFIX = "hafmat-data"
-_END = object()
+
+
+class _End(enum.Enum):
+    """The end-of-stream marker of `next(plan, ...)`: an enum member, so its type is not Job."""
+
+    END = enum.auto()
 
 
 class Prefetcher:
@@ -58,7 +64,7 @@ class Prefetcher:
         load: Callable[[Item], Loaded],
         assemble: Callable[[Job, list[Loaded]], Batch],
         depth: int,
-    ) -> Iterator[tuple[Job, Batch]]:
+    ) -> Generator[tuple[Job, Batch], None, None]:
         """`(job, assemble(job, [load(i) for i in items(job)]))` for each job, in order.
 
         Args:
@@ -93,8 +99,8 @@ class Prefetcher:
                     break
             while pending:
                 job, batch, _ = pending.popleft()
-                following = next(plan, _END)
-                if following is not _END:
+                following = next(plan, _End.END)
+                if following is not _End.END:
                     submit(following)
                 yield job, batch.result()
         finally:

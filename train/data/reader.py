@@ -40,9 +40,9 @@ import json
 import math
 import os
 import threading
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Generator, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeGuard
 
 import numpy as np
 
@@ -67,7 +67,7 @@ EXR_RANGE_TOLERANCE = 1e-3
 # meta.json
 
 
-def _is_int(value: Any) -> bool:
+def _is_int(value: Any) -> TypeGuard[int]:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
@@ -617,7 +617,9 @@ class Dataset:
         batch["valid"] = planned.valid.copy()
         return batch
 
-    def _stream(self, plan: Iterator[_Planned], prefetch: int) -> Iterator[tuple[int, int, dict]]:
+    def _stream(
+        self, plan: Iterator[_Planned], prefetch: int
+    ) -> Generator[tuple[int, int, dict], None, None]:
         """(epoch, position, batch) for each planned batch, `prefetch` batches decoded ahead."""
         stream = self._prefetcher.stream(
             plan,
@@ -642,7 +644,7 @@ class Dataset:
         drop_last: bool = True,
         prefetch: int = 2,
         shard: tuple[int, int] | None = None,
-    ) -> Iterator[dict[str, Any]]:
+    ) -> Generator[dict[str, Any], None, None]:
         """This process's batches of one epoch, in the epoch's shuffled order.
 
         Args:
@@ -687,7 +689,9 @@ def _check_prefetch(prefetch: int) -> None:
         raise InputError(f"prefetch must be an integer >= 0, got {prefetch!r}")
 
 
-def _batches_only(stream: Iterator[tuple[int, int, dict]]) -> Iterator[dict[str, Any]]:
+def _batches_only(
+    stream: Generator[tuple[int, int, dict], None, None],
+) -> Generator[dict[str, Any], None, None]:
     try:
         for _, _, batch in stream:
             yield batch
@@ -706,7 +710,7 @@ def iterate(
     drop_last: bool = True,
     prefetch: int = 2,
     shard: tuple[int, int] | None = None,
-) -> Iterator[tuple[int, int, dict[str, Any]]]:
+) -> Generator[tuple[int, int, dict[str, Any]], None, None]:
     """Batches across epochs, prefetching over epoch boundaries, for a training loop.
 
     ``position`` is the batch's index within its epoch, so after consuming ``(epoch, position,

@@ -143,7 +143,8 @@ def sample_sheet(truth, predicted, row, lights, title: str = "") -> np.ndarray:
     relit = evaluate.relit_predictions(
         {k: v[None] for k, v in predicted.items()}, mask[None], lights
     )
-    truth_row, predicted_row, error_row = [truth[schema.IMAGE]], [mask], [None]
+    truth_row, predicted_row = [truth[schema.IMAGE]], [mask]
+    error_row: list[figures.ScalarMap | None] = [None]
     labels = ["photo / mask"]
     for column, name in evaluate.MATERIAL_COLUMNS.items():
         truth_row.append(figures.map_cell(name, truth[name], mask))

@@ -303,7 +303,7 @@ def table2_section(table2: dict | None, title: str = "Table 2 (ablations, test s
         ]
         ours.append([label, *cells])
         name = _row_name(label, table2)
-        paper = PAPER_TABLE2.get(name)
+        paper = PAPER_TABLE2.get(name) if name is not None else None
         if paper is not None:
             paper_rows.append([label, *(_number(paper[c]) for c in COLUMNS)])
         if name != "full":
@@ -346,7 +346,7 @@ def reading(table2: dict) -> list[str]:
         if name == "full" or "Total" not in diff:
             continue
         ours = diff["Total"]
-        paper = PAPER_TABLE2.get(name)
+        paper = PAPER_TABLE2.get(name) if name is not None else None
         paper_diff = paper["Total"] - PAPER_TABLE2["full"]["Total"] if paper else None
         if abs(ours) <= 2 * noise:
             verdict = "within twice the seed spread of Full: no measurable effect"
@@ -515,7 +515,7 @@ def draw_curves(curves: dict, out) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=120)
-    colours = {}
+    colours: dict[str, str] = {}
     for row in curves["rows"]:
         colour = colours.setdefault(row["label"], f"C{len(colours)}")
         style = "-" if row["seed"] == 0 else "--"

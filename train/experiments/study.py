@@ -89,7 +89,7 @@ def plan_rows(
         raise InputError("--seeds: give at least one seed")
     names = ("full", *(n for n in STUDY_ROWS if n in names and n != "full"))
     full_model = _model_config(base, "full")
-    rows = []
+    rows: list[StudyRow] = []
     for name in names:
         label = ABLATION_LABELS.get(name, name)
         skip = None

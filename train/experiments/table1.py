@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import pathlib
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -115,7 +115,7 @@ def evaluate_priors(
     if len(dataset) == 0:
         raise InputError(f"{data_dir}/{split}: no samples")
     lights = lights_from_meta(data_dir, dataset.meta)
-    methods = dict(PRIOR_METHODS)
+    methods: dict[str, str | None] = dict(PRIOR_METHODS)  # None: the blend row
     if with_blend:
         sources = {
             name: tuple(c for c in (f"hm_{name}", f"afhr_{name}") if c in components)
@@ -124,7 +124,7 @@ def evaluate_priors(
         views = blend.load_views(data_dir, "train", components, console=console)
         weights = blend.fit_weights(views, sources)
         methods[BLEND_ROW] = None
-    per_image = {method: [] for method in methods}
+    per_image: dict[str, list[dict]] = {method: [] for method in methods}
     with dataset:
         batches = dataset.batches(batch_size, seed=0, drop_last=False, prefetch=2, shard=(0, 1))
         bar = console.progress(len(dataset), f"priors {split}", "sample", progress)
@@ -242,7 +242,10 @@ def table1(
         for steps in steps_scored:
             folder = pathlib.Path(figures_dir) / (f"refine_{steps}" if steps else "")
             figure_writers[steps] = EvalFigures(folder, figures_count)
-    found, params, cfg, meta = None, None, None, {}
+    found: pathlib.Path | None = None
+    params: dict | None = None
+    cfg: Any = None  # the ModelConfig, with params
+    meta: dict = {}
     if checkpoint_path is not None:
         # The checkpoint folder itself, so the record names the one scored.
         found = checkpoint.latest_checkpoint(checkpoint_path)

@@ -114,8 +114,8 @@ def claim_row(run_dir, console: Console | None = None):
 def _stale(lock: pathlib.Path) -> bool:
     """Whether a claim file names a process of this host that no longer runs."""
     try:
-        host, pid = lock.read_text().split()
-        pid = int(pid)
+        host, pid_text = lock.read_text().split()
+        pid = int(pid_text)
     except (OSError, ValueError):
         return True  # unreadable or half-written: its writer died before finishing the line
     if host != socket.gethostname():

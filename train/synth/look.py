@@ -141,21 +141,20 @@ def _chain_coordinate(points: np.ndarray, joints: np.ndarray) -> np.ndarray:
     Returns:
         [N] coordinate in [0, 2] (beyond the last joint it keeps growing with the distance).
     """
-    best = None
-    for k in range(2):
+
+    def along(k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(coordinate, distance) [N] each, on segment k of the chain."""
         start, end = joints[k], joints[k + 1]
         axis = end - start
         length2 = float(axis @ axis)
         t = (points - start) @ axis / length2
         distance = np.linalg.norm(points - (start + np.clip(t, 0, 1)[:, None] * axis), axis=1)
-        value = k + np.clip(t, 0, 1 if k == 0 else None)
-        if best is None:
-            best, best_distance = value, distance
-        else:
-            closer = distance < best_distance
-            best = np.where(closer, value, best)
-            best_distance = np.where(closer, distance, best_distance)
-    return best
+        return k + np.clip(t, 0, 1 if k == 0 else None), distance
+
+    # Each point takes the coordinate of the segment it lies closer to.
+    first, first_distance = along(0)
+    second, second_distance = along(1)
+    return np.where(second_distance < first_distance, second, first)
 
 
 def vertex_fields(assets: body.BodyAssets, shaped: np.ndarray, heads: np.ndarray) -> dict:

@@ -170,7 +170,7 @@ def frame_camera(posed: np.ndarray, yaw_deg: float, rng: np.random.Generator) ->
     assets = body.load_assets()
     used = posed[np.unique(assets.triangles)]
     pivot = used.mean(axis=0)
-    yaw = body.axis_angle([0, 1, 0], math.radians(yaw_deg))
+    yaw = body.axis_angle(np.array([0.0, 1.0, 0.0]), math.radians(yaw_deg))
     turned = (used - pivot) @ yaw.T + pivot
     low, high = turned.min(axis=0), turned.max(axis=0)
     fill = rng.uniform(0.8, 0.92)

@@ -189,7 +189,11 @@ class TrainConfig:
         multi = (self.coordinator, self.num_processes, self.process_id)
         if any(v is not None for v in multi) and any(v is None for v in multi):
             raise InputError("--coordinator, --num-processes and --process-id: give all or none")
-        if self.process_id is not None and self.process_id >= self.num_processes:
+        if (
+            self.process_id is not None
+            and self.num_processes is not None  # given with process_id: checked just above
+            and self.process_id >= self.num_processes
+        ):
             raise InputError(
                 f"--process-id: must be below --num-processes {self.num_processes}, got "
                 f"{self.process_id}"

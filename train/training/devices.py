@@ -22,13 +22,15 @@ def start_jax(devices: int | None, coordinator=None, num_processes=None, process
     """
     import jax
 
-    platforms = os.environ.get("JAX_PLATFORMS", "") or jax.config.jax_platforms or ""
+    # jax.config's options are attributes made at run time, absent from its stubs: hence the
+    # attr-defined ignores below.
+    platforms = os.environ.get("JAX_PLATFORMS", "") or jax.config.jax_platforms or ""  # type: ignore[attr-defined]
     if devices is not None and (platforms in ("", "cpu") or platforms.startswith("cpu")):
         # RuntimeError: the backends are already up. Then the devices that exist are used, and
         # select_devices reports a --devices count larger than that as an InputError.
         with contextlib.suppress(RuntimeError):
             # Only raises the count: a test harness may already have asked for more.
-            if devices > jax.config.jax_num_cpu_devices:
+            if devices > jax.config.jax_num_cpu_devices:  # type: ignore[attr-defined]
                 jax.config.update("jax_num_cpu_devices", devices)
     if coordinator is not None:
         jax.distributed.initialize(

@@ -17,6 +17,8 @@ always uses all 37), rendered with `bsdf.render_each`. Without VGG weights the V
 from __future__ import annotations
 
 import dataclasses
+import functools
+import operator
 
 import jax
 import jax.numpy as jnp
@@ -100,7 +102,8 @@ def material_loss(
         name: masked_l1(predicted[name].astype(mask.dtype), target[name].astype(mask.dtype), mask)
         for name in MAP_NAMES
     }
-    return sum(terms.values()), terms
+    # reduce, not sum: no int 0 start, so the total is typed (and is) an Array.
+    return functools.reduce(operator.add, terms.values()), terms
 
 
 def relit_l1(
@@ -157,7 +160,7 @@ def perceptual_loss(vgg_params: dict, predicted: jax.Array, target: jax.Array) -
     both = vgg.features(vgg_params, jnp.concatenate([predicted, target], axis=0))
     count = predicted.shape[0]
     per_layer = [jnp.mean(jnp.abs(f[:count] - f[count:])) for f in both.values()]
-    return sum(per_layer) / len(per_layer)
+    return functools.reduce(operator.add, per_layer) / len(per_layer)
 
 
 def relit_vgg(
@@ -229,6 +232,7 @@ def relit_loss(
     if vgg_params is None or config.vgg_lights == 0 or config.vgg_weight == 0:
         perceptual = jnp.zeros((), mask.dtype)
     else:
+        assert config.vgg_lights is not None  # LossConfig.__post_init__ resolves None
         perceptual = relit_vgg(vgg_params, pred_m, target_m, mask, rig, key, config.vgg_lights)
     return l1 + config.vgg_weight * perceptual, {"relit_l1": l1, "relit_vgg": perceptual}
 

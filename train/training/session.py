@@ -343,7 +343,7 @@ def _fitted_blend(session: Session) -> dict:
 
 
 def _check_resumable(session: Session, meta: dict, checkpoint: pathlib.Path) -> None:
-    mine = {
+    mine: dict[str, Any] = {
         "config": ckpt.config_record(session.model_config),
         "global_batch": session.global_batch,
         "seed": session.config.seed,
