@@ -7,8 +7,7 @@ import subprocess
 import sys
 
 import pytest
-
-from tests.conftest import ROOT, TINY_RUN
+from conftest import ROOT, TINY_RUN
 
 ROW_KEYS = {"impl", "preset", "size", "batch", "lights", "step_ms", "images_per_s"}
 

@@ -33,7 +33,9 @@ def _start(script: str, env=ENV, cwd=None) -> subprocess.Popen:
 
 def _read_until(process: subprocess.Popen, marker: str, timeout: float = 600) -> list[str]:
     """The output lines up to the first one starting with `marker` (the process still runs)."""
-    lines, deadline = [], time.monotonic() + timeout
+    lines: list[str] = []
+    deadline = time.monotonic() + timeout
+    assert process.stdout is not None  # started with stdout=subprocess.PIPE
     while time.monotonic() < deadline:
         line = process.stdout.readline()
         if not line:

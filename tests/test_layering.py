@@ -30,7 +30,7 @@ def _imports(path: pathlib.Path, package: str) -> set[str]:
         package: the dotted package the file lives in (for relative imports).
     """
     tree = ast.parse(path.read_text(), filename=str(path))
-    found = set()
+    found: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)

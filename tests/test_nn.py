@@ -8,6 +8,7 @@ every weight.
 import importlib.util
 import math
 import pathlib
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -18,8 +19,9 @@ from jax.test_util import check_grads
 from hafmat_jax import nn
 from hafmat_jax.errors import InputError
 
-F32_TOL = {"rtol": 1e-5, "atol": 1e-5}
-F64_TOL = {"rtol": 1e-9, "atol": 1e-10}
+# Any: the keyword arguments of np.testing.assert_allclose differ in type (rtol/atol are floats).
+F32_TOL: dict[str, Any] = {"rtol": 1e-5, "atol": 1e-5}
+F64_TOL: dict[str, Any] = {"rtol": 1e-9, "atol": 1e-10}
 LIVE_SEED = 1000
 
 

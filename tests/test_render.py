@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scenes import edge_materials
 
 import bsdf
-from tests.scenes import edge_materials
 
 
 def _scene(height, width, seed=0, batch=()):

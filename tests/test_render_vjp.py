@@ -10,10 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
+from scenes import edge_materials
 
 import bsdf
 from bsdf import disney, lobes_jvp
-from tests.scenes import edge_materials
 
 render_module = importlib.import_module("bsdf.render")
 

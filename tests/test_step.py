@@ -83,7 +83,7 @@ def _assert_params_close(result: dict, reference: dict) -> None:
     for name in reference:
         scale = max(float(np.abs(reference[name]).max()), 1e-12)
         errors[name] = float(np.abs(result[name] - reference[name]).max()) / scale
-    worst = max(errors, key=errors.get)
+    worst = max(errors, key=errors.__getitem__)
     assert errors[worst] <= 1e-5, (worst, errors[worst])
 
 

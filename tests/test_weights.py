@@ -84,7 +84,9 @@ def test_no_config_gives_none(tmp_path):
 
 
 class _State(NamedTuple):
-    count: np.ndarray
+    # Named like optax's ScaleByAdamState field, the structure this test stands in for; the field
+    # shadowing tuple.count is what mypy reports.
+    count: np.ndarray  # type: ignore[assignment]
     mu: dict
 
 
