@@ -143,9 +143,11 @@ def shared_executable(lowered, path: pathlib.Path, mesh):
             raise TimeoutError(f"{path}: process 0 wrote no executable in {EXECUTABLE_WAIT_S} s")
         time.sleep(0.2)
     return serialize_executable.deserialize_and_load(
-        path.read_bytes(), lowered.in_tree, lowered.out_tree,
+        path.read_bytes(),
+        lowered.in_tree,
+        lowered.out_tree,
         execution_devices=list(mesh.devices.flat),
-    )  # fmt: skip
+    )
 
 
 def run_steps(

@@ -108,8 +108,9 @@ def synth_dataset():
     root = pathlib.Path(tempfile.gettempdir()) / f"hafmat-synth-{_RUN}"
     with once_per_test_run("synth"):
         if not (root / "meta.json").is_file():  # generate() writes meta.json last, atomically
-            synth.generate(root, subjects=3, views=2, resolution=128, seed=3, overwrite=True,
-                           progress=False)  # fmt: skip
+            synth.generate(
+                root, subjects=3, views=2, resolution=128, seed=3, overwrite=True, progress=False
+            )
     return root
 
 
@@ -123,8 +124,9 @@ def tiny_run_data(synth_dataset, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("tiny_run") / "run"
     with once_per_test_run("tiny-run-step"):
-        config = TrainConfig(data=synth_dataset, out=out, **TINY_RUN, steps=1, eval_every=0,
-                             progress=False)  # fmt: skip
+        config = TrainConfig(
+            data=synth_dataset, out=out, **TINY_RUN, steps=1, eval_every=0, progress=False
+        )
         loop.run(config)
     return synth_dataset
 
@@ -141,19 +143,35 @@ def untrained_run(tmp_path_factory):
     cfg = config.ablation(config.preset("tiny"), "wo_pguid")
     params = model.init_params(jax.random.key(0), cfg)
     meta = {
-        "format": checkpoint.CHECKPOINT_FORMAT, "step": 0, "preset": "tiny",
-        "ablation": "wo_pguid", "config": config.to_dict(cfg),
-    }  # fmt: skip
+        "format": checkpoint.CHECKPOINT_FORMAT,
+        "step": 0,
+        "preset": "tiny",
+        "ablation": "wo_pguid",
+        "config": config.to_dict(cfg),
+    }
     checkpoint.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
     return run
 
 
 SLOWEST_FILES = (
-    "test_step.py", "test_faults.py", "test_render_grads.py", "test_body_fit.py",
-    "test_render_vjp.py", "test_nn.py", "test_model.py", "test_render.py", "test_synth.py",
-    "test_lighting.py", "test_losses.py", "test_bsdf_grads.py", "test_readme.py",
-    "test_commands.py", "test_envmap.py", "test_benchmark.py", "test_photo_guidance.py",
-)  # fmt: skip
+    "test_step.py",
+    "test_faults.py",
+    "test_render_grads.py",
+    "test_body_fit.py",
+    "test_render_vjp.py",
+    "test_nn.py",
+    "test_model.py",
+    "test_render.py",
+    "test_synth.py",
+    "test_lighting.py",
+    "test_losses.py",
+    "test_bsdf_grads.py",
+    "test_readme.py",
+    "test_commands.py",
+    "test_envmap.py",
+    "test_benchmark.py",
+    "test_photo_guidance.py",
+)
 """Test files taking 35 s or more of a 2-core run (measured 2026-12-15, the body fit's, the
 render rule's and the photo guidance's added 2026-12-18), slowest first."""
 

@@ -251,8 +251,10 @@ def test_results_page_is_built_from_the_json(tmp_path):
     )
     study_lib.write_study(tmp_path / "residual" / "table2.json", study)
     below = {c: v - 0.5 for c, v in columns.items()}
-    evaluate.write_results(tmp_path / "table1.json", {"HM": below, "AFHR": below,
-                           "Prior blend": columns, "HAFMat small": columns})  # fmt: skip
+    evaluate.write_results(
+        tmp_path / "table1.json",
+        {"HM": below, "AFHR": below, "Prior blend": columns, "HAFMat small": columns},
+    )
     mean = {f"{d}/{s}": 0.5 for d in fig5.DECODERS for s in fig5.STAGES}
     change = {"P-Nor": {**{k: 0.0 for k in mean}, "normal/shallow": 0.1}}
     (tmp_path / "fig5.json").write_text(
@@ -300,10 +302,17 @@ def test_ablate_builds_every_row_config_before_training(tmp_path, monkeypatch):
     monkeypatch.setattr(checkpoint, "load_model", lambda path: ({}, None, {}))
     monkeypatch.setattr(table1, "evaluate_model", lambda *a, **k: {"Total": 1.0})
     options = dict(
-        data_dir=tmp_path / "data", out_dir=tmp_path / "out", steps=3, preset="tiny",
-        seeds=(5, 6), names=("wo_hm", "full"), progress=False, relit_lights=4, vgg_lights=2,
+        data_dir=tmp_path / "data",
+        out_dir=tmp_path / "out",
+        steps=3,
+        preset="tiny",
+        seeds=(5, 6),
+        names=("wo_hm", "full"),
+        progress=False,
+        relit_lights=4,
+        vgg_lights=2,
         lr=3e-4,
-    )  # fmt: skip
+    )
     study = study_lib.ablate(**options)
     assert [(c.out.parent.name, c.out.name, c.ablation, c.seed) for c in configs] == [
         ("full", "seed5", None, 5),
@@ -346,8 +355,12 @@ def test_claim_row_is_exclusive_and_takes_over_a_dead_claim(tmp_path):
         with workers.claim_row(run_dir) as second:
             assert not second  # this process is alive, so its claim holds
     assert not lock.exists()
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True, check=True)  # fmt: skip
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     lock.write_text(f"{socket.gethostname()} {dead.stdout.strip()}")
     with workers.claim_row(run_dir) as taken:
         assert taken
@@ -373,9 +386,13 @@ def test_ablate_leaves_a_held_row_to_its_process_and_waits_for_it(tmp_path, monk
     monkeypatch.setattr(study_lib, "_run_row", fake_run_row)
     monkeypatch.setattr(study_lib, "WAIT_S", 0.0)
     study = study_lib.ablate(
-        tmp_path / "data", tmp_path / "out", steps=2, preset="tiny", names=("full", "wo_hm"),
+        tmp_path / "data",
+        tmp_path / "out",
+        steps=2,
+        preset="tiny",
+        names=("full", "wo_hm"),
         progress=False,
-    )  # fmt: skip
+    )
     assert looks == ["full", "wo_hm", "wo_hm"]
     assert [r["name"] for r in study["rows"]] == ["full", "wo_hm"]
 
@@ -387,9 +404,17 @@ def test_results_curves_are_collected_from_each_rows_metrics(tmp_path):
     from train.experiments import evaluate
 
     def row(name, label, seed):
-        return {"name": name, "label": label, "seed": seed, "steps": 10, "run": "elsewhere",
-                "train_wall_s": 1.0, "eval_wall_s": 1.0, "convergence": None,
-                "columns": dict.fromkeys(evaluate.COLUMNS, 20.0)}  # fmt: skip
+        return {
+            "name": name,
+            "label": label,
+            "seed": seed,
+            "steps": 10,
+            "run": "elsewhere",
+            "train_wall_s": 1.0,
+            "eval_wall_s": 1.0,
+            "convergence": None,
+            "columns": dict.fromkeys(evaluate.COLUMNS, 20.0),
+        }
 
     table2 = study_lib.summarise_study(
         [row("full", "HAFMat (full)", 0), row("wo_guid", "w/o Guid", 1)]
@@ -398,8 +423,11 @@ def test_results_curves_are_collected_from_each_rows_metrics(tmp_path):
     for row, offset in zip(table2["rows"], (0.0, -1.0), strict=True):
         run = row_dir(study, row["name"], row["seed"])
         run.mkdir(parents=True)
-        lines = [{"step": 5, "loss": 1.0}, {"step": 5, "eval": {"psnr_material": 20.0 + offset}},
-                 {"step": 10, "eval": {"psnr_material": 21.0 + offset}}]  # fmt: skip
+        lines = [
+            {"step": 5, "loss": 1.0},
+            {"step": 5, "eval": {"psnr_material": 20.0 + offset}},
+            {"step": 10, "eval": {"psnr_material": 21.0 + offset}},
+        ]
         (run / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
     (folder / "paper").mkdir()
     (folder / "paper" / "table2.json").write_text(json.dumps(table2))
@@ -408,7 +436,9 @@ def test_results_curves_are_collected_from_each_rows_metrics(tmp_path):
     assert cli.main([*argv, f"paper={study}"]) == 0
     curves = json.loads((folder / "paper" / "curves.json").read_text())
     assert [(r["label"], r["steps"], r["psnr"]) for r in curves["rows"]] == [
-        ("HAFMat (full)", [5, 10], [20.0, 21.0]), ("w/o Guid", [5, 10], [19.0, 20.0])]  # fmt: skip
+        ("HAFMat (full)", [5, 10], [20.0, 21.0]),
+        ("w/o Guid", [5, 10], [19.0, 20.0]),
+    ]
     assert (folder / "paper" / "curves.png").stat().st_size > 0
     assert "results/paper/curves.png" in out.read_text()
     for bad in (f"paper={tmp_path / 'none'}", str(study), f"other={study}"):
@@ -425,9 +455,16 @@ def test_the_residual_study_takes_its_no_base_rows_from_the_paper_head_study():
     from train.experiments import evaluate, results
 
     def row(name, label, total):
-        return {"name": name, "label": label, "seed": 0, "steps": 10, "train_wall_s": 1.0,
-                "eval_wall_s": 1.0, "convergence": None,
-                "columns": dict.fromkeys(evaluate.COLUMNS, total)}  # fmt: skip
+        return {
+            "name": name,
+            "label": label,
+            "seed": 0,
+            "steps": 10,
+            "train_wall_s": 1.0,
+            "eval_wall_s": 1.0,
+            "convergence": None,
+            "columns": dict.fromkeys(evaluate.COLUMNS, total),
+        }
 
     residual = study_lib.summarise_study([row("full", "HAFMat (full)", 30.0)])
     paper = study_lib.summarise_study(

@@ -58,9 +58,19 @@ def test_json_rows_and_the_reader(tmp_path, tiny_run_data):
     out = tmp_path / "step.json"
     lights = str(TINY_RUN["relit_lights"])
     result = run_bench(
-        "--cases", "tiny:128:1", "--remat", "off", "--repeats", "1", "--lights", lights,
-        "--data", str(tiny_run_data), "--json", str(out),
-    )  # fmt: skip
+        "--cases",
+        "tiny:128:1",
+        "--remat",
+        "off",
+        "--repeats",
+        "1",
+        "--lights",
+        lights,
+        "--data",
+        str(tiny_run_data),
+        "--json",
+        str(out),
+    )
     assert result.returncode == 0, result.stderr
     payload = json.loads(out.read_text())
     assert {"cpu", "cores", "jax"} <= set(payload["machine"])
@@ -73,8 +83,11 @@ def test_json_rows_and_the_reader(tmp_path, tiny_run_data):
     assert reader["size"] == 128
     assert jax_row["data"] == "data"  # the dataset is 128², so the step ran on its first sample
     assert (jax_row["preset"], jax_row["size"], jax_row["batch"], jax_row["lights"]) == (
-        "tiny", 128, 1, TINY_RUN["relit_lights"],
-    )  # fmt: skip
+        "tiny",
+        128,
+        1,
+        TINY_RUN["relit_lights"],
+    )
     assert jax_row["compile_s"] > 0 and jax_row["peak_gb"] > 0
 
 

@@ -145,8 +145,15 @@ def test_prior_rows_stay_near_the_paper_and_the_priors_share_their_errors(tmp_pa
     from train.experiments import evaluate, table1
     from train.training import blend
 
-    root = synth.generate(tmp_path / "d", subjects=24, views=1, resolution=128, seed=0,
-                          test_fraction=0.5, progress=False)  # fmt: skip
+    root = synth.generate(
+        tmp_path / "d",
+        subjects=24,
+        views=1,
+        resolution=128,
+        seed=0,
+        test_fraction=0.5,
+        progress=False,
+    )
     rows = table1.evaluate_priors(root, "test", progress=False, with_blend=True)
     for prior, paper in evaluate.PAPER_PRIOR_ROWS.items():
         for column, value in paper.items():
@@ -159,25 +166,39 @@ def test_prior_rows_stay_near_the_paper_and_the_priors_share_their_errors(tmp_pa
         column = columns[name]
         better = max(rows["HM"][column], rows["AFHR"][column])
         assert rows[table1.BLEND_ROW][column] - better <= 1.5, column
-        average = np.mean([
-            masked_psnr(v[name], blend.blend_maps(name, (0.5, 0.5), (v[f"hm_{name}"],
-                        v[f"afhr_{name}"]), v["mask"][..., 0] > 0.5), v["mask"]) for v in views
-        ])  # fmt: skip
+        average = np.mean(
+            [
+                masked_psnr(
+                    v[name],
+                    blend.blend_maps(
+                        name,
+                        (0.5, 0.5),
+                        (v[f"hm_{name}"], v[f"afhr_{name}"]),
+                        v["mask"][..., 0] > 0.5,
+                    ),
+                    v["mask"],
+                )
+                for v in views
+            ]
+        )
         assert average - better <= 1.5, column
         if name in ("normal", "roughness"):
             # The shared part: across views, the two priors' mean errors go the same way (v2
             # drew them independently). Measured on 128 views: normal 0.70, roughness 0.51; the
             # view means of diffuse and specular are dominated by each prior's own global gain.
             errors = [
-                [float(np.mean((v[f"{p}_{name}"] - v[name])[v["mask"][..., 0] > 0.5]))
-                 for v in views]
+                [
+                    float(np.mean((v[f"{p}_{name}"] - v[name])[v["mask"][..., 0] > 0.5]))
+                    for v in views
+                ]
                 for p in ("hm", "afhr")
-            ]  # fmt: skip
+            ]
             assert np.corrcoef(*errors)[0, 1] > 0.3, name
 
 
-def test_the_reader_says_when_a_dataset_predates_the_calibrated_generator(synth_dataset, tmp_path,
-                                                                          capsys):  # fmt: skip
+def test_the_reader_says_when_a_dataset_predates_the_calibrated_generator(
+    synth_dataset, tmp_path, capsys
+):
     from train import data
     from train.console import Console
 

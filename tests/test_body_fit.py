@@ -38,8 +38,9 @@ def test_skinning_matches_the_generators_numpy_body(x64):
     shape = body.Shape(gender=0.3, age=body_fit.FIT_AGE, muscle=0.7, weight=0.2)
     shaped = body.shaped_vertices(assets, shape)
     heads, _ = body.joint_positions(assets, shaped)
-    rotations = {n: body.axis_angle(rng.normal(size=3), rng.uniform(0.2, 1.2))
-                 for n in body_fit.POSED_BONES}  # fmt: skip
+    rotations = {
+        n: body.axis_angle(rng.normal(size=3), rng.uniform(0.2, 1.2)) for n in body_fit.POSED_BONES
+    }
     expected = body.skin(assets, shaped, body.bone_transforms(assets, heads, rotations))
     joints = heads[[assets.bone_index(n) for n in body_fit.POSED_BONES]]
     posed = body_fit.pose_points(
@@ -103,8 +104,13 @@ def _person_from_view(folder):
     size = mask.shape[0]
     keypoints = (0.5 + rng.normal(0, 0.15, (33, 2))) * size
     world = rng.normal(0, 0.3, (33, 3))
-    return Person(mask, keypoints.astype(np.float32), np.full(33, 0.9, np.float32),
-                  world.astype(np.float32), 1)  # fmt: skip
+    return Person(
+        mask,
+        keypoints.astype(np.float32),
+        np.full(33, 0.9, np.float32),
+        world.astype(np.float32),
+        1,
+    )
 
 
 def _residual_args(person, size, smooth=True):
@@ -242,7 +248,8 @@ def test_bad_input_is_one_line(synth_dataset):
         body_fit.fit_body(photo, person, steps=0)
     with pytest.raises(InputError, match=r"^image: expected an"):
         body_fit.fit_body(np.zeros(5), person)
-    fit = body_fit.BodyFit(128, 128, np.full(3, 0.5), {}, np.eye(3), 10.0, np.zeros(2),
-                           np.zeros(33), (1, 1), True)  # fmt: skip
+    fit = body_fit.BodyFit(
+        128, 128, np.full(3, 0.5), {}, np.eye(3), 10.0, np.zeros(2), np.zeros(33), (1, 1), True
+    )
     with pytest.raises(InputError, match=r"^size: expected None, a positive int or"):
         body_fit.guidance_maps(fit, (0, 5))

@@ -252,9 +252,12 @@ def sphere_fit():
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
     ones = np.ones((size, size, 1))
     materials = bsdf.Materials(
-        normal=normal, diffuse=0.5 * np.ones((size, size, 3)), roughness=0.5 * ones,
-        specular=0.04 * ones, sss=0.2 * ones,
-    )  # fmt: skip
+        normal=normal,
+        diffuse=0.5 * np.ones((size, size, 3)),
+        roughness=0.5 * ones,
+        specular=0.04 * ones,
+        sss=0.2 * ones,
+    )
     materials = bsdf.Materials(*(jnp.asarray(a, jnp.float32) for a in materials))
     mask = jnp.asarray(inside, jnp.float32)
     linear = 0.1 * bsdf.render(materials, bsdf.hemisphere_rig(8))
@@ -328,9 +331,12 @@ def test_eval_names_checkpoint_step_split_and_samples(synth_dataset, tmp_path, m
 
     cfg = config.ablation(config.preset("tiny"), "wo_pguid")
     meta = {
-        "format": checkpoint.CHECKPOINT_FORMAT, "step": 7, "preset": "tiny",
-        "ablation": "wo_pguid", "config": config.to_dict(cfg),
-    }  # fmt: skip
+        "format": checkpoint.CHECKPOINT_FORMAT,
+        "step": 7,
+        "preset": "tiny",
+        "ablation": "wo_pguid",
+        "config": config.to_dict(cfg),
+    }
     params = model.init_params(jax.random.key(0), cfg)
     saved = checkpoint.save_checkpoint(tmp_path / "run", params, {"n": np.zeros(())}, meta)
     row = {column: 20.0 for column in evaluate.COLUMNS}
@@ -346,9 +352,14 @@ def test_eval_names_checkpoint_step_split_and_samples(synth_dataset, tmp_path, m
     )
     record = json.loads(out.read_text())
     assert record["meta"] == {
-        "data": str(synth_dataset), "split": "test", "samples": samples,
-        "checkpoint": str(saved), "step": 7, "refine_steps": 0, "light_steps": None,
-    }  # fmt: skip
+        "data": str(synth_dataset),
+        "split": "test",
+        "samples": samples,
+        "checkpoint": str(saved),
+        "step": 7,
+        "refine_steps": 0,
+        "light_steps": None,
+    }
     assert record["columns"] == list(evaluate.COLUMNS) and list(record["rows"]) == [
         "HAFMat tiny (wo_pguid)"
     ]

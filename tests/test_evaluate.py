@@ -78,8 +78,18 @@ def test_table_is_aligned_and_files_are_written(tmp_path):
 
 def test_columns_are_table_1_and_score_the_schema_files():
     assert evaluate.COLUMNS[:11] == (
-        "N", "D", "R", "S", "SSS", "Point", "Real_1", "Real_2", "Real_3", "Real_4", "Syn",
-    )  # fmt: skip
+        "N",
+        "D",
+        "R",
+        "S",
+        "SSS",
+        "Point",
+        "Real_1",
+        "Real_2",
+        "Real_3",
+        "Real_4",
+        "Syn",
+    )
     assert tuple(evaluate.MATERIAL_COLUMNS.values()) == schema.MAP_NAMES
     assert set(evaluate.RELIT_COLUMNS.values()) == {
         schema.relit_name(n) for n in schema.RELIT_NAMES

@@ -26,9 +26,13 @@ ENV = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu", PYTHONUNBUFFER
 
 def _start(script: str, env=ENV, cwd=None) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(script)], cwd=cwd, env=env, text=True,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-    )  # fmt: skip
+        [sys.executable, "-c", textwrap.dedent(script)],
+        cwd=cwd,
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
 
 
 def _read_until(process: subprocess.Popen, marker: str, timeout: float = 600) -> list[str]:
@@ -143,9 +147,13 @@ def test_sigterm_while_train_compiles_its_first_step_ends_it_at_once(synth_datas
     flags = ["train", "--data", str(synth_dataset), "--out", str(out), *tiny_run_flags(),
              "--steps", "3", "--eval-every", "0", "--no-progress"]  # fmt: skip
     process = subprocess.Popen(
-        [sys.executable, "-m", "train.cli", *flags], cwd=tmp_path, env=env, text=True,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-    )  # fmt: skip
+        [sys.executable, "-m", "train.cli", *flags],
+        cwd=tmp_path,
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     _read_until(process, "off:")  # the last line of the start summary: the first step is next
     time.sleep(3)  # its notes are printed, the step compiles (20-40 s on a 2-core CPU)
     process.send_signal(signal.SIGTERM)

@@ -73,14 +73,16 @@ def _room_files(room: str) -> list[pathlib.Path]:
 @pytest.mark.parametrize(
     ("room", "forbidden"),
     [
-        ("train.console", ("train.data", "train.training", "train.experiments", "train.synth",
-                           "train.demo")),
+        (
+            "train.console",
+            ("train.data", "train.training", "train.experiments", "train.synth", "train.demo"),
+        ),
         ("train.data", ("train.training", "train.experiments", "train.synth", "train.demo")),
         ("train.synth", ("train.data", "train.training", "train.experiments", "train.demo")),
         ("train.training", ("train.experiments", "train.synth", "train.demo")),
         ("train.experiments", ("train.synth", "train.demo")),
     ],
-)  # fmt: skip
+)
 def test_each_room_of_train_imports_only_the_rooms_below_it(room, forbidden):
     offenders = []
     for path in _room_files(room):

@@ -57,9 +57,14 @@ def _assert_same_checkpoint(a, b):
 def _config(dataset, out, init_file, **changes):
     """The TrainConfig that `_args` spells as flags."""
     values = dict(
-        data=dataset, out=out, **TINY_RUN, init=init_file, progress=False, log_every=1,
+        data=dataset,
+        out=out,
+        **TINY_RUN,
+        init=init_file,
+        progress=False,
+        log_every=1,
         eval_every=0,
-    )  # fmt: skip
+    )
     return TrainConfig(**{**values, **changes})
 
 
@@ -86,8 +91,13 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(tiny_run_data, init_fil
     _assert_same_checkpoint(final, checkpoint.latest_checkpoint(resumed))
     meta = checkpoint.read_meta(final)
     assert meta["seed"] == 0 and meta["config"] == config.to_dict(config.preset("tiny"))
-    assert meta["data"] == {"epoch": 1, "position": 1, "steps_per_epoch": 4, "global_batch": 1,
-                            "samples_seen": 5}  # fmt: skip
+    assert meta["data"] == {
+        "epoch": 1,
+        "position": 1,
+        "steps_per_epoch": 4,
+        "global_batch": 1,
+        "samples_seen": 5,
+    }
     # The checkpoint's params are the full model params, DinoV2 included, and load as such.
     template = jax.eval_shape(
         lambda key: model.init_params(key, config.preset("tiny")), jax.random.key(0)

@@ -270,8 +270,9 @@ def test_deep_residual_lets_the_bottleneck_reach_the_output(monkeypatch):
     # ... where, on one token, only the residual passes a gradient to the decoder features.
     rng = np.random.default_rng(4)
     params = model.fusion.attention_fusion_init(jax.random.key(5), 16)
-    x, guidance_features = (jnp.asarray(rng.standard_normal((1, 1, 1, 16)), jnp.float32)
-                            for _ in range(2))  # fmt: skip
+    x, guidance_features = (
+        jnp.asarray(rng.standard_normal((1, 1, 1, 16)), jnp.float32) for _ in range(2)
+    )
 
     def grad_to_x(residual):
         def output(x):

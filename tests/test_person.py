@@ -54,8 +54,9 @@ def test_astronaut_one_person_mask_and_keypoints(astronaut):
     assert mask[40:260, 390:450].mean() < 0.01  # the space shuttle model
     assert mask[:200, :50].mean() < 0.01  # the flag
 
-    nose, left, right = (person.KEYPOINT_NAMES.index(k) for k in ("nose", "left_shoulder",
-                                                                   "right_shoulder"))  # fmt: skip
+    nose, left, right = (
+        person.KEYPOINT_NAMES.index(k) for k in ("nose", "left_shoulder", "right_shoulder")
+    )
     (nose_x, nose_y), (left_x, left_y), (right_x, right_y) = found.keypoints[[nose, left, right]]
     assert 190 < nose_x < 260 and 90 < nose_y < 160  # on the face
     assert left_y > nose_y + 60 and right_y > nose_y + 60  # shoulders below it
@@ -167,8 +168,14 @@ def test_quiet_process():
         "from skimage import data; from hafmat_jax import person; "
         "print(person.find_person(data.astronaut()).count)"
     )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
-                          timeout=120, check=False)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        check=False,
+    )
     assert done.returncode == 0, done.stderr
     assert done.stdout == "1\n" and done.stderr == ""
 

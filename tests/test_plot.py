@@ -17,8 +17,10 @@ def _write_run(folder, lines):
 
 
 def test_plot_draws_losses_and_psnr(tmp_path):
-    records = [json.dumps({"step": s, "loss": 2.0 / s, "material": 1.5 / s, "relit": 0.5 / s})
-               for s in range(1, 21)]  # fmt: skip
+    records = [
+        json.dumps({"step": s, "loss": 2.0 / s, "material": 1.5 / s, "relit": 0.5 / s})
+        for s in range(1, 21)
+    ]
     records.append(json.dumps({"step": 20, "psnr_normal": 18.0, "psnr_material": 17.0}))
     records.append('{"step": 21, "loss"')  # a line cut off by a kill
     run = _write_run(tmp_path / "run", records)

@@ -110,8 +110,9 @@ def test_the_clip_passes_only_inward_gradients_beyond_the_bounds():
     np.testing.assert_array_equal(vec.clip_inward(x), jnp.clip(x, 0, 1))
     # Descent on +sum raises nothing: beyond 1 the gradient (pointing down) passes, below 0 not.
     np.testing.assert_array_equal(jax.grad(lambda v: vec.clip_inward(v).sum())(x), [0, 1, 1, 1, 1])
-    np.testing.assert_array_equal(jax.grad(lambda v: -vec.clip_inward(v).sum())(x),
-                                  [-1, -1, -1, -1, 0])  # fmt: skip
+    np.testing.assert_array_equal(
+        jax.grad(lambda v: -vec.clip_inward(v).sum())(x), [-1, -1, -1, -1, 0]
+    )
     # A loss that wants a clipped pixel back inside can bring it back.
     loss = lambda v: jnp.sum((vec.clip_inward(v) - 0.5) ** 2)  # noqa: E731
     assert np.all(np.asarray(jax.grad(loss)(jnp.asarray([-0.5, 1.5]))) * [-1, 1] > 0)
@@ -126,8 +127,11 @@ def test_residual_map_gradients_match_finite_differences_in_float64():
         for name in ("normal", "diffuse"):
             check_grads(
                 lambda b, c, name=name: prior_head.residual_map(name, b, c, 0.7),
-                (base, correction), order=1, modes=("rev",), eps=1e-6,
-            )  # fmt: skip
+                (base, correction),
+                order=1,
+                modes=("rev",),
+                eps=1e-6,
+            )
         # Bounded maps: the head's gradient is the identity inside and outside the range.
         grad = jax.grad(lambda c: prior_head.residual_map("roughness", base, c).sum())(correction)
         assert np.all(np.isfinite(grad)) and np.all(np.asarray(grad) == 1.0)
@@ -146,21 +150,36 @@ def test_the_blend_fit_finds_the_brute_force_best_weight():
     views = []
     for _ in range(3):
         truth = rng.uniform(0.2, 0.8, (16, 16, 1))
-        views.append({
-            "roughness": truth,
-            "mask": np.ones((16, 16, 1)),
-            "hm_roughness": truth + rng.normal(0, 0.05, truth.shape),
-            "afhr_roughness": truth + rng.normal(0, 0.10, truth.shape),
-        })  # fmt: skip
+        views.append(
+            {
+                "roughness": truth,
+                "mask": np.ones((16, 16, 1)),
+                "hm_roughness": truth + rng.normal(0, 0.05, truth.shape),
+                "afhr_roughness": truth + rng.normal(0, 0.10, truth.shape),
+            }
+        )
     sources = {"roughness": ("hm_roughness", "afhr_roughness")}
     (w_hm, w_afhr) = blend.fit_weights(views, sources)["roughness"]
     # Brute force over a fine grid of the same score, in float64.
     grid = np.linspace(0, 1, 201)
     scores = [
-        np.mean([-10 * np.log10(np.mean((np.clip(w * v["hm_roughness"] + (1 - w) *
-                  v["afhr_roughness"], 0, 1) - v["roughness"]) ** 2)) for v in views])
+        np.mean(
+            [
+                -10
+                * np.log10(
+                    np.mean(
+                        (
+                            np.clip(w * v["hm_roughness"] + (1 - w) * v["afhr_roughness"], 0, 1)
+                            - v["roughness"]
+                        )
+                        ** 2
+                    )
+                )
+                for v in views
+            ]
+        )
         for w in grid
-    ]  # fmt: skip
+    ]
     assert abs(w_hm - grid[int(np.argmax(scores))]) <= 0.5 / blend.GRID_STEPS + 1e-9
     assert w_hm + w_afhr == pytest.approx(1.0)
     # Independent errors of variance 1 : 4 -> the best weight is 4/5 on HM.
@@ -199,8 +218,9 @@ def _run_optimizer(config, steps, opt_state=None, params=None):
 def test_a_schedule_continues_exactly_from_a_saved_optimiser_state(schedule, tmp_path):
     from hafmat_jax import weights
 
-    config = step.StepConfig(model=None, learning_rate=1e-2, schedule=schedule, warmup=3,
-                             total_steps=10)  # fmt: skip
+    config = step.StepConfig(
+        model=None, learning_rate=1e-2, schedule=schedule, warmup=3, total_steps=10
+    )
     straight, _ = _run_optimizer(config, 7)
     params, opt_state = _run_optimizer(config, 4)
     weights.save_params(tmp_path / "opt.safetensors", opt_state)
@@ -211,8 +231,9 @@ def test_a_schedule_continues_exactly_from_a_saved_optimiser_state(schedule, tmp
 
 def test_the_schedules_follow_their_formulas():
     peak = 1e-3
-    config = step.StepConfig(model=None, learning_rate=peak, schedule="cosine", warmup=4,
-                             total_steps=20)  # fmt: skip
+    config = step.StepConfig(
+        model=None, learning_rate=peak, schedule="cosine", warmup=4, total_steps=20
+    )
     cosine = step.learning_rate(config)
     assert float(cosine(0)) == 0.0 and float(cosine(2)) == pytest.approx(peak / 2)
     assert float(cosine(4)) == pytest.approx(peak)

@@ -62,9 +62,12 @@ def demo_run(tmp_path_factory):
     cfg = dataclasses.replace(cfg, prior_head=demo.DEMO_MODEL["prior_head"])
     params = model.init_params(jax.random.key(0), cfg)
     meta = {
-        "format": checkpoint.CHECKPOINT_FORMAT, "step": 0, "preset": "tiny",
-        "ablation": ablation, "config": config.to_dict(cfg),
-    }  # fmt: skip
+        "format": checkpoint.CHECKPOINT_FORMAT,
+        "step": 0,
+        "preset": "tiny",
+        "ablation": ablation,
+        "config": config.to_dict(cfg),
+    }
     checkpoint.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
     return run
 
@@ -121,9 +124,13 @@ def test_every_python_block_of_the_readme_runs_as_written(demo_root):
     environment = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
     completed = subprocess.run(
         [sys.executable, "-c", RUNNER],
-        input=json.dumps(blocks), cwd=demo_root, capture_output=True, text=True, timeout=600,
+        input=json.dumps(blocks),
+        cwd=demo_root,
+        capture_output=True,
+        text=True,
+        timeout=600,
         env={**environment, "PYTHONPATH": str(ROOT)},
-    )  # fmt: skip
+    )
     assert completed.returncode == 0, completed.stdout[-3000:] + completed.stderr[-6000:]
     out = completed.stdout
     assert out.count("--- block") == len(blocks)

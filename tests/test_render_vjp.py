@@ -95,8 +95,11 @@ def test_written_out_lobe_tangents_equal_jax_jvp(x64, lobes):
     # Zero tangents (None) are left out, not multiplied by zero; the rest is the same.
     partial = (None, tangents[1], None, tangents[3], None, None)
     live = [tangents[1], tangents[3]]
-    expected = jax.jvp(lambda s, x: lobes(primals[0], s, primals[2], x, *primals[4:]),
-                       (primals[1], primals[3]), tuple(live))[1]  # fmt: skip
+    expected = jax.jvp(
+        lambda s, x: lobes(primals[0], s, primals[2], x, *primals[4:]),
+        (primals[1], primals[3]),
+        tuple(live),
+    )[1]
     _assert_trees_close(
         lobes_jvp.lobes_jvp(lobes, primals, partial)[1], expected, rtol=1e-10, atol=1e-14
     )

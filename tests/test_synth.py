@@ -331,9 +331,18 @@ def test_overwrite_replaces_the_dataset(dataset, tmp_path):
 
 @pytest.mark.parametrize(
     ("count", "fraction", "test_count"),
-    [(1, 0.25, 0), (2, 0.25, 1), (2, 0.9, 1), (4, 0.25, 1), (4, 0.5, 2), (4, 0.75, 3),
-     (8, 0.25, 2), (10, 0.01, 1), (10, 0.99, 9)],
-)  # fmt: skip
+    [
+        (1, 0.25, 0),
+        (2, 0.25, 1),
+        (2, 0.9, 1),
+        (4, 0.25, 1),
+        (4, 0.5, 2),
+        (4, 0.75, 3),
+        (8, 0.25, 2),
+        (10, 0.01, 1),
+        (10, 0.99, 9),
+    ],
+)
 def test_split_subjects(count, fraction, test_count):
     names = [f"subject_{i:04d}" for i in range(count)]
     splits = synth.split_subjects(names, 0, fraction)

@@ -86,9 +86,14 @@ def _demo(args: argparse.Namespace) -> int:
     from train import demo
 
     demo.demo(
-        args.out, steps=args.steps, subjects=args.subjects, views=args.views,
-        resolution=args.resolution, seed=args.seed, progress=not args.no_progress,
-    )  # fmt: skip
+        args.out,
+        steps=args.steps,
+        subjects=args.subjects,
+        views=args.views,
+        resolution=args.resolution,
+        seed=args.seed,
+        progress=not args.no_progress,
+    )
     return 0
 
 
@@ -101,31 +106,45 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--seed", type=_NON_NEGATIVE, default=0, help="random seed")
     p.add_argument(
-        "--test-fraction", type=float, default=0.25, metavar="F",
+        "--test-fraction",
+        type=float,
+        default=0.25,
+        metavar="F",
         help="fraction of the subjects held out as the test split",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--overwrite", action="store_true",
+        "--overwrite",
+        action="store_true",
         help="replace a dataset in OUT (else OUT must be new or empty)",
-    )  # fmt: skip
+    )
     p.add_argument("--preview", metavar="PNG", help="also write a contact sheet of samples")
     p.add_argument(
-        "--preview-count", type=_POSITIVE, default=4, metavar="N",
+        "--preview-count",
+        type=_POSITIVE,
+        default=4,
+        metavar="N",
         help="samples on the --preview sheet",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--preview-split", default="train", choices=("train", "test"),
+        "--preview-split",
+        default="train",
+        choices=("train", "test"),
         help="split the --preview samples come from",
-    )  # fmt: skip
+    )
 
 
 def _synth(args: argparse.Namespace) -> int:
     from train import synth
 
     out = synth.generate(
-        args.out, subjects=args.subjects, views=args.views, resolution=args.resolution,
-        seed=args.seed, test_fraction=args.test_fraction, overwrite=args.overwrite,
-    )  # fmt: skip
+        args.out,
+        subjects=args.subjects,
+        views=args.views,
+        resolution=args.resolution,
+        seed=args.seed,
+        test_fraction=args.test_fraction,
+        overwrite=args.overwrite,
+    )
     print(f"wrote {args.subjects * args.views} samples to {out}")
     if args.preview:
         sheet = synth.preview_sheet(
@@ -143,20 +162,25 @@ def _train_args(p: argparse.ArgumentParser | _TrainFlags) -> None:
     p.add_argument("--out", required=True, help="run folder for checkpoints and logs")
     p.add_argument("--preset", default=d["preset"], help="model preset: paper, small or tiny")
     p.add_argument(
-        "--ablation", default=d["ablation"],
+        "--ablation",
+        default=d["ablation"],
         help="a Table 2 ablation: wo_guid, wo_pguid, wo_maffm, wo_dino, wo_hm or wo_afhr; or "
         "eq8_residual, wo_mprior (rows beyond the paper)",
-    )  # fmt: skip
+    )
     length = p.add_mutually_exclusive_group()
     length.add_argument("--steps", type=int, default=d["steps"], help="total optimiser steps")
     length.add_argument(
-        "--epochs", type=int, default=d["epochs"],
+        "--epochs",
+        type=int,
+        default=d["epochs"],
         help=f"total epochs (neither --steps nor --epochs: {PAPER_EPOCHS} epochs)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--devices", type=int, default=d["devices"],
+        "--devices",
+        type=int,
+        default=d["devices"],
         help="devices per process (default: all local devices)",
-    )  # fmt: skip
+    )
     p.add_argument(
         "--batch-per-device", type=int, default=d["batch_per_device"], help="samples per device"
     )
@@ -167,31 +191,38 @@ def _train_args(p: argparse.ArgumentParser | _TrainFlags) -> None:
         "--weight-decay", type=float, default=d["weight_decay"], help="AdamW weight decay"
     )
     p.add_argument(
-        "--schedule", default=d["schedule"], choices=SCHEDULES,
+        "--schedule",
+        default=d["schedule"],
+        choices=SCHEDULES,
         help="learning-rate schedule: constant (paper) or cosine (to lr/10 at the last step)",
-    )  # fmt: skip
+    )
     p.add_argument(
         "--warmup", type=int, default=d["warmup"], help="steps of linear lr warm-up (0: none)"
     )
     p.add_argument(
-        "--prior-head", default=d["prior_head"],
+        "--prior-head",
+        default=d["prior_head"],
         help="paper (the paper's heads) or residual: a correction on a blend of the priors "
         "(a deviation from the paper, docs/model.md)",
-    )  # fmt: skip
+    )
     p.add_argument("--remat", action="store_true", help="rematerialise per block (less memory)")
     p.add_argument("--dino", default=d["dino"], help="converted DinoV2 weights (.safetensors)")
     p.add_argument(
-        "--init", default=d["init"],
+        "--init",
+        default=d["init"],
         help="start from these model params (a checkpoint's params file)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--vgg", default=d["vgg"],
+        "--vgg",
+        default=d["vgg"],
         help="converted VGG16 weights (hafmat convert-vgg); without them: no VGG term",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--relit-lights", type=int, default=d["relit_lights"],
+        "--relit-lights",
+        type=int,
+        default=d["relit_lights"],
         help="M of eq. 11: rig lights of L_relit",
-    )  # fmt: skip
+    )
     p.add_argument(
         "--vgg-lights", type=int, default=d["vgg_lights"], help="rig lights the VGG term renders"
     )
@@ -206,18 +237,23 @@ def _train_args(p: argparse.ArgumentParser | _TrainFlags) -> None:
     )
     p.add_argument("--keep", type=int, default=d["keep"], help="checkpoints kept (newest)")
     p.add_argument(
-        "--eval-every", type=int, default=d["eval_every"],
+        "--eval-every",
+        type=int,
+        default=d["eval_every"],
         help="steps between held-out PSNR (0: never)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--eval-samples", type=int, default=d["eval_samples"],
+        "--eval-samples",
+        type=int,
+        default=d["eval_samples"],
         help="held-out samples per evaluation",
-    )  # fmt: skip
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
-        "--coordinator", default=d["coordinator"],
+        "--coordinator",
+        default=d["coordinator"],
         help="multi-host: HOST:PORT of process 0 (jax.distributed)",
-    )  # fmt: skip
+    )
     p.add_argument(
         "--num-processes", type=int, default=d["num_processes"], help="multi-host: processes"
     )
@@ -245,9 +281,12 @@ def _train(args: argparse.Namespace) -> int:
 def _check_data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("data", metavar="DIR", help="dataset folder (layout: docs/data.md)")
     p.add_argument(
-        "--every", type=_POSITIVE, default=500, metavar="N",
+        "--every",
+        type=_POSITIVE,
+        default=500,
+        metavar="N",
         help="without a terminal: a progress line every N files",
-    )  # fmt: skip
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar or lines")
 
 
@@ -278,22 +317,28 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
         "--checkpoint", default=None, help="run folder (or one checkpoint folder) to score"
     )
     p.add_argument(
-        "--priors", action="store_true",
+        "--priors",
+        action="store_true",
         help="also print the HM and AFHR prior rows (the dataset's priors scored as predictions) "
         "and their best fixed blend (weights fitted on the train split: no learning)",
-    )  # fmt: skip
+    )
     p.add_argument("--split", default="test", help="dataset split")
     p.add_argument("--json", default=None, help="also write the table as JSON (and CSV beside it)")
     p.add_argument("--batch", type=_POSITIVE, default=1, help="images per forward pass")
     p.add_argument(
-        "--refine", type=_NON_NEGATIVE, default=0, metavar="N",
+        "--refine",
+        type=_NON_NEGATIVE,
+        default=0,
+        metavar="N",
         help="also score test-time refined maps (N solver steps under each photo's fitted light)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--figures", default=None, metavar="DIR",
+        "--figures",
+        default=None,
+        metavar="DIR",
         help="write DIR/per_sample.csv (every column, one row per view) and sheets of prediction, "
         "ground truth and error for the first --figures-count views",
-    )  # fmt: skip
+    )
     p.add_argument(
         "--figures-count", type=_NON_NEGATIVE, default=4, metavar="N", help="views with a sheet"
     )
@@ -306,11 +351,17 @@ def _eval(args: argparse.Namespace) -> int:
     from train.experiments.eval_figures import CSV_FILE
 
     table = table1.table1(
-        args.data, args.split, checkpoint_path=args.checkpoint, priors=args.priors,
-        batch_size=args.batch, refine_steps=args.refine, light_steps=args.light_steps,
-        figures_dir=args.figures, figures_count=args.figures_count,
+        args.data,
+        args.split,
+        checkpoint_path=args.checkpoint,
+        priors=args.priors,
+        batch_size=args.batch,
+        refine_steps=args.refine,
+        light_steps=args.light_steps,
+        figures_dir=args.figures,
+        figures_count=args.figures_count,
         progress=not args.no_progress,
-    )  # fmt: skip
+    )
     for figures in table.figures:
         print(f"wrote {figures.out_dir / CSV_FILE} and {len(figures.kept)} sheets there")
     print(evaluate.format_table(table.rows, table.title))
@@ -361,25 +412,31 @@ def _ablate_args(p: argparse.ArgumentParser) -> None:
         )
     )
     p.add_argument(
-        "--rows", default=",".join(STUDY_ROWS),
+        "--rows",
+        default=",".join(STUDY_ROWS),
         help="comma-separated Table 2 rows (Full is always trained)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--seeds", "--seed", default=str(_TRAIN_DEFAULTS["seed"]),
+        "--seeds",
+        "--seed",
+        default=str(_TRAIN_DEFAULTS["seed"]),
         help="comma-separated seeds: every row runs with the first; --seed-rows with all",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--seed-rows", default=",".join(SPREAD_ROWS),
+        "--seed-rows",
+        default=",".join(SPREAD_ROWS),
         help="rows trained with every --seeds seed (their seed spread is reported)",
-    )  # fmt: skip
+    )
     p.add_argument(
         "--json", default=None, help="Table 2 as JSON, and CSV (default: OUT/table2.json)"
     )
     p.add_argument(
-        "--workers", type=_count(1), default=None,
+        "--workers",
+        type=_count(1),
+        default=None,
         help="ablate processes sharing the rows, each pinned to one CPU core (default: one per "
         "core on a CPU-only machine, 1 with an accelerator)",
-    )  # fmt: skip
+    )
 
 
 def _command_line(command: str, args: argparse.Namespace) -> str:
@@ -435,10 +492,19 @@ def _ablate(args: argparse.Namespace) -> int:
     started = workers.start_workers(args.workers, worker_argv, args.out, console)
     json_path = args.json or f"{args.out}/table2.json"
     result = study.ablate(
-        args.data, args.out, steps=steps, preset=args.preset, seeds=seeds, names=names,
-        spread_rows=spread_rows, progress=not args.no_progress,
-        command=_command_line("ablate", args), json_path=json_path, console=console, **options,
-    )  # fmt: skip
+        args.data,
+        args.out,
+        steps=steps,
+        preset=args.preset,
+        seeds=seeds,
+        names=names,
+        spread_rows=spread_rows,
+        progress=not args.no_progress,
+        command=_command_line("ablate", args),
+        json_path=json_path,
+        console=console,
+        **options,
+    )
     workers.join_workers(started, console)
     print(study.format_study(result))
     print("wrote " + ", ".join(study.write_study(json_path, result)))
@@ -453,9 +519,12 @@ def _light_steps_arg(p: argparse.ArgumentParser, when: str) -> None:
     from hafmat_jax.lighting import DEFAULT_MAX_STEPS
 
     p.add_argument(
-        "--light-steps", type=_POSITIVE, default=DEFAULT_MAX_STEPS, metavar="N",
+        "--light-steps",
+        type=_POSITIVE,
+        default=DEFAULT_MAX_STEPS,
+        metavar="N",
         help=f"{when}most solver steps of the light fit (raise it when the fit does not converge)",
-    )  # fmt: skip
+    )
 
 
 def _light_fit_warning(estimate, light_steps: int) -> str:
@@ -470,49 +539,64 @@ def _light_fit_warning(estimate, light_steps: int) -> str:
 def _predict_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("image", help="a photo (PNG or JPEG, any size)")
     p.add_argument(
-        "--checkpoint", default=None,
+        "--checkpoint",
+        default=None,
         help="run folder, checkpoint folder or packaged model (default: the model the "
         "repository ships, assets/models/hafmat_small_body)",
-    )  # fmt: skip
+    )
     p.add_argument("--out", required=True, help="folder for the maps, EXRs and the sheet")
     p.add_argument(
-        "--mask", default=None,
+        "--mask",
+        default=None,
         help="foreground mask (default: the photo's alpha, else the person found in the photo; "
         "with --guidance DIR: DIR/mask.png, else the whole frame)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--guidance", default="auto", metavar="auto|none|DIR",
+        "--guidance",
+        default="auto",
+        metavar="auto|none|DIR",
         help="auto (default): find the person and fit the body to make the mask, P-Nor and "
         "DensePose; DIR: a folder of guidance maps (NAME.png, e.g. a dataset view); none: make "
         "nothing (a model that needs no guidance maps; mediapipe not needed)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--resolution", type=_POSITIVE, default=None,
+        "--resolution",
+        type=_POSITIVE,
+        default=None,
         help="model-side size, a multiple of 128 (default: the checkpoint's training size)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--output-size", default="model", choices=("model", "original"),
+        "--output-size",
+        default="model",
+        choices=("model", "original"),
         help="size of the written maps: the model's resolution for the photo, or the photo's own "
         "(bilinear upsampling: no detail beyond the model's)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--estimate-light", action="store_true",
+        "--estimate-light",
+        action="store_true",
         help="fit the photo's lighting to the prediction; write light.json/.exr and a re-render",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--refine", type=_NON_NEGATIVE, default=0, metavar="N",
+        "--refine",
+        type=_NON_NEGATIVE,
+        default=0,
+        metavar="N",
         help="with --estimate-light: N solver steps of test-time map refinement",
-    )  # fmt: skip
+    )
     p.add_argument("--light-model", default="sh9", choices=("sh9", "dirs"), help="light model")
     _light_steps_arg(p, "with --estimate-light: ")
     p.add_argument(
-        "--overwrite", action="store_true",
+        "--overwrite",
+        action="store_true",
         help="replace a previous prediction in OUT (else OUT must be new or empty)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--viewer", action=argparse.BooleanOptionalAction, default=True,
+        "--viewer",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="write OUT/viewer.html, the interactive relighting page (`hafmat view OUT`)",
-    )  # fmt: skip
+    )
 
 
 def _predict(args: argparse.Namespace) -> int:
@@ -571,9 +655,13 @@ def _predict_photo(args: argparse.Namespace) -> int:
     light_fit = None
     if args.estimate_light:
         light_fit = predict.fit_light(
-            maps, small_image, small_mask, refine_steps=args.refine, model=args.light_model,
+            maps,
+            small_image,
+            small_mask,
+            refine_steps=args.refine,
+            model=args.light_model,
             light_steps=args.light_steps,
-        )  # fmt: skip
+        )
     if args.output_size == "model":
         image, mask = small_image, small_mask  # the full-size photo is not needed any more
     else:
@@ -584,9 +672,16 @@ def _predict_photo(args: argparse.Namespace) -> int:
             light_fit = light_fit._replace(refined=refined)
     del small_image, small_mask
     written = predict.write_prediction(
-        args.out, image, mask, maps, light_fit=light_fit, overwrite=args.overwrite,
-        layout=layout, guidance_maps=guidance_maps, record=record,
-    )  # fmt: skip
+        args.out,
+        image,
+        mask,
+        maps,
+        light_fit=light_fit,
+        overwrite=args.overwrite,
+        layout=layout,
+        guidance_maps=guidance_maps,
+        record=record,
+    )
     print(predict.size_note(layout, maps["normal"].shape[:2]))
     print(f"wrote {len(written)} files to {args.out} (sheet: {args.out}/sheet.png)")
     if args.viewer:
@@ -649,15 +744,20 @@ def _relight_args(p: argparse.ArgumentParser) -> None:
     light.add_argument("--point", action="store_true", help="the Table 1 point light")
     p.add_argument("--yaw", type=float, default=0.0, help="environment rotation, degrees")
     p.add_argument(
-        "--exposure", type=float, default=1.0,
+        "--exposure",
+        type=float,
+        default=1.0,
         help="radiance scale of the environment (or the point light's intensity): the vendored "
         "HDRIs want 2-4, a fitted light.exr 1",
-    )  # fmt: skip
+    )
     p.add_argument("--samples", type=_POSITIVE, default=1024, help="environment light samples")
     p.add_argument(
-        "--turntable", type=_NON_NEGATIVE, default=0, metavar="N",
+        "--turntable",
+        type=_NON_NEGATIVE,
+        default=0,
+        metavar="N",
         help="write N frames turning the envmap (OUT_NNN.png/.exr), OUT_strip.png and OUT.gif",
-    )  # fmt: skip
+    )
 
 
 def _relight(args: argparse.Namespace) -> int:
@@ -677,10 +777,15 @@ def _relight(args: argparse.Namespace) -> int:
         raise InputError(f"--exposure must be a positive number, got {args.exposure}")
     maps, mask = predict.read_material_maps(args.materials)
     written = relight_files(
-        predict.materials_of({k: v[None] for k, v in maps.items()}), mask, args.out,
-        envmap=args.envmap, yaw=args.yaw, exposure=args.exposure, samples=args.samples,
+        predict.materials_of({k: v[None] for k, v in maps.items()}),
+        mask,
+        args.out,
+        envmap=args.envmap,
+        yaw=args.yaw,
+        exposure=args.exposure,
+        samples=args.samples,
         turntable=args.turntable,
-    )  # fmt: skip
+    )
     if args.turntable:
         frames = written[: args.turntable]
         print(
@@ -729,11 +834,14 @@ def _results_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--results", default="docs/results", help="folder of the study JSON")
     p.add_argument("--out", default="docs/results.md", help="the Markdown page to write")
     p.add_argument(
-        "--curves", action="append", default=None, metavar="STUDY=DIR",
+        "--curves",
+        action="append",
+        default=None,
+        metavar="STUDY=DIR",
         help="first collect every row's held-out PSNR series of study STUDY "
         f"({', '.join(STUDIES)}) from its folder DIR into RESULTS/STUDY/curves.json and draw "
         "RESULTS/STUDY/curves.png",
-    )  # fmt: skip
+    )
 
 
 def _results(args: argparse.Namespace) -> int:

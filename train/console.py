@@ -70,8 +70,9 @@ class Console:
         """An `error:` line (the command stops; its exit code says how)."""
         self.say(f"error: {message}")
 
-    def progress(self, total: int, desc: str, unit: str, enabled: bool = True, every=None,
-                 initial: int = 0) -> Progress:  # fmt: skip
+    def progress(
+        self, total: int, desc: str, unit: str, enabled: bool = True, every=None, initial: int = 0
+    ) -> Progress:
         """A progress bar of this console (see `Progress`)."""
         return Progress(self, total, desc, unit, enabled, every, initial)
 
@@ -100,8 +101,16 @@ class Progress:
         initial: units already done (a resumed run).
     """
 
-    def __init__(self, console: Console, total: int, desc: str, unit: str, enabled: bool = True,
-                 every=None, initial: int = 0):  # fmt: skip
+    def __init__(
+        self,
+        console: Console,
+        total: int,
+        desc: str,
+        unit: str,
+        enabled: bool = True,
+        every=None,
+        initial: int = 0,
+    ):
         self.console = console
         self.total, self.desc, self.unit, self.enabled = total, desc, unit, enabled
         self.every = max(1, every or -(-total // 20))
@@ -110,8 +119,14 @@ class Progress:
         if enabled and not console.muted and console.is_terminal():
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, initial=initial, desc=desc, unit=unit,
-                             dynamic_ncols=True, file=console.stream)  # fmt: skip
+            self._bar = tqdm(
+                total=total,
+                initial=initial,
+                desc=desc,
+                unit=unit,
+                dynamic_ncols=True,
+                file=console.stream,
+            )
             console._bars.append(self._bar)
 
     def update(self, count: int = 1, **postfix) -> None:

@@ -62,10 +62,20 @@ def demo(
     data_dir, run_dir = out / "data", out / "run"
     # Built first, so a bad setting is refused before anything is written.
     config = TrainConfig(
-        data=data_dir, out=run_dir, preset="small", **DEMO_MODEL, steps=steps, seed=seed,
-        checkpoint_every=steps, eval_every=0, relit_lights=DEMO_RELIT_LIGHTS, lr=1e-3,
-        log_every=10, progress=progress, resume=checkpoint.latest_checkpoint(run_dir) is not None,
-    )  # fmt: skip
+        data=data_dir,
+        out=run_dir,
+        preset="small",
+        **DEMO_MODEL,
+        steps=steps,
+        seed=seed,
+        checkpoint_every=steps,
+        eval_every=0,
+        relit_lights=DEMO_RELIT_LIGHTS,
+        lr=1e-3,
+        log_every=10,
+        progress=progress,
+        resume=checkpoint.latest_checkpoint(run_dir) is not None,
+    )
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, pathlib.Path] = {}
     console = Console()
@@ -73,9 +83,15 @@ def demo(
 
     with timed(f"synthesising {subjects} subjects x {views} views -> {data_dir}"):
         synth.generate(
-            data_dir, subjects=subjects, views=views, resolution=resolution, seed=seed,
-            overwrite=True, progress=progress, console=console,
-        )  # fmt: skip
+            data_dir,
+            subjects=subjects,
+            views=views,
+            resolution=resolution,
+            seed=seed,
+            overwrite=True,
+            progress=progress,
+            console=console,
+        )
         written["data_preview"] = synth.preview_sheet(data_dir, out / "data_preview.png", count=4)
         console.say(f"[demo] wrote {written['data_preview']}")
 
@@ -111,9 +127,15 @@ def demo(
         maps = predict.predict_photo(params, cfg, image, made.mask, made.maps, resolution)
         image, mask = predict.at_size(image, made.mask, size)
         predict.write_prediction(
-            out / "astronaut", image, mask, maps, overwrite=True, layout=layout,
-            guidance_maps=made.maps, record={"guidance": {"source": "auto", **made.record}},
-        )  # fmt: skip
+            out / "astronaut",
+            image,
+            mask,
+            maps,
+            overwrite=True,
+            layout=layout,
+            guidance_maps=made.maps,
+            record={"guidance": {"source": "auto", **made.record}},
+        )
         written["astronaut"] = out / "astronaut"
         console.say(f"[demo] {predict.size_note(layout, maps['normal'].shape[:2])}")
 

@@ -15,8 +15,9 @@ CONVERGENCE_DB = 0.2
 CONVERGENCE_FRACTION = 0.25
 
 
-def convergence(metrics_path, tolerance_db: float = CONVERGENCE_DB,
-                fraction: float = CONVERGENCE_FRACTION) -> dict:  # fmt: skip
+def convergence(
+    metrics_path, tolerance_db: float = CONVERGENCE_DB, fraction: float = CONVERGENCE_FRACTION
+) -> dict:
     """The study's convergence rule on one run's held-out PSNRs (RUN/metrics.jsonl "eval" lines).
 
     The run has converged when its held-out Total (or, when only map PSNRs are logged, the
@@ -41,8 +42,13 @@ def convergence(metrics_path, tolerance_db: float = CONVERGENCE_DB,
         record = json.loads(line) if line.strip() else {}
         if record.get("eval"):
             evals.append((int(record["step"]), record["eval"]))
-    undecided = {"converged": False, "moved_db": None, "key": None, "window": None,
-                 "evaluations": len(evals)}  # fmt: skip
+    undecided = {
+        "converged": False,
+        "moved_db": None,
+        "key": None,
+        "window": None,
+        "evaluations": len(evals),
+    }
     if not evals:
         return {**undecided, "reason": "no held-out evaluation logged (--eval-every)"}
     key = "Total" if "Total" in evals[-1][1] else "psnr_material"

@@ -115,8 +115,14 @@ def plot_run(run_dir, out=None) -> pathlib.Path:
     if drawn:
         psnrs.legend(fontsize=7)
     else:
-        psnrs.text(0.5, 0.5, "no held-out evaluation yet\n(--eval-every)", ha="center",
-                   va="center", transform=psnrs.transAxes)  # fmt: skip
+        psnrs.text(
+            0.5,
+            0.5,
+            "no held-out evaluation yet\n(--eval-every)",
+            ha="center",
+            va="center",
+            transform=psnrs.transAxes,
+        )
     psnrs.grid(alpha=0.3)
     title = f"{run_dir.name}: {len(records)} records, last step {records[-1]['step']}"
     if skipped:

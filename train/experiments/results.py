@@ -278,8 +278,9 @@ def _row_name(label: str, table2: dict) -> str | None:
     return None
 
 
-def table2_section(table2: dict | None, title: str = "Table 2 (ablations, test split)",
-                   residual: bool = False) -> list[str]:  # fmt: skip
+def table2_section(
+    table2: dict | None, title: str = "Table 2 (ablations, test split)", residual: bool = False
+) -> list[str]:
     """Table 2: ours (mean ± half-range over seeds) and the paper's, then both differences."""
     lines = [f"## {title}", ""]
     if table2 is None:
@@ -337,8 +338,11 @@ def reading(table2: dict) -> list[str]:
     if full_label is None:
         return []
     if not table2["spread"]:
-        return ["Reading: one seed per row, so the seed spread is unknown and no difference can be "
-                "told from seed noise (run with --seeds 0,1).", ""]  # fmt: skip
+        return [
+            "Reading: one seed per row, so the seed spread is unknown and no difference can be "
+            "told from seed noise (run with --seeds 0,1).",
+            "",
+        ]
     noise = max(table2["spread"].get(label, {}).get("Total", 0.0) for label in table2["table"])
     lines = [f"Reading (Total column; seed spread up to ±{noise:.2f} dB):", ""]
     for label, diff in table2["difference"].items():
@@ -500,10 +504,19 @@ def collect_curves(study_dir, table2: dict) -> dict:
     for row in table2["rows"]:
         run = row_dir(study_dir, row["name"], row["seed"])
         records, _ = plot.read_metrics(run / plot.METRICS_FILE)
-        evals = [(r["step"], r["eval"]["psnr_material"]) for r in records
-                 if "psnr_material" in r.get("eval", {})]  # fmt: skip
-        rows.append({"label": row["label"], "seed": row["seed"],
-                     "steps": [s for s, _ in evals], "psnr": [v for _, v in evals]})  # fmt: skip
+        evals = [
+            (r["step"], r["eval"]["psnr_material"])
+            for r in records
+            if "psnr_material" in r.get("eval", {})
+        ]
+        rows.append(
+            {
+                "label": row["label"],
+                "seed": row["seed"],
+                "steps": [s for s, _ in evals],
+                "psnr": [v for _, v in evals],
+            }
+        )
     return {"key": "psnr_material", "rows": rows}
 
 
@@ -519,8 +532,15 @@ def draw_curves(curves: dict, out) -> None:
     for row in curves["rows"]:
         colour = colours.setdefault(row["label"], f"C{len(colours)}")
         style = "-" if row["seed"] == 0 else "--"
-        ax.plot(row["steps"], row["psnr"], style, color=colour, marker="o", markersize=3,
-                label=f"{row['label']} (seed {row['seed']})")  # fmt: skip
+        ax.plot(
+            row["steps"],
+            row["psnr"],
+            style,
+            color=colour,
+            marker="o",
+            markersize=3,
+            label=f"{row['label']} (seed {row['seed']})",
+        )
     ax.set_xlabel("training step")
     ax.set_ylabel("held-out PSNR, mean of the 5 maps (dB)")
     ax.set_title("Study runs: held-out material PSNR during training")

@@ -33,8 +33,17 @@ ABLATION_LABELS = config_lib.ABLATION_LABELS
 #: Every row `ablate` knows, in the paper's order, plus the extra "eq. 8 + residual" reading
 #: (issue 14) and "w/o material priors" (the guidance a photo gets without the two material
 #: networks). A row runs only when `hafmat_jax.config.VARIANTS` has it (`plan_rows`).
-STUDY_ROWS = ("full", "wo_guid", "wo_pguid", "wo_maffm", "wo_dino", "wo_hm", "wo_afhr",
-              "eq8_residual", "wo_mprior")  # fmt: skip
+STUDY_ROWS = (
+    "full",
+    "wo_guid",
+    "wo_pguid",
+    "wo_maffm",
+    "wo_dino",
+    "wo_hm",
+    "wo_afhr",
+    "eq8_residual",
+    "wo_mprior",
+)
 #: Rows trained with every `--seeds` seed by default (issue 14: their seed spread is reported).
 SPREAD_ROWS = ("full", "wo_guid")
 ROW_FILE = "row.json"
@@ -116,8 +125,18 @@ def row_dir(out_dir, name: str, seed: int) -> pathlib.Path:
 
 def _settings(config: TrainConfig) -> dict:
     """The fields that define a row's result (not where it runs or how it reports)."""
-    skip = {"out", "resume", "progress", "log_every", "checkpoint_every", "keep", "devices",
-            "coordinator", "num_processes", "process_id"}  # fmt: skip
+    skip = {
+        "out",
+        "resume",
+        "progress",
+        "log_every",
+        "checkpoint_every",
+        "keep",
+        "devices",
+        "coordinator",
+        "num_processes",
+        "process_id",
+    }
     values = {}
     for field in dataclasses.fields(config):
         if field.name not in skip:
@@ -195,9 +214,14 @@ def ablate(
     console = console or Console()
     out_dir = pathlib.Path(out_dir)
     base = TrainConfig(
-        data=data_dir, out=out_dir, preset=preset, steps=steps, seed=seeds[0] if seeds else 0,
-        progress=progress, **train_options,
-    )  # fmt: skip
+        data=data_dir,
+        out=out_dir,
+        preset=preset,
+        steps=steps,
+        seed=seeds[0] if seeds else 0,
+        progress=progress,
+        **train_options,
+    )
     plan = plan_rows(names, seeds, spread_rows, base=base)
     configs = {
         row: base.replace(
@@ -215,9 +239,13 @@ def ablate(
         if row.skip is not None
     ]
     record = {
-        "steps": steps, "preset": preset, "seeds": list(seeds), "machine": machine(base.devices),
-        "command": command, "settings": _settings(base.replace(ablation=None)),
-    }  # fmt: skip
+        "steps": steps,
+        "preset": preset,
+        "seeds": list(seeds),
+        "machine": machine(base.devices),
+        "command": command,
+        "settings": _settings(base.replace(ablation=None)),
+    }
     finished = _committed_rows(json_path, configs, console)
 
     def done(row: StudyRow, result: dict) -> None:
@@ -291,8 +319,9 @@ def _finished_result(config: TrainConfig) -> dict | None:
     return None
 
 
-def _run_row(row: StudyRow, config: TrainConfig, data_dir, progress: bool,
-             console: Console) -> dict | None:  # fmt: skip
+def _run_row(
+    row: StudyRow, config: TrainConfig, data_dir, progress: bool, console: Console
+) -> dict | None:
     """Train (or resume) one row and score it on the test split; reuse a finished result.
 
     Returns None, without training, while another live `ablate` process holds the row
@@ -315,8 +344,9 @@ def _run_row(row: StudyRow, config: TrainConfig, data_dir, progress: bool,
         return _train_and_score(row, config, data_dir, progress, console)
 
 
-def _train_and_score(row: StudyRow, config: TrainConfig, data_dir, progress: bool,
-                     console: Console) -> dict:  # fmt: skip
+def _train_and_score(
+    row: StudyRow, config: TrainConfig, data_dir, progress: bool, console: Console
+) -> dict:
     console.say(f"[ablate] training {row.label} seed {row.seed} -> {config.out}")
     timing_path = config.out / "ablate_timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"train_s": 0.0}
@@ -331,14 +361,19 @@ def _train_and_score(row: StudyRow, config: TrainConfig, data_dir, progress: boo
     params, cfg, _ = checkpoint.load_model(config.out)
     columns = table1.evaluate_model(params, cfg, data_dir, progress=progress, console=console)
     result = {
-        "name": row.name, "label": row.label, "seed": row.seed, "steps": run.step,
+        "name": row.name,
+        "label": row.label,
+        "seed": row.seed,
+        "steps": run.step,
         "train_wall_s": round(timing["train_s"], 1),
         "eval_wall_s": round(time.perf_counter() - start, 1),
-        "run": str(config.out), "settings": _settings(config), "columns": columns,
+        "run": str(config.out),
+        "settings": _settings(config),
+        "columns": columns,
         "convergence": (
             convergence(config.out) if (config.out / loop.METRICS_FILE).is_file() else None
         ),
-    }  # fmt: skip
+    }
     atomic_write(config.out / ROW_FILE, json.dumps(result, indent=2) + "\n")
     return result
 
@@ -376,8 +411,13 @@ def summarise_study(results: Sequence[dict], skipped: Sequence[dict] = ()) -> di
         own = result["columns"]
         diff = {c: own[c] - full[c] for c in own if full and c in full} if full else {}
         rows.append({**result, "difference": diff})
-    return {"rows": rows, "skipped": list(skipped), "table": table, "spread": spread,
-            "difference": difference}  # fmt: skip
+    return {
+        "rows": rows,
+        "skipped": list(skipped),
+        "table": table,
+        "spread": spread,
+        "difference": difference,
+    }
 
 
 def format_study(study: dict) -> str:

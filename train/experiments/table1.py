@@ -92,9 +92,14 @@ BLEND_ROW = "Prior blend"
 
 
 def evaluate_priors(
-    data_dir, split: str = "test", *, batch_size: int = 8, progress: bool = True,
-    with_blend: bool = False, console: Console | None = None,
-) -> dict[str, dict[str, float]]:  # fmt: skip
+    data_dir,
+    split: str = "test",
+    *,
+    batch_size: int = 8,
+    progress: bool = True,
+    with_blend: bool = False,
+    console: Console | None = None,
+) -> dict[str, dict[str, float]]:
     """The HM and AFHR rows of Table 1: the dataset's prior maps scored as predictions.
 
     Material columns score each prior map against the ground truth; relit columns render the prior
@@ -152,10 +157,12 @@ def _blended(name: str, sources, weights, batch: dict) -> np.ndarray:
     from train.training import blend
 
     inside = np.asarray(batch[schema.MASK])[..., 0] > 0.5
-    return np.stack([
-        blend.blend_maps(name, weights, [np.asarray(batch[s][b]) for s in sources], inside[b])
-        for b in range(len(inside))
-    ]).astype(np.float32)  # fmt: skip
+    return np.stack(
+        [
+            blend.blend_maps(name, weights, [np.asarray(batch[s][b]) for s in sources], inside[b])
+            for b in range(len(inside))
+        ]
+    ).astype(np.float32)
 
 
 def _refined(maps: dict, batch: dict, steps: int, light_steps: int | None = None) -> dict:
@@ -253,25 +260,42 @@ def table1(
     with data.Dataset(data_dir, split, validate=False, console=console) as dataset:
         samples = len(dataset)
     record = {
-        "data": str(data_dir), "split": split, "samples": samples,
-        "checkpoint": None if found is None else str(found), "step": meta.get("step"),
-        "refine_steps": refine_steps, "light_steps": light_steps if refine_steps else None,
-    }  # fmt: skip
+        "data": str(data_dir),
+        "split": split,
+        "samples": samples,
+        "checkpoint": None if found is None else str(found),
+        "step": meta.get("step"),
+        "refine_steps": refine_steps,
+        "light_steps": light_steps if refine_steps else None,
+    }
     rows = {}
     if priors:
-        rows.update(evaluate_priors(
-            data_dir, split, batch_size=max(batch_size, 8), progress=progress,
-            with_blend=split != "train", console=console,
-        ))  # fmt: skip
+        rows.update(
+            evaluate_priors(
+                data_dir,
+                split,
+                batch_size=max(batch_size, 8),
+                progress=progress,
+                with_blend=split != "train",
+                console=console,
+            )
+        )
     if params is not None:
         name = model_row_label(cfg, meta)
         for steps in steps_scored:
             label = name if not steps else f"{name} + refine {steps}"
             rows[label] = evaluate_model(
-                params, cfg, data_dir, split, batch_size=batch_size, progress=progress,
-                refine_steps=steps, light_steps=light_steps, figures=figure_writers[steps],
+                params,
+                cfg,
+                data_dir,
+                split,
+                batch_size=batch_size,
+                progress=progress,
+                refine_steps=steps,
+                light_steps=light_steps,
+                figures=figure_writers[steps],
                 console=console,
-            )  # fmt: skip
+            )
     figures = [writer for writer in figure_writers.values() if writer is not None]
     return Table1(rows, record, table1_title(record), figures)
 

@@ -58,10 +58,15 @@ def start_workers(count: int | None, argv: Sequence[str], out_dir, console: Cons
         command = [sys.executable, "-m", "train", *argv, "--workers", "1"]
         env = {**os.environ, WORKER_ENV: str(index)}
         with open(log_path, "a") as log_file:
-            workers.append(subprocess.Popen(
-                command, stdout=log_file, stderr=subprocess.STDOUT, env=env,
-                preexec_fn=functools.partial(os.sched_setaffinity, 0, {core}),
-            ))  # fmt: skip
+            workers.append(
+                subprocess.Popen(
+                    command,
+                    stdout=log_file,
+                    stderr=subprocess.STDOUT,
+                    env=env,
+                    preexec_fn=functools.partial(os.sched_setaffinity, 0, {core}),
+                )
+            )
         console.say(f"[ablate] worker {index} on core {core}: {log_path}")
     console.say(f"[ablate] this process on core {cores[0]}")
     return workers

@@ -153,8 +153,9 @@ def generate(
     return out_dir
 
 
-def _write_dataset(root, subject_count, views, resolution, seed, test_fraction, progress,
-                   console: Console) -> None:  # fmt: skip
+def _write_dataset(
+    root, subject_count, views, resolution, seed, test_fraction, progress, console: Console
+) -> None:
     """Everything of `generate` after the checks, written under `root` (meta.json last)."""
     point = bsdf.eval_point_light()
     meta = {

@@ -375,9 +375,16 @@ def prior_maps(prefix, settings, shared, gt, classes, photo, mask, photo_lights,
         scalar = getattr(settings, name)
         if scalar is not None:
             out[f"{prefix}_{name}"] = scalar_prior(
-                gt[name], classes, photo, mask, scalar, shared.scalar[name],
-                GENERIC_VALUE[name], scale, rng,
-            )  # fmt: skip
+                gt[name],
+                classes,
+                photo,
+                mask,
+                scalar,
+                shared.scalar[name],
+                GENERIC_VALUE[name],
+                scale,
+                rng,
+            )
     return out
 
 

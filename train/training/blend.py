@@ -104,8 +104,9 @@ def fit_weights(views: Sequence[Mapping[str, np.ndarray]], sources: Mapping[str,
     return fitted
 
 
-def load_views(root, split: str, components: Sequence[str],
-               console: Console | None = None) -> list[dict[str, np.ndarray]]:  # fmt: skip
+def load_views(
+    root, split: str, components: Sequence[str], console: Console | None = None
+) -> list[dict[str, np.ndarray]]:
     """Every view of a split with its GT maps, mask and the given components (float arrays)."""
     with data.Dataset(root, split, components=tuple(components), console=console) as dataset:
         return [

@@ -201,9 +201,13 @@ def train_steps(session: Session) -> RunResult:
         shard=session.shard,
     )
     bar = console.progress(
-        session.total_steps, "train", "step", config.progress and session.is_main,
-        every=max(config.log_every, -(-session.total_steps // 100)), initial=start,
-    )  # fmt: skip
+        session.total_steps,
+        "train",
+        "step",
+        config.progress and session.is_main,
+        every=max(config.log_every, -(-session.total_steps // 100)),
+        initial=start,
+    )
     try:
         with stop_lib.StopRequest(run_dir, start + 1) as stop:
             while stepping.current < session.total_steps:

@@ -142,8 +142,9 @@ def _at_data_resolution(cfg, config: TrainConfig, resolution: int) -> tuple[Any,
     return dataclasses.replace(cfg, resolution=resolution), [note]
 
 
-def _new_session(config: TrainConfig, cfg, train_set, test_set, is_main: bool,
-                 console: Console) -> Session:  # fmt: skip
+def _new_session(
+    config: TrainConfig, cfg, train_set, test_set, is_main: bool, console: Console
+) -> Session:
     """The Session of a run without its state: mesh, batch sizes, length and the jitted step."""
     import jax
 
@@ -212,8 +213,9 @@ def summary_lines(session: Session, vgg_on: bool, dino_random: bool) -> list[str
     else:  # not evaluating: the held-out split is not opened, only its subjects are counted
         counts += [f"{n} {len(v)} subjects" for n, v in splits.items() if n != "train"]
     resolution = session.train_set.resolution
-    trainable = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(
-        session.state.params))  # fmt: skip
+    trainable = sum(
+        int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(session.state.params)
+    )
     ablation = config.ablation or "none (full model)"
     dino = (
         "off" if not cfg.use_dino else ("random, frozen" if dino_random else "pretrained, frozen")

@@ -95,9 +95,12 @@ def learning_rate(config: StepConfig) -> float | optax.Schedule:
         return optax.linear_schedule(0.0, peak, config.warmup)
     if config.schedule == "cosine":
         return optax.warmup_cosine_decay_schedule(
-            0.0, peak, config.warmup, max(config.total_steps, config.warmup + 1),
+            0.0,
+            peak,
+            config.warmup,
+            max(config.total_steps, config.warmup + 1),
             end_value=peak * COSINE_FLOOR,
-        )  # fmt: skip
+        )
     raise ValueError(f"unknown schedule {config.schedule!r}")
 
 
