@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import pathlib
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +31,12 @@ from train.training.config import TrainConfig
 
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
 #: What the demo trains: the shipped model's recipe (assets/models/README.md), shorter.
-DEMO_MODEL = {"ablation": "wo_mprior", "prior_head": "residual", "schedule": "cosine", "warmup": 20}
+DEMO_MODEL: dict[str, Any] = {
+    "ablation": "wo_mprior",
+    "prior_head": "residual",
+    "schedule": "cosine",
+    "warmup": 20,
+}
 #: The two HDRIs the astronaut is relit under.
 RELIGHT_HDRIS = ("hdri/pmndrs/sunset.exr", "hdri/blender/studio.exr")
 DEFAULTS = {"subjects": 10, "views": 2, "resolution": 128, "steps": 200, "seed": 0}
@@ -56,10 +62,20 @@ def demo(
     data_dir, run_dir = out / "data", out / "run"
     # Built first, so a bad setting is refused before anything is written.
     config = TrainConfig(
-        data=data_dir, out=run_dir, preset="small", **DEMO_MODEL, steps=steps, seed=seed,
-        checkpoint_every=steps, eval_every=0, relit_lights=DEMO_RELIT_LIGHTS, lr=1e-3,
-        log_every=10, progress=progress, resume=checkpoint.latest_checkpoint(run_dir) is not None,
-    )  # fmt: skip
+        data=data_dir,
+        out=run_dir,
+        preset="small",
+        **DEMO_MODEL,
+        steps=steps,
+        seed=seed,
+        checkpoint_every=steps,
+        eval_every=0,
+        relit_lights=DEMO_RELIT_LIGHTS,
+        lr=1e-3,
+        log_every=10,
+        progress=progress,
+        resume=checkpoint.latest_checkpoint(run_dir) is not None,
+    )
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, pathlib.Path] = {}
     console = Console()
@@ -67,9 +83,15 @@ def demo(
 
     with timed(f"synthesising {subjects} subjects x {views} views -> {data_dir}"):
         synth.generate(
-            data_dir, subjects=subjects, views=views, resolution=resolution, seed=seed,
-            overwrite=True, progress=progress, console=console,
-        )  # fmt: skip
+            data_dir,
+            subjects=subjects,
+            views=views,
+            resolution=resolution,
+            seed=seed,
+            overwrite=True,
+            progress=progress,
+            console=console,
+        )
         written["data_preview"] = synth.preview_sheet(data_dir, out / "data_preview.png", count=4)
         console.say(f"[demo] wrote {written['data_preview']}")
 
@@ -121,7 +143,8 @@ def predict_astronaut(params, cfg, out: pathlib.Path, resolution: int, console: 
     photo_path = out / "astronaut.png"
     io.write_png(photo_path, skimage_data.astronaut() / 255.0)
     image, _ = predict.read_photo(photo_path)
-    layout = predict.plan_layout(*image.shape[:2], resolution)
+    height, width = image.shape[:2]
+    layout = predict.plan_layout(height, width, resolution)
     size = predict.model_size(layout)
     made = photo_guidance.make_guidance(
         image, guidance.components_for(cfg), size, name=str(photo_path)
@@ -133,9 +156,15 @@ def predict_astronaut(params, cfg, out: pathlib.Path, resolution: int, console: 
     maps = predict.predict_photo(params, cfg, image, made.mask, made.maps, resolution)
     image, mask = predict.at_size(image, made.mask, size)
     predict.write_prediction(
-        out / "astronaut", image, mask, maps, overwrite=True, layout=layout,
-        guidance_maps=made.maps, record={"guidance": {"source": "auto", **made.record}},
-    )  # fmt: skip
+        out / "astronaut",
+        image,
+        mask,
+        maps,
+        overwrite=True,
+        layout=layout,
+        guidance_maps=made.maps,
+        record={"guidance": {"source": "auto", **made.record}},
+    )
     console.say(f"[demo] {predict.size_note(layout, maps['normal'].shape[:2])}")
     return image, mask, maps
 

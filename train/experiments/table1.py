@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import pathlib
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -92,9 +92,14 @@ BLEND_ROW = "Prior blend"
 
 
 def evaluate_priors(
-    data_dir, split: str = "test", *, batch_size: int = 8, progress: bool = True,
-    with_blend: bool = False, console: Console | None = None,
-) -> dict[str, dict[str, float]]:  # fmt: skip
+    data_dir,
+    split: str = "test",
+    *,
+    batch_size: int = 8,
+    progress: bool = True,
+    with_blend: bool = False,
+    console: Console | None = None,
+) -> dict[str, dict[str, float]]:
     """The HM and AFHR rows of Table 1: the dataset's prior maps scored as predictions.
 
     Material columns score each prior map against the ground truth; relit columns render the prior
@@ -115,7 +120,7 @@ def evaluate_priors(
     if len(dataset) == 0:
         raise InputError(f"{data_dir}/{split}: no samples")
     lights = lights_from_meta(data_dir, dataset.meta)
-    methods = dict(PRIOR_METHODS)
+    methods: dict[str, str | None] = dict(PRIOR_METHODS)  # None: the blend row
     if with_blend:
         sources = {
             name: tuple(c for c in (f"hm_{name}", f"afhr_{name}") if c in components)
@@ -124,7 +129,7 @@ def evaluate_priors(
         views = blend.load_views(data_dir, "train", components, console=console)
         weights = blend.fit_weights(views, sources)
         methods[BLEND_ROW] = None
-    per_image = {method: [] for method in methods}
+    per_image: dict[str, list[dict]] = {method: [] for method in methods}
     with dataset:
         batches = dataset.batches(batch_size, seed=0, drop_last=False, prefetch=2, shard=(0, 1))
         bar = console.progress(len(dataset), f"priors {split}", "sample", progress)
@@ -152,10 +157,12 @@ def _blended(name: str, sources, weights, batch: dict) -> np.ndarray:
     from train.training import blend
 
     inside = np.asarray(batch[schema.MASK])[..., 0] > 0.5
-    return np.stack([
-        blend.blend_maps(name, weights, [np.asarray(batch[s][b]) for s in sources], inside[b])
-        for b in range(len(inside))
-    ]).astype(np.float32)  # fmt: skip
+    return np.stack(
+        [
+            blend.blend_maps(name, weights, [np.asarray(batch[s][b]) for s in sources], inside[b])
+            for b in range(len(inside))
+        ]
+    ).astype(np.float32)
 
 
 def _refined(maps: dict, batch: dict, steps: int, light_steps: int | None = None) -> dict:
@@ -242,7 +249,10 @@ def table1(
         for steps in steps_scored:
             folder = pathlib.Path(figures_dir) / (f"refine_{steps}" if steps else "")
             figure_writers[steps] = EvalFigures(folder, figures_count)
-    found, params, cfg, meta = None, None, None, {}
+    found: pathlib.Path | None = None
+    params: dict | None = None
+    cfg: Any = None  # the ModelConfig, with params
+    meta: dict = {}
     if checkpoint_path is not None:
         # The checkpoint folder itself, so the record names the one scored.
         found = checkpoint.latest_checkpoint(checkpoint_path)
@@ -250,25 +260,42 @@ def table1(
     with data.Dataset(data_dir, split, validate=False, console=console) as dataset:
         samples = len(dataset)
     record = {
-        "data": str(data_dir), "split": split, "samples": samples,
-        "checkpoint": None if found is None else str(found), "step": meta.get("step"),
-        "refine_steps": refine_steps, "light_steps": light_steps if refine_steps else None,
-    }  # fmt: skip
+        "data": str(data_dir),
+        "split": split,
+        "samples": samples,
+        "checkpoint": None if found is None else str(found),
+        "step": meta.get("step"),
+        "refine_steps": refine_steps,
+        "light_steps": light_steps if refine_steps else None,
+    }
     rows = {}
     if priors:
-        rows.update(evaluate_priors(
-            data_dir, split, batch_size=max(batch_size, 8), progress=progress,
-            with_blend=split != "train", console=console,
-        ))  # fmt: skip
+        rows.update(
+            evaluate_priors(
+                data_dir,
+                split,
+                batch_size=max(batch_size, 8),
+                progress=progress,
+                with_blend=split != "train",
+                console=console,
+            )
+        )
     if params is not None:
         name = model_row_label(cfg, meta)
         for steps in steps_scored:
             label = name if not steps else f"{name} + refine {steps}"
             rows[label] = evaluate_model(
-                params, cfg, data_dir, split, batch_size=batch_size, progress=progress,
-                refine_steps=steps, light_steps=light_steps, figures=figure_writers[steps],
+                params,
+                cfg,
+                data_dir,
+                split,
+                batch_size=batch_size,
+                progress=progress,
+                refine_steps=steps,
+                light_steps=light_steps,
+                figures=figure_writers[steps],
                 console=console,
-            )  # fmt: skip
+            )
     figures = [writer for writer in figure_writers.values() if writer is not None]
     return Table1(rows, record, table1_title(record), figures)
 
