@@ -35,8 +35,9 @@ DEMO_MODEL: dict[str, Any] = {
     "ablation": "wo_mprior",
     "prior_head": "residual",
     "schedule": "cosine",
-    "warmup": 20,
 }
+#: Warmup steps of the demo's schedule (at most a fifth of --steps, so short runs work too).
+DEMO_WARMUP = 20
 #: The two HDRIs the astronaut is relit under.
 RELIGHT_HDRIS = ("hdri/pmndrs/sunset.exr", "hdri/blender/studio.exr")
 DEFAULTS = {"subjects": 10, "views": 2, "resolution": 128, "steps": 200, "seed": 0}
@@ -66,6 +67,7 @@ def demo(
         out=run_dir,
         preset="small",
         **DEMO_MODEL,
+        warmup=min(DEMO_WARMUP, steps // 5),
         steps=steps,
         seed=seed,
         checkpoint_every=steps,
