@@ -30,20 +30,11 @@ from train.training.devices import select_devices
 #: Table 2 row labels (one definition, in hafmat_jax.config).
 ABLATION_LABELS = config_lib.ABLATION_LABELS
 
-#: Every row `ablate` knows, in the paper's order, plus the extra "eq. 8 + residual" reading
-#: (issue 14) and "w/o material priors" (the guidance a photo gets without the two material
-#: networks). A row runs only when `hafmat_jax.config.VARIANTS` has it (`plan_rows`).
-STUDY_ROWS = (
-    "full",
-    "wo_guid",
-    "wo_pguid",
-    "wo_maffm",
-    "wo_dino",
-    "wo_hm",
-    "wo_afhr",
-    "eq8_residual",
-    "wo_mprior",
-)
+#: Every row `ablate` knows: the paper's Table 2 in its order, plus the extra "eq. 8 + residual"
+#: reading (issue 14) and "w/o material priors" (the guidance a photo gets without the two
+#: material networks); one list, `hafmat_jax.config.VARIANTS`. A row runs only when
+#: `VARIANTS` has it at call time (`plan_rows`).
+STUDY_ROWS = config_lib.VARIANTS
 #: Rows trained with every `--seeds` seed by default (issue 14: their seed spread is reported).
 SPREAD_ROWS = ("full", "wo_guid")
 ROW_FILE = "row.json"
