@@ -131,26 +131,34 @@ def tiny_run_data(synth_dataset, tmp_path_factory):
     return synth_dataset
 
 
-@pytest.fixture(scope="session")
-def untrained_run(tmp_path_factory):
-    """A run folder with one checkpoint of the tiny image-guided model (untrained weights)."""
+def save_untrained_run(run: pathlib.Path, ablation: str, prior_head: str = "paper"):
+    """Write into `run` one checkpoint of the tiny preset with `ablation` and `prior_head`
+    (untrained weights, seed 0), as a run folder `load_model` reads; returns `run`."""
+    import dataclasses
+
     import numpy as np
 
     from hafmat_jax import config, model
     from train.training import checkpoint
 
-    run = tmp_path_factory.mktemp("run")
-    cfg = config.ablation(config.preset("tiny"), "wo_pguid")
+    cfg = config.ablation(config.preset("tiny"), ablation)
+    cfg = dataclasses.replace(cfg, prior_head=prior_head)
     params = model.init_params(jax.random.key(0), cfg)
     meta = {
         "format": checkpoint.CHECKPOINT_FORMAT,
         "step": 0,
         "preset": "tiny",
-        "ablation": "wo_pguid",
+        "ablation": ablation,
         "config": config.to_dict(cfg),
     }
     checkpoint.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
     return run
+
+
+@pytest.fixture(scope="session")
+def untrained_run(tmp_path_factory):
+    """A run folder with one checkpoint of the tiny image-guided model (untrained weights)."""
+    return save_untrained_run(tmp_path_factory.mktemp("run"), "wo_pguid")
 
 
 SLOWEST_FILES = (

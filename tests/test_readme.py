@@ -10,7 +10,6 @@ the synthetic set instead of the body fit).
 The paths the blocks use are the README's own; nothing else points them anywhere.
 """
 
-import dataclasses
 import json
 import os
 import pathlib
@@ -20,7 +19,7 @@ import sys
 import tomllib
 
 import pytest
-from conftest import ROOT, TINY_RUN
+from conftest import ROOT, TINY_RUN, save_untrained_run
 from skimage import data as skimage_data
 from skimage.transform import resize
 
@@ -49,27 +48,13 @@ def python_blocks() -> list[str]:
 def demo_run(tmp_path_factory):
     """A run folder with one checkpoint of the tiny preset as `hafmat demo` configures it
     (untrained weights)."""
-    import jax
-    import numpy as np
-
-    from hafmat_jax import config, model
     from train import demo
-    from train.training import checkpoint
 
-    run = tmp_path_factory.mktemp("demo_run")
-    ablation = demo.DEMO_MODEL["ablation"]
-    cfg = config.ablation(config.preset("tiny"), ablation)
-    cfg = dataclasses.replace(cfg, prior_head=demo.DEMO_MODEL["prior_head"])
-    params = model.init_params(jax.random.key(0), cfg)
-    meta = {
-        "format": checkpoint.CHECKPOINT_FORMAT,
-        "step": 0,
-        "preset": "tiny",
-        "ablation": ablation,
-        "config": config.to_dict(cfg),
-    }
-    checkpoint.save_checkpoint(run, params, {"count": np.zeros((), np.int32)}, meta)
-    return run
+    return save_untrained_run(
+        tmp_path_factory.mktemp("demo_run"),
+        demo.DEMO_MODEL["ablation"],
+        demo.DEMO_MODEL["prior_head"],
+    )
 
 
 @pytest.fixture(scope="module")
