@@ -217,13 +217,13 @@ def display_size(
 def fit_cell(image, size: tuple[int, int]) -> np.ndarray:
     """`image` [h, w(, C)] resized to `size`: area-smoothed when shrunk, pixel-repeated (nearest)
     when enlarged. [H, W, C] float32."""
-    from skimage.transform import resize
-
     image = np.asarray(image, np.float32)
     if image.ndim == 2:
         image = image[..., None]
     if image.shape[:2] == tuple(size):
         return image
+    from skimage.transform import resize  # imported only when needed: 0.3 s
+
     enlarge = size[0] >= image.shape[0] and size[1] >= image.shape[1]
     return resize(
         image,

@@ -549,7 +549,10 @@ def write_png(path, array, bits=8, compress_level=6):
     if image.shape[-1] not in _PNG_COLOUR_CHANNELS.values():
         raise InputError(f"{path}: PNG needs 1 to 4 channels, got {image.shape[-1]}")
     scale = 2**bits - 1
-    quantised = np.rint(np.clip(np.nan_to_num(image.astype(np.float64)), 0.0, 1.0) * scale)
+    values = image.astype(np.float64)
+    # NaN -> 0, then the clip takes +-inf to 1 and 0 (nan_to_num's +-inf checks cost a third of
+    # the write of a large sheet).
+    quantised = np.rint(np.clip(np.where(np.isnan(values), 0.0, values), 0.0, 1.0) * scale)
     pixels = quantised.astype(np.uint16 if bits == 16 else np.uint8)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(

@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from PIL import Image
-from skimage.transform import resize
 
 import bsdf
 from hafmat_jax import config as config_lib
@@ -784,6 +783,8 @@ def read_material_maps(folder) -> tuple[dict[str, np.ndarray], np.ndarray]:
 
 
 def _downsample_for_fit(array: np.ndarray, size: tuple[int, int], order: int = 1) -> np.ndarray:
+    from skimage.transform import resize  # here: 0.3 s of imports `hafmat relight` skips
+
     return resize(array, size, order=order, anti_aliasing=order > 0, preserve_range=True).astype(
         np.float32
     )

@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import pathlib
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +31,8 @@ from hafmat_jax.errors import InputError
 from hafmat_jax.weights import atomic_write
 
 DEFAULT_ENV_SAMPLES = 1024
+#: zlib level of the PNGs a turntable writes many of: twice as fast as level 6, files 9% larger.
+BULK_PNG_LEVEL = 3
 
 sample_envmap = jax.jit(bsdf.envmap_lights, static_argnums=1, static_argnames="detach_pdf")
 """`bsdf.envmap_lights(env, num, key, yaw)`, jitted (num static): one compile per map size, where
@@ -323,22 +327,36 @@ def relight_files(
     height, width = np.shape(mask)[-3:-1]
     shown = figures.display_size(height, width, min_side=1)  # large frames shrunk, small kept
     previews = []  # the frames for the strip and the GIF
-    for first, count in frame_batches(frames, height * width):
-        batch = type(lights)(*(np.asarray(leaf)[first : first + count] for leaf in lights))
-        linear = render_frames(materials, mask, _pad_frames(batch, count))
-        for offset, radiance in enumerate(linear[: frames - first]):
-            image = srgb_frames(radiance)
-            io.write_png(paths[first + offset], image)
-            io.write_exr(paths[first + offset].with_suffix(".exr"), radiance)
+    write_png = functools.partial(io.write_png, compress_level=BULK_PNG_LEVEL)
+    # The files are encoded on threads, one per core (PNG and EXR compression let go of the GIL):
+    # one after another, writing eight 512² frames took about as long as rendering them.
+    with ThreadPoolExecutor(max_workers=len(os.sched_getaffinity(0))) as writer:
+        for first, count in frame_batches(frames, height * width):
+            batch = type(lights)(*(np.asarray(leaf)[first : first + count] for leaf in lights))
+            linear = render_frames(materials, mask, _pad_frames(batch, count))[: frames - first]
+            images = srgb_frames(linear)
+            files = [
+                writer.submit(write, paths[first + offset].with_suffix(suffix), array)
+                for offset in range(len(linear))
+                for write, suffix, array in (
+                    (write_png, ".png", images[offset]),
+                    (io.write_exr, ".exr", linear[offset]),
+                )
+            ]
             if turntable:
-                previews.append(figures.fit_cell(image, shown))
-    written = list(paths)
-    if turntable:
+                previews += [figures.fit_cell(image, shown) for image in images]
+            for done in files:  # this batch's files are written (or their error raised)
+                done.result()
+        if not turntable:
+            return list(paths)
         extra = turntable_paths(out, frames)
-        write_turntable_strip(extra["strip"], previews, angles)
-        write_gif(extra["gif"], previews)
-        written += [extra["strip"], extra["gif"]]
-    return written
+        sheets = [
+            writer.submit(write_turntable_strip, extra["strip"], previews, angles),
+            writer.submit(write_gif, extra["gif"], previews),
+        ]
+        for done in sheets:
+            done.result()
+    return [*paths, extra["strip"], extra["gif"]]
 
 
 #: Most bytes of rendered frames `relight_files` holds at once (a long turntable of large maps is
@@ -396,7 +414,7 @@ def write_turntable_strip(path, images, angles) -> pathlib.Path:
     rows = [cells[i : i + columns] for i in range(0, len(cells), columns)]
     size = figures.display_size(*np.shape(images[0])[:2])
     sheet = figures.labelled_grid(rows, cell_size=size)
-    io.write_png(path, sheet)
+    io.write_png(path, sheet, compress_level=BULK_PNG_LEVEL)
     return pathlib.Path(path)
 
 

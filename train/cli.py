@@ -1022,6 +1022,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
+        from train.training import devices
+
+        devices.use_compilation_cache(Console().note)
         return int(args.run(args) or 0)
     except InputError as e:
         Console().error(str(e))
