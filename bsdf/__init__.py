@@ -24,7 +24,7 @@ from bsdf.maps import (
     materials_from_encoded,
     materials_from_maps,
 )
-from bsdf.render import pixel_positions, render, render_each, render_reduce, shade
+from bsdf.render import pixel_positions, render, render_each, render_first, render_reduce, shade
 from bsdf.srgb import linear_to_srgb, srgb_to_linear
 
 __all__ = [
@@ -50,6 +50,7 @@ __all__ = [
     "pixel_positions",
     "render",
     "render_each",
+    "render_first",
     "render_reduce",
     "sh9_irradiance",
     "sh9_project",

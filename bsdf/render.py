@@ -646,6 +646,42 @@ def render(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
     return _render(m, lights, positions, brdf, chunk, jacobian=True)
 
 
+def render_first(m, lights, count, positions=None, brdf=hafmat_bsdf):
+    """`render` of only the first `count` of the K lights: [..., H, W, 3] linear radiance.
+
+    For culling: one compiled program serves every count (`count` may be traced), e.g. with the
+    lights a tile of pixels can see put first. Lights 0 .. count - 1 are shaded and summed in
+    order as `render` sums all K (the same per-light shading; the loop is a `lax.while_loop` that
+    stops after `count`), so it has no reverse-mode derivative: for rendering only.
+
+    Args:
+        m, lights, positions, brdf: as in `render`.
+        count: [] int, 0 <= count <= K (more than K is taken as K).
+
+    Returns:
+        [..., H, W, 3] linear radiance of the first `count` lights.
+    """
+    if not hasattr(m, "normal"):
+        raise ValueError(f"m must be Materials, got {type(m).__name__}")
+    loop = _light_loop(m, lights, positions, brdf, 1)
+    first, second = loop.lights
+    (shader,) = loop.radiance
+    stop = jnp.minimum(jnp.asarray(count, jnp.int32), first.shape[0])
+
+    def one(index):
+        return shader((first[index], second[index]))
+
+    shape = jax.eval_shape(one, jax.ShapeDtypeStruct((), jnp.int32))
+    zero = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
+
+    def add_light(state):
+        index, total = state
+        return index + 1, jax.tree_util.tree_map(jnp.add, total, one(index))
+
+    _, total = lax.while_loop(lambda state: state[0] < stop, add_light, (jnp.int32(0), zero))
+    return _as_image(total)
+
+
 def _render(m, lights, positions, brdf, chunk, jacobian):
     """`render`; `jacobian=False` differentiates a `Bsdf`'s render by plain autodiff of the scan."""
     if jacobian and isinstance(brdf, disney.Bsdf):
@@ -670,4 +706,4 @@ def _render_autodiff(m, lights, positions=None, brdf=hafmat_bsdf, chunk=1):
     return _render(m, lights, positions, brdf, chunk, jacobian=False)
 
 
-__all__ = ["pixel_positions", "render", "render_each", "render_reduce", "shade"]
+__all__ = ["pixel_positions", "render", "render_each", "render_first", "render_reduce", "shade"]

@@ -168,19 +168,55 @@ TILE_PIXELS = 4096
 TILES_PER_CALL = 64
 
 
-def _shade_tiles(tiles, positions, lights, brdf):
+#: Grid step the normals of a tile are rounded to when `lights_in_reach` bounds what they face.
+REACH_GRID = 1.0 / 16.0
+#: Cells per side of the octahedral map of normals `by_normal` groups pixels in.
+NORMAL_CELLS = 16
+
+
+def by_normal(normals: np.ndarray) -> np.ndarray:
+    """A permutation of P pixels [P, 3] that groups similar normals: by cell of the octahedral map
+    of directions (`NORMAL_CELLS`^2 cells, column by column, alternate columns reversed so that
+    neighbouring cells follow each other), raster order within a cell. Tiles of consecutive
+    pixels then face few directions, so `lights_in_reach` can drop about a third of an
+    environment's lights; in raster order nearly every tile spans a silhouette and keeps all."""
+    v = normals / np.maximum(np.abs(normals).sum(axis=1, keepdims=True), 1e-12)
+    x, y, back = v[:, 0], v[:, 1], v[:, 2] < 0
+    x, y = (
+        np.where(back, (1 - np.abs(y)) * np.sign(x), x),
+        np.where(back, (1 - np.abs(x)) * np.sign(y), y),
+    )
+    column = np.clip(((x + 1) / 2 * NORMAL_CELLS).astype(np.int64), 0, NORMAL_CELLS - 1)
+    row = np.clip(((y + 1) / 2 * NORMAL_CELLS).astype(np.int64), 0, NORMAL_CELLS - 1)
+    row = np.where(column % 2 == 1, NORMAL_CELLS - 1 - row, row)
+    return np.argsort(column * NORMAL_CELLS + row, kind="stable")
+
+
+def _shade_tiles(tiles, positions, lights, reach, brdf):
     """Materials [N, 1, T, C] (positions [N, 1, T, 3] or None) under lights with [F, K, 3] leaves:
-    [N, F, 1, T, 3], tile by tile and frame by frame, each a `bsdf.render`."""
+    [N, F, 1, T, 3], tile by tile and frame by frame.
+
+    `reach` None: each frame a `bsdf.render`. Else (directional lights) `(order [N, F, K],
+    count [N, F])`: each tile and frame renders its first `count` lights of `order`
+    (`bsdf.render_first`), the lights that reach it (`lights_in_reach`).
+    """
     kind = type(lights)
 
-    def one_tile(tile_and_points):
-        tile, points = tile_and_points
-        return lax.map(
-            lambda light: bsdf.render(tile, kind(*light), positions=points, brdf=brdf),
-            tuple(lights),
-        )
+    def one_tile(arrays):
+        tile, points, tile_reach = arrays
+        if tile_reach is None:
+            return lax.map(
+                lambda light: bsdf.render(tile, kind(*light), positions=points, brdf=brdf),
+                tuple(lights),
+            )
 
-    return lax.map(one_tile, (tiles, positions))
+        def one_frame(frame):
+            first, second, order, count = frame
+            return bsdf.render_first(tile, kind(first[order], second[order]), count, brdf=brdf)
+
+        return lax.map(one_frame, (*lights, *tile_reach))
+
+    return lax.map(one_tile, (tiles, positions, reach))
 
 
 @functools.lru_cache(maxsize=8)
@@ -193,18 +229,51 @@ def _tile_renderer(devices: tuple):
     split = jax.sharding.PartitionSpec("tiles")
 
     @functools.partial(jax.jit, static_argnames="brdf")
-    def render(tiles, positions, lights, brdf):
+    def render(tiles, positions, lights, reach, brdf):
         # check_vma=False: bsdf.render's scan starts its sums from constants (not per device).
         per_device = jax.shard_map(
             functools.partial(_shade_tiles, brdf=brdf),
             mesh=mesh,
-            in_specs=(split, split, jax.sharding.PartitionSpec()),
+            in_specs=(split, split, jax.sharding.PartitionSpec(), split),
             out_specs=split,
             check_vma=False,
         )
-        return per_device(tiles, positions, lights)
+        return per_device(tiles, positions, lights, reach)
 
     return render
+
+
+def lights_in_reach(normals: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per tile of pixels and frame, the directional lights some pixel can face, put first.
+
+    A light that every normal of a tile faces away from (n.l < 0) adds exactly 0 to each of its
+    pixels (eq. 12's cosine and the BSDF's visibility), so rendering only the others, in their
+    order, gives the same sums bit for bit (`bsdf.render_first`). Bound without testing every
+    pixel: a normal n rounded to the grid point c of step q (`REACH_GRID`) has |n - c| <= q
+    sqrt(3) / 2, so n.l <= c.l + q sqrt(3) / 2 for a unit l; a light is kept when that bound
+    (plus a margin for float32 rounding) is positive at a grid point of the tile. For a person
+    facing the camera under a vendored HDRI that leaves about two thirds of the lights.
+
+    Args:
+      normals: [N, T, 3] the tiles' normals (any length).
+      directions: [F, K, 3] unit directions towards the lights of each frame.
+
+    Returns:
+      (order [N, F, K] int32: the kept lights first, in their order; count [N, F] int32).
+    """
+    tiles, pixels = normals.shape[:2]
+    frames, lights = directions.shape[:2]
+    codes = np.round(normals.reshape(-1, 3) / REACH_GRID).astype(np.int64)
+    cells, cell_of = np.unique(codes, axis=0, return_inverse=True)
+    flat = directions.reshape(-1, 3).T.astype(np.float32)
+    slack = REACH_GRID * math.sqrt(3.0) / 2.0 + 1e-4
+    reach = np.packbits((cells.astype(np.float32) * REACH_GRID) @ flat > -slack, axis=1)
+    cell_of = cell_of.reshape(tiles, pixels)
+    lit = np.stack([np.bitwise_or.reduce(reach[np.unique(row)], axis=0) for row in cell_of])
+    lit = np.unpackbits(lit, axis=1, count=frames * lights).astype(bool)
+    lit = lit.reshape(tiles, frames, lights)
+    order = np.argsort(~lit, axis=-1, kind="stable").astype(np.int32)
+    return order, lit.sum(axis=-1).astype(np.int32)
 
 
 def render_frames(materials: bsdf.Materials, mask, lights, brdf=bsdf.hafmat_bsdf) -> np.ndarray:
@@ -213,7 +282,10 @@ def render_frames(materials: bsdf.Materials, mask, lights, brdf=bsdf.hafmat_bsdf
     Frame f equals `render_linear(materials, mask, lights[f])` (the same `bsdf.render`, on tiles
     of `TILE_PIXELS` pixels): only pixels where the mask is non-zero are shaded, every frame and
     light of a tile in one compiled program, at most `TILES_PER_CALL` tiles per call, the tiles
-    split between the local devices (`hafmat relight` asks for one CPU device per core).
+    split between the local devices (`hafmat relight` asks for one CPU device per core). Under
+    directional lights each tile renders only the lights some of its normals face
+    (`lights_in_reach`; the others add exactly 0): the same sums, about 1.5x faster for a person
+    lit by an environment.
 
     Args:
       materials: Materials with [H, W, C] (or [1, H, W, C]) leaves: unit normals, linear albedo.
@@ -243,21 +315,32 @@ def render_frames(materials: bsdf.Materials, mask, lights, brdf=bsdf.hafmat_bsdf
     per_device = -(-tiles // (calls * len(devices)))
     per_call = per_device * len(devices) * tile  # every call the same shape: one compile
     render = _tile_renderer(devices)
+    directions = np.asarray(lights[0])
+    if isinstance(lights, bsdf.DirectionalLights):
+        inside = inside[by_normal(flat[0][inside])]
+    # Tile t of a call goes to device t % D, so that each device gets tiles of every direction
+    # (tiles facing the lights take longer).
+    interleave = np.arange(per_call // tile).reshape(-1, len(devices)).T.reshape(-1)
     for start in range(0, inside.size, per_call):
         index = inside[start : start + per_call]
         padded = np.pad(index, (0, per_call - index.size), mode="edge")
+        padded = padded.reshape(-1, tile)[interleave].reshape(-1)
 
         def gather(array, padded=padded):
             return array[padded].reshape(-1, 1, tile, array.shape[-1])
 
+        reach = None
+        if isinstance(lights, bsdf.DirectionalLights):
+            reach = lights_in_reach(gather(flat[0]).reshape(-1, tile, 3), directions)
         shaded = render(
             bsdf.Materials(*(gather(a) for a in flat)),
             None if positions is None else gather(positions),
             lights,
+            reach,
             brdf,
         )
         shaded = np.asarray(shaded).transpose(1, 0, 2, 3, 4).reshape(frames, per_call, 3)
-        out[:, index] = shaded[:, : index.size] * weight[index, None]
+        out[:, padded] = shaded * weight[padded, None]  # padding repeats a pixel: same value
     return out.reshape(frames, height, width, 3)
 
 

@@ -73,6 +73,59 @@ def test_tiled_frames_equal_the_plain_render_of_each_frame(monkeypatch, kind):
     assert np.all(tiled[:, mask[..., 0] == 0] == 0)
 
 
+def test_lights_in_reach_keep_every_light_some_pixel_faces():
+    rng = np.random.default_rng(5)
+    normals = rng.normal(size=(6, 50, 3))
+    normals[:3] = normals[:3] * 0.1 + [0.0, 0.0, 1.0]  # three tiles facing the camera
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    normals[5] *= 1.7  # not unit: the bound holds for any length
+    directions = rng.normal(size=(2, 300, 3))
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    order, count = relight.lights_in_reach(normals.astype(np.float32), directions)
+    assert order.shape == (6, 2, 300) and count.shape == (6, 2)
+    for tile in range(6):
+        for frame in range(2):
+            faced = np.flatnonzero((normals[tile] @ directions[frame].T > 0).any(axis=0))
+            kept = order[tile, frame, : count[tile, frame]]
+            assert np.all(np.diff(kept) > 0)  # in their order
+            assert set(faced) <= set(kept)  # nothing that lights a pixel is dropped
+            assert sorted(order[tile, frame]) == list(range(300))
+    assert count[:3].max() < 240  # tiles facing one way drop most lights behind them
+
+
+def test_by_normal_is_a_permutation_grouping_normals():
+    rng = np.random.default_rng(6)
+    normals = rng.normal(size=(2000, 3))
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    order = relight.by_normal(normals)
+    assert sorted(order) == list(range(2000))
+    steps = np.linalg.norm(np.diff(normals[order], axis=0), axis=-1)
+    raster = np.linalg.norm(np.diff(normals, axis=0), axis=-1)
+    assert np.median(steps) < 0.3 * np.median(raster)
+
+
+def test_culled_frames_equal_the_frames_with_every_light(monkeypatch):
+    """Skipping the lights a tile faces away from changes no bit of the frames."""
+    maps, mask = _maps()
+    maps["normal"][:20] = maps["normal"][:20, :, ::-1]  # tiles facing different ways
+    materials = predict.materials_of(maps)
+    env = np.random.default_rng(7).uniform(0.1, 2.0, (16, 32, 3)).astype(np.float32)
+    lights = relight.environment_frames(env, [0.0, 90.0, 250.0], samples=64)
+    monkeypatch.setattr(relight, "TILE_PIXELS", 128)
+    culled = relight.render_frames(materials, mask, lights)
+    seen = []
+
+    def every_light(normals, directions):
+        order, count = real(normals, directions)
+        seen.append(count.mean() / directions.shape[1])
+        return np.broadcast_to(np.arange(64, dtype=np.int32), order.shape), np.full_like(count, 64)
+
+    real = relight.lights_in_reach
+    monkeypatch.setattr(relight, "lights_in_reach", every_light)
+    np.testing.assert_array_equal(culled, relight.render_frames(materials, mask, lights))
+    assert min(seen) < 0.9  # the culled run did skip lights
+
+
 def test_frame_batches_are_equal_and_bounded():
     for frames, pixels in [(8, 512 * 512), (36, 4000 * 3000), (1, 16), (5, 6000 * 4000)]:
         batches = relight.frame_batches(frames, pixels)

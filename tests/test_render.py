@@ -196,6 +196,31 @@ def test_render_each_and_render_reduce_are_the_terms_of_render(x64):
     np.testing.assert_allclose(single, bsdf.render(m, lights), rtol=1e-13, atol=1e-15)
 
 
+def test_render_first_sums_the_first_lights_as_render_does():
+    m = _scene(4, 5, seed=3)
+    rng = np.random.default_rng(4)
+    direction = rng.normal(size=(6, 3))
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    lights = bsdf.DirectionalLights(
+        jnp.asarray(direction, jnp.float32), jnp.asarray(rng.uniform(size=(6, 3)), jnp.float32)
+    )
+    m32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), m)
+    first = jax.jit(bsdf.render_first)  # one program for every count (it is traced)
+    for count in (1, 4, 6):
+        head = bsdf.DirectionalLights(lights.direction[:count], lights.radiance[:count])
+        # The same shading and additions in the same order: equal to the last bit.
+        np.testing.assert_array_equal(first(m32, lights, count), jax.jit(bsdf.render)(m32, head))
+    np.testing.assert_array_equal(first(m32, lights, 0), np.zeros((4, 5, 3), np.float32))
+    np.testing.assert_array_equal(first(m32, lights, 99), first(m32, lights, 6))
+    points = bsdf.hemisphere_rig(num=3, radius=2.5)
+    two = bsdf.PointLights(points.position[:2], points.intensity[:2])
+    np.testing.assert_allclose(
+        bsdf.render_first(m, points, 2), bsdf.render(m, two), rtol=1e-6, atol=1e-7
+    )
+    with pytest.raises(ValueError, match="Materials"):
+        bsdf.render_first((m, m), lights, 1)
+
+
 def test_render_reduce_input_errors():
     m = _scene(2, 2)
     with pytest.raises(ValueError, match="same H x W"):
