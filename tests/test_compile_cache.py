@@ -43,7 +43,7 @@ def _relight(maps: pathlib.Path, out: pathlib.Path, cache: pathlib.Path):
 
 def _write_maps(folder: pathlib.Path):
     rng = np.random.default_rng(0)
-    normal = rng.normal(size=(24, 20, 3)) + [0.0, 0.0, 3.0]
+    normal = rng.normal(size=(24, 20, 3)) + np.array([0.0, 0.0, 3.0])
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
     io.write_png(folder / "normal.png", (normal + 1) / 2)
     io.write_png(folder / "diffuse.png", rng.uniform(0.2, 0.8, (24, 20, 3)))
