@@ -52,7 +52,7 @@ def _write_maps(folder: pathlib.Path):
     io.write_png(folder / "mask.png", np.ones((24, 20)))
 
 
-def test_a_second_run_loads_what_the_first_compiled_and_a_damaged_entry_is_replaced(tmp_path):
+def test_a_second_run_reads_the_cache_and_replaces_a_damaged_entry(tmp_path):
     maps, cache = tmp_path / "maps", tmp_path / "cache"
     _write_maps(maps)
     first = _relight(maps, tmp_path / "a.png", cache)
@@ -60,21 +60,18 @@ def test_a_second_run_loads_what_the_first_compiled_and_a_damaged_entry_is_repla
     entries = sorted(cache.glob("*-cache"))
     assert entries, "nothing was cached"
 
-    second = _relight(maps, tmp_path / "b.png", cache)
-    assert second.returncode == 0, second.stderr
-    assert sorted(cache.glob("*-cache")) == entries  # every program came from the cache
-    a, b = (io.read_exr(tmp_path / f"{name}.exr") for name in "ab")
-    np.testing.assert_array_equal(a, b)  # a cached program computes what a compiled one does
-
     damaged = max(entries, key=lambda entry: entry.stat().st_size)
     size = damaged.stat().st_size
     damaged.write_bytes(damaged.read_bytes()[:100])  # as if killed while it was written
-    third = _relight(maps, tmp_path / "c.png", cache)
-    assert third.returncode == 0, third.stderr
-    assert "note: removed an unreadable compiled program" in third.stderr, third.stderr
-    assert "Warning" not in third.stderr and "Traceback" not in third.stderr, third.stderr
-    assert damaged.stat().st_size == size  # compiled again and written whole
-    np.testing.assert_array_equal(io.read_exr(tmp_path / "c.exr"), a)
+    second = _relight(maps, tmp_path / "b.png", cache)
+    assert second.returncode == 0, second.stderr
+    # Read back: JAX found the entry (and could not decode it), then compiled and wrote it whole.
+    assert "note: removed an unreadable compiled program" in second.stderr, second.stderr
+    assert "Warning" not in second.stderr and "Traceback" not in second.stderr, second.stderr
+    assert damaged.stat().st_size == size
+    assert sorted(cache.glob("*-cache")) == entries  # the others were loaded, not written again
+    a, b = (io.read_exr(tmp_path / f"{name}.exr") for name in "ab")
+    np.testing.assert_array_equal(a, b)  # cached programs compute what compiled ones do
 
 
 def test_an_unwritable_cache_folder_is_a_note_not_a_failure(tmp_path):
