@@ -196,3 +196,17 @@ def pytest_collection_modifyitems(items):
     first: a long file started last would leave one worker running it alone at the end."""
     rank = {name: index for index, name in enumerate(SLOWEST_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Free JAX's compiled programs and collect the heap before an xdist worker says it has
+    finished. The controller then closes the worker, and execnet sends a worker still busy 5 s
+    later a SIGINT; pytest's last garbage collection (at unconfigure, after `workerfinished`),
+    in which JAX's gc callback frees this run's programs, could take that long on a loaded box,
+    and the SIGINT landed inside the callback as a `PytestUnraisableExceptionWarning ...
+    KeyboardInterrupt` at the end of a passing run. Here, before xdist's own hook sends
+    `workerfinished` (it wraps this one), the same work is done while no clock runs."""
+    import gc
+
+    jax.clear_caches()
+    gc.collect()
