@@ -264,7 +264,16 @@ def lights_in_reach(normals: np.ndarray, directions: np.ndarray) -> tuple[np.nda
     tiles, pixels = normals.shape[:2]
     frames, lights = directions.shape[:2]
     codes = np.round(normals.reshape(-1, 3) / REACH_GRID).astype(np.int64)
-    cells, cell_of = np.unique(codes, axis=0, return_inverse=True)
+    # One int64 key per grid point (21 bits a coordinate): a 1-D unique is several times faster.
+    offset, base = 1 << 20, 1 << 21
+    keys = ((codes[:, 0] + offset) * base + codes[:, 1] + offset) * base + codes[:, 2] + offset
+    unique_keys, cell_of = np.unique(keys, return_inverse=True)
+    cells = (
+        np.stack(
+            [unique_keys // (base * base), unique_keys // base % base, unique_keys % base], axis=1
+        )
+        - offset
+    )
     flat = directions.reshape(-1, 3).T.astype(np.float32)
     slack = REACH_GRID * math.sqrt(3.0) / 2.0 + 1e-4
     reach = np.packbits((cells.astype(np.float32) * REACH_GRID) @ flat > -slack, axis=1)
