@@ -106,7 +106,8 @@ def conv2d(params, x, stride=1, padding=None):
     if padding is None:
         padding = kernel_size // 2
     weight = weight.astype(x.dtype)
-    if kernel_size <= MAX_MATMUL_GRAD_KERNEL and padding < kernel_size:
+    out_channels = weight.shape[-1]
+    if matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, x.shape[1]):
         y = _conv_fast_grad(x, weight, stride, padding)
     else:
         y = conv2d_reference(x, weight, stride, padding)
@@ -118,6 +119,16 @@ def conv2d(params, x, stride=1, padding=None):
 MAX_MATMUL_GRAD_KERNEL = 3
 """Kernels up to this side take the matmul weight gradient (k*k matmuls); larger ones (the DinoV2
 patch embedding) keep XLA's."""
+
+
+def matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, height):
+    """Whether `conv2d` takes `conv2d_weight_grad` (matmuls) for its weight gradient.
+
+    Kernels up to `MAX_MATMUL_GRAD_KERNEL` with padding below the kernel side; the other
+    arguments describe the layer (input [B, height, W, in_channels]).
+    """
+    del stride, in_channels, out_channels, height
+    return kernel_size <= MAX_MATMUL_GRAD_KERNEL and padding < kernel_size
 
 
 def conv2d_reference(x, weight, stride, padding):
@@ -431,15 +442,18 @@ def mha(params, query, key_value, heads=8):
         )
     head_dim = dim // heads
 
-    def split_heads(tokens):
-        return tokens.reshape(*tokens.shape[:-1], heads, head_dim)
+    def split_heads(tokens):  # [..., L, dim] -> [..., heads, L, head_dim]
+        return jnp.swapaxes(tokens.reshape(*tokens.shape[:-1], heads, head_dim), -3, -2)
 
-    queries = split_heads(linear(params["q"], query))
+    # Heads-major operands and the scale on the queries: XLA:CPU runs the two batched products
+    # 1.5x faster than with the heads axis between tokens and features (DinoV2 at 518², 1370
+    # tokens, 12 heads: 161 instead of 248 ms per block on one core, bench/README.md "issue 29").
+    queries = split_heads(linear(params["q"], query) * (1.0 / math.sqrt(head_dim)))
     keys = split_heads(linear(params["k"], key_value))
     values = split_heads(linear(params["v"], key_value))
-    scores = jnp.einsum("...qhd,...khd->...hqk", queries, keys) / math.sqrt(head_dim)
+    scores = jnp.einsum("...hqd,...hkd->...hqk", queries, keys)
     weights = jax.nn.softmax(scores, axis=-1)
-    attended = jnp.einsum("...hqk,...khd->...qhd", weights, values)
+    attended = jnp.swapaxes(jnp.einsum("...hqk,...hkd->...hqd", weights, values), -3, -2)
     return linear(params["out"], attended.reshape(*attended.shape[:-2], dim))
 
 
