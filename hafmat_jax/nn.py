@@ -124,8 +124,12 @@ patch embedding) keep XLA's."""
 def matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, height):
     """Whether `conv2d` takes `conv2d_weight_grad` (matmuls) for its weight gradient.
 
-    Kernels up to `MAX_MATMUL_GRAD_KERNEL` with padding below the kernel side; the other
-    arguments describe the layer (input [B, height, W, in_channels]).
+    Kernels up to `MAX_MATMUL_GRAD_KERNEL` with padding below the kernel side, whatever the
+    channels and image size (input [B, height, W, in_channels]): measured per layer on every 3x3
+    shape of the paper preset at 512² (`bench.profile_layers`, one core, 2026-12-18), the matmul
+    form was 1.7-4x faster than XLA's own weight gradient wherever the image is 64² or larger
+    (4 -> 64 at 512² to 2048 -> 1024 at 8²) and level with it (within 30%, never slower beyond
+    the spread) on the wide convs at 32² and below; the small preset's narrow convs gain more.
     """
     del stride, in_channels, out_channels, height
     return kernel_size <= MAX_MATMUL_GRAD_KERNEL and padding < kernel_size
@@ -142,7 +146,19 @@ def conv2d_reference(x, weight, stride, padding):
     )
 
 
-def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding):
+BAND_BYTES = 2**20
+"""`conv2d_weight_grad` takes its contraction over bands of image rows of about this size (bytes
+of the input's rows), one band at a time, so that its shifted copies stay small."""
+
+
+def weight_grad_band(rows, row_bytes):
+    """Rows per band of `conv2d_weight_grad`: the largest divisor of `rows` whose band of
+    `row_bytes`-byte rows is at most `BAND_BYTES` (at least 1)."""
+    fitting = max(1, BAND_BYTES // row_bytes)
+    return max(count for count in range(1, rows + 1) if rows % count == 0 and count <= fitting)
+
+
+def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding, band_rows=None):
     """The gradient of ``sum(conv2d_reference(x, w) * cotangent)`` w.r.t. w, as matmuls.
 
     Autodiff transposes the convolution into one whose "kernel" is the whole image, which
@@ -150,7 +166,9 @@ def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding):
     contraction over batch and pixels. With stride 1 and fewer output than input channels, the
     cotangent is shifted instead of the input (the smaller copy: k column shifts, row shifts are
     windows of the flattened rows, k matmuls [in, B H W] x [B H W, k out]); otherwise every tap
-    is ``x_shifted^T @ cotangent``.
+    is ``x_shifted^T @ cotangent``. Large images go in bands of rows (`weight_grad_band`), summed
+    in a loop: the copies of one band exist at a time (at the paper's 512² decoder conv, 126 MB
+    of temporaries instead of 961 MB, at the same speed; bench/README.md "issue 29").
 
     Args:
         x: [B, H, W, in].
@@ -158,56 +176,81 @@ def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding):
         kernel_size: k.
         stride: the convolution's stride.
         padding: zeros on each side of H and W (at most k - 1).
+        band_rows: rows per band, a divisor of H (shifted cotangent) or H' (shifted input);
+            None: `weight_grad_band`'s choice.
 
     Returns:
         [k, k, in, out].
     """
     batch, out_height, out_width, out_channels = cotangent.shape
-    in_channels = x.shape[-1]
-    k = kernel_size
-    contract_rows = (((0,), (0,)), ((), ()))
+    height, width, in_channels = x.shape[1:]
+    k, itemsize = kernel_size, x.dtype.itemsize
     if stride == 1 and out_channels < in_channels:
         # x[q] meets cotangent[q + padding - (i, j)]: shift the (narrower) cotangent. Only the k
         # column shifts are copied; a row shift is a contiguous window of the flattened rows.
         edge = k - 1 - padding
         padded = jnp.pad(cotangent, ((0, 0), (edge, edge), (edge, edge), (0, 0)))
-        height, width = x.shape[1:3]
-        columns = jnp.concatenate(
-            [padded[:, :, k - 1 - j : k - 1 - j + width] for j in range(k)], axis=-1
-        ).reshape(batch, (height + k - 1) * width, k * out_channels)
-        flat_x = x.reshape(batch, height * width, in_channels)
-        rows = [
-            lax.dot_general(
-                flat_x,
-                lax.slice_in_dim(
-                    columns, (k - 1 - i) * width, (k - 1 - i + height) * width, axis=1
-                ),
-                (((0, 1), (0, 1)), ((), ())),
-            )
-            for i in range(k)
-        ]
-        grad = jnp.stack(rows).reshape(k, in_channels, k, out_channels)
-        return grad.transpose(0, 2, 1, 3)
-    padded = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-    flat_cotangent = cotangent.reshape(-1, out_channels)
-    taps = []
-    for i in range(k):
-        for j in range(k):
-            window = lax.slice(
-                padded,
-                (0, i, j, 0),
-                (
-                    batch,
-                    i + stride * (out_height - 1) + 1,
-                    j + stride * (out_width - 1) + 1,
-                    in_channels,
-                ),
-                (1, stride, stride, 1),
-            )
-            taps.append(
-                lax.dot_general(window.reshape(-1, in_channels), flat_cotangent, contract_rows)
-            )
-    return jnp.stack(taps).reshape(k, k, in_channels, out_channels)
+        total_rows, row_bytes = height, batch * width * in_channels * itemsize
+
+        def band(start, rows):  # the sums over input rows [start, start + rows): [k, in, k out]
+            window = lax.dynamic_slice_in_dim(padded, start, rows + k - 1, axis=1)
+            columns = jnp.concatenate(
+                [window[:, :, k - 1 - j : k - 1 - j + width] for j in range(k)], axis=-1
+            ).reshape(batch, (rows + k - 1) * width, k * out_channels)
+            flat_x = lax.dynamic_slice_in_dim(x, start, rows, axis=1)
+            flat_x = flat_x.reshape(batch, rows * width, in_channels)
+            taps = [
+                lax.dot_general(
+                    flat_x,
+                    lax.slice_in_dim(
+                        columns, (k - 1 - i) * width, (k - 1 - i + rows) * width, axis=1
+                    ),
+                    (((0, 1), (0, 1)), ((), ())),
+                )
+                for i in range(k)
+            ]
+            return jnp.stack(taps)
+
+        def finish(grad):
+            return grad.reshape(k, in_channels, k, out_channels).transpose(0, 2, 1, 3)
+    else:
+        padded = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+        total_rows = out_height
+        row_bytes = batch * stride * padded.shape[2] * in_channels * itemsize
+
+        def band(start, rows):  # the sums over output rows [start, start + rows): [k k, in, out]
+            x_rows = lax.dynamic_slice_in_dim(padded, start * stride, stride * (rows - 1) + k, 1)
+            flat_cotangent = lax.dynamic_slice_in_dim(cotangent, start, rows, axis=1)
+            flat_cotangent = flat_cotangent.reshape(-1, out_channels)
+            taps = []
+            for i in range(k):
+                for j in range(k):
+                    window = lax.slice(
+                        x_rows,
+                        (0, i, j, 0),
+                        (batch, i + stride * (rows - 1) + 1, j + stride * (out_width - 1) + 1,
+                         in_channels),
+                        (1, stride, stride, 1),
+                    )  # fmt: skip
+                    taps.append(
+                        lax.dot_general(
+                            window.reshape(-1, in_channels),
+                            flat_cotangent,
+                            (((0,), (0,)), ((), ())),
+                        )
+                    )
+            return jnp.stack(taps)
+
+        def finish(grad):
+            return grad.reshape(k, k, in_channels, out_channels)
+
+    rows = weight_grad_band(total_rows, row_bytes) if band_rows is None else band_rows
+    if rows == total_rows:
+        return finish(band(0, rows))
+    # A loop, not unrolled bands: XLA would schedule those side by side, all copies at once.
+    first = band(0, rows)
+    total = lax.fori_loop(1, total_rows // rows, lambda n, acc: acc + band(n * rows, rows), first)
+    return finish(total)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))

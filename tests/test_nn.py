@@ -470,6 +470,38 @@ def test_conv2d_matmul_weight_gradient_equals_autodiff_of_xla_conv(
     check_grads(jax.jit(fast), (params, x), 1, ["rev"])
 
 
+@pytest.mark.parametrize(("kernel", "cin", "cout", "stride", "padding", "h", "w"), CONV_GRAD_CASES)
+@pytest.mark.parametrize("band", ["one row", "two bands"])
+def test_conv2d_weight_gradient_in_bands_equals_autodiff_of_xla_conv(
+    x64, monkeypatch, band, kernel, cin, cout, stride, padding, h, w
+):
+    # The large-image form: the contraction over row bands, summed in a loop (BAND_BYTES made
+    # tiny so that these small images take it, through nn.conv2d's custom VJP as in the model).
+    rng = np.random.default_rng(kernel * 1000 + cin * 100 + cout * 10 + stride + padding + 7)
+    x = jnp.asarray(rng.standard_normal((2, h, w, cin)))
+    params = {"w": jnp.asarray(rng.standard_normal((kernel, kernel, cin, cout)))}
+    shifted_cotangent = stride == 1 and cout < cin
+    rows = h if shifted_cotangent else (h + 2 * padding - kernel) // stride + 1
+    row_bytes = {"one row": 1, "two bands": -(-rows // 2)} if rows % 2 == 0 else {"one row": 1}
+    if band not in row_bytes:
+        pytest.skip("an odd number of rows has no two equal bands")
+    width = w if shifted_cotangent else w + 2 * padding
+    in_row = 2 * (stride if not shifted_cotangent else 1) * width * cin * 8
+    monkeypatch.setattr(nn, "BAND_BYTES", row_bytes[band] * in_row)
+
+    def fast(params, x):
+        return nn.conv2d(params, x, stride=stride, padding=padding)
+
+    def reference(params, x):
+        return nn.conv2d_reference(x, params["w"], stride, padding)
+
+    cotangent = jnp.asarray(rng.standard_normal(jax.eval_shape(reference, params, x).shape))
+    got = jax.jit(lambda p: jax.vjp(fast, p, x)[1](cotangent))(params)
+    want = jax.jit(lambda p: jax.vjp(reference, p, x)[1](cotangent))(params)
+    np.testing.assert_allclose(got[0]["w"], want[0]["w"], rtol=1e-12, atol=1e-12)
+    check_grads(jax.jit(fast), (params, x), 1, ["rev"])
+
+
 def test_conv2d_fast_gradient_under_vmap_and_remat(x64):
     rng = np.random.default_rng(21)
     weights = jnp.asarray(rng.standard_normal((2, 3, 3, 4, 2)))
