@@ -6,7 +6,8 @@ times, each as its own jitted program (JAX) or eager call (torch, `torch.set_num
 
 - conv: forward, input gradient and weight gradient; the weight gradient both as XLA's own
   (autodiff of `nn.conv2d_reference`) and as `nn.conv2d_weight_grad` (shifted matmuls); "rule"
-  says which one `nn.conv2d` takes for that shape (`nn.matmul_weight_grad`). torch:
+  says which one `nn.conv2d` takes for that shape (`nn.matmul_weight_grad`), or "im2col" where
+  `nn.conv2d` is one matmul forward and backward (`nn.conv2d_im2col`, timed too). torch:
   `F.conv2d` and `aten.convolution_backward` (input or weight only);
 - GroupNorm: forward and backward (the vjp to input and affine params, minus the forward);
 - the DinoV2 ViT (frozen: forward only) and the deep-fusion attention (forward and backward).
@@ -160,6 +161,20 @@ def time_conv(conv: Conv, torch, repeats: int) -> dict:
     dx = conv.needs_input_grad
     jax_dw = times["jax_dw_mm"] if matmul else times["jax_dw_xla"]
     times["jax_step_ms"] = conv.count * (times["jax_fwd"] + dx * times["jax_dx"] + jax_dw)
+    if k * k * conv.cin >= nn.IM2COL_MIN_DEPTH and conv.out_size**2 <= nn.IM2COL_MAX_PIXELS:
+        # nn.conv2d takes the one-matmul form here: its forward, and its vjp (both gradients)
+
+        def im2col(x, w):
+            return nn.conv2d_im2col(x, w, stride, padding)
+
+        def im2col_vjp(x, w, g):
+            return jax.vjp(im2col, x, w)[1](g)
+
+        forward_ms = _median_ms(_jax_timer(im2col, x, w), repeats)
+        times["jax_im2col_fwd"] = forward_ms
+        times["jax_im2col_vjp"] = _median_ms(_jax_timer(im2col_vjp, x, w, g), repeats)
+        times["rule"] = "im2col"
+        times["jax_step_ms"] = conv.count * (forward_ms + times["jax_im2col_vjp"])
     times["torch_step_ms"] = conv.count * (
         times["torch_fwd"] + dx * times["torch_dx"] + times["torch_dw"]
     )
@@ -277,6 +292,8 @@ CONV_COLUMNS = [
     ("jax_dx", "jax dx"),
     ("jax_dw_xla", "jax dw xla"),
     ("jax_dw_mm", "jax dw mm"),
+    ("jax_im2col_fwd", "jax im2col fwd"),
+    ("jax_im2col_vjp", "jax im2col dx+dw"),
     ("rule", "rule"),
     ("torch_fwd", "torch fwd"),
     ("torch_dx", "torch dx"),

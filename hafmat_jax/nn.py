@@ -85,7 +85,8 @@ def conv2d(params, x, stride=1, padding=None):
 
     The forward is XLA's convolution; the weight gradient of kernels up to 3x3 comes from
     `conv2d_weight_grad` (matmuls), which XLA:CPU runs several times faster than the transposed
-    convolution autodiff would emit (see `_conv_fast_grad`).
+    convolution autodiff would emit (see `_conv_fast_grad`). Small wide images (the deep blocks)
+    are one matmul instead, forward and backward (`conv2d_im2col`, `IM2COL_MAX_PIXELS`).
 
     Args:
         params: ``{"w": [k, k, in, out], "b": [out]}`` (bias optional).
@@ -107,7 +108,15 @@ def conv2d(params, x, stride=1, padding=None):
         padding = kernel_size // 2
     weight = weight.astype(x.dtype)
     out_channels = weight.shape[-1]
-    if matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, x.shape[1]):
+    out_pixels = math.prod(
+        (side + 2 * padding - kernel_size) // stride + 1 for side in x.shape[1:3]
+    )
+    if (
+        kernel_size * kernel_size * in_channels >= IM2COL_MIN_DEPTH
+        and out_pixels <= IM2COL_MAX_PIXELS
+    ):
+        y = conv2d_im2col(x, weight, stride, padding)
+    elif matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, x.shape[1]):
         y = _conv_fast_grad(x, weight, stride, padding)
     else:
         y = conv2d_reference(x, weight, stride, padding)
@@ -133,6 +142,43 @@ def matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, 
     """
     del stride, in_channels, out_channels, height
     return kernel_size <= MAX_MATMUL_GRAD_KERNEL and padding < kernel_size
+
+
+IM2COL_MAX_PIXELS = 16 * 16
+IM2COL_MIN_DEPTH = 4096
+"""`conv2d` computes convolutions with at most `IM2COL_MAX_PIXELS` output pixels (per image) and
+at least `IM2COL_MIN_DEPTH` inputs per output (k k in) as one matmul (`conv2d_im2col`), forward and
+backward by autodiff: XLA:CPU's convolutions are slow on such small, wide images (the paper's deep
+blocks; measured on one core, 2026-12-18, forward + input and weight gradients: 2048 -> 1024 at
+8² 422 -> 111 ms, 1536 -> 512 at 16² 224 -> 97 ms, 1024 -> 1024 at 8² to 4², stride 2, 131 ->
+36 ms; at 32² it is no faster, so larger images keep XLA's convolution)."""
+
+
+def _tap(padded, i, j, stride, rows, columns):
+    """The input pixels that kernel tap (i, j) meets: padded [B, Hp, Wp, C] -> [B, rows, columns,
+    C], rows and columns from (i, j) in steps of `stride`."""
+    batch, _, _, channels = padded.shape
+    end = (batch, i + stride * (rows - 1) + 1, j + stride * (columns - 1) + 1, channels)
+    return lax.slice(padded, (0, i, j, 0), end, (1, stride, stride, 1))
+
+
+def conv2d_im2col(x, weight, stride, padding):
+    """`conv2d_reference` as one matmul: the k k shifted (strided) copies of the padded input,
+    concatenated along channels [B, H', W', k k in], times the kernel as [k k in, out]."""
+    _, height, width, in_channels = x.shape
+    kernel_size, _, _, out_channels = weight.shape
+    padded = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    out_height = (height + 2 * padding - kernel_size) // stride + 1
+    out_width = (width + 2 * padding - kernel_size) // stride + 1
+    taps = [
+        _tap(padded, i, j, stride, out_height, out_width)
+        for i in range(kernel_size)
+        for j in range(kernel_size)
+    ]
+    columns = jnp.concatenate(taps, axis=-1)
+    return jnp.matmul(
+        columns, weight.reshape(kernel_size * kernel_size * in_channels, out_channels)
+    )
 
 
 def conv2d_reference(x, weight, stride, padding):
@@ -225,13 +271,7 @@ def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding, band_rows=Non
             taps = []
             for i in range(k):
                 for j in range(k):
-                    window = lax.slice(
-                        x_rows,
-                        (0, i, j, 0),
-                        (batch, i + stride * (rows - 1) + 1, j + stride * (out_width - 1) + 1,
-                         in_channels),
-                        (1, stride, stride, 1),
-                    )  # fmt: skip
+                    window = _tap(x_rows, i, j, stride, rows, out_width)
                     taps.append(
                         lax.dot_general(
                             window.reshape(-1, in_channels),

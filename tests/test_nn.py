@@ -502,6 +502,34 @@ def test_conv2d_weight_gradient_in_bands_equals_autodiff_of_xla_conv(
     check_grads(jax.jit(fast), (params, x), 1, ["rev"])
 
 
+@pytest.mark.parametrize(("cin", "stride", "size"), [(512, 1, 4), (456, 2, 7), (460, 1, 16)])
+def test_conv2d_of_small_wide_images_is_the_im2col_matmul_and_equals_xla(x64, cin, stride, size):
+    # Small, wide images (k k in >= IM2COL_MIN_DEPTH, at most IM2COL_MAX_PIXELS outputs) take
+    # conv2d_im2col: the same values and gradients as XLA's convolution.
+    rng = np.random.default_rng(cin + stride)
+    x = jnp.asarray(rng.standard_normal((2, size, size, cin)))
+    weight = jnp.asarray(rng.standard_normal((3, 3, cin, 3)))
+    assert (
+        9 * cin >= nn.IM2COL_MIN_DEPTH and ((size - 1) // stride + 1) ** 2 <= nn.IM2COL_MAX_PIXELS
+    )
+    lowered = jax.jit(lambda w, x: nn.conv2d({"w": w}, x, stride)).lower(weight, x).as_text()
+    assert "convolution" not in lowered
+
+    def reference(w, x):
+        return nn.conv2d_reference(x, w, stride, 1)
+
+    def fast(w, x):
+        return nn.conv2d({"w": w}, x, stride)
+
+    np.testing.assert_allclose(fast(weight, x), reference(weight, x), rtol=1e-12, atol=1e-12)
+    cotangent = jnp.asarray(rng.standard_normal(reference(weight, x).shape))
+    got = jax.vjp(fast, weight, x)[1](cotangent)
+    want = jax.vjp(reference, weight, x)[1](cotangent)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11)
+    check_grads(jax.jit(fast), (weight, x), 1, ["rev"])
+
+
 def test_conv2d_fast_gradient_under_vmap_and_remat(x64):
     rng = np.random.default_rng(21)
     weights = jnp.asarray(rng.standard_normal((2, 3, 3, 4, 2)))
