@@ -157,7 +157,7 @@ def time_conv(conv: Conv, torch, repeats: int) -> dict:
         times["torch_dx"] = _median_ms(lambda: torch_backward([True, False, False]), repeats)
         times["torch_dw"] = _median_ms(lambda: torch_backward([False, True, False]), repeats)
     matmul = nn.matmul_weight_grad(k, stride, padding, conv.cin, conv.cout, conv.size)
-    times["rule"] = "mm" if matmul else "xla"
+    rule = "mm" if matmul else "xla"
     dx = conv.needs_input_grad
     jax_dw = times["jax_dw_mm"] if matmul else times["jax_dw_xla"]
     times["jax_step_ms"] = conv.count * (times["jax_fwd"] + dx * times["jax_dx"] + jax_dw)
@@ -173,12 +173,12 @@ def time_conv(conv: Conv, torch, repeats: int) -> dict:
         forward_ms = _median_ms(_jax_timer(im2col, x, w), repeats)
         times["jax_im2col_fwd"] = forward_ms
         times["jax_im2col_vjp"] = _median_ms(_jax_timer(im2col_vjp, x, w, g), repeats)
-        times["rule"] = "im2col"
+        rule = "im2col"
         times["jax_step_ms"] = conv.count * (forward_ms + times["jax_im2col_vjp"])
     times["torch_step_ms"] = conv.count * (
         times["torch_fwd"] + dx * times["torch_dx"] + times["torch_dw"]
     )
-    return times
+    return {**times, "rule": rule}
 
 
 def time_norm(side: int, channels: int, groups: int, torch, repeats: int) -> dict:

@@ -134,11 +134,12 @@ def matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, 
     """Whether `conv2d` takes `conv2d_weight_grad` (matmuls) for its weight gradient.
 
     Kernels up to `MAX_MATMUL_GRAD_KERNEL` with padding below the kernel side, whatever the
-    channels and image size (input [B, height, W, in_channels]): measured per layer on every 3x3
-    shape of the paper preset at 512² (`bench.profile_layers`, one core, 2026-12-18), the matmul
-    form was 1.7-4x faster than XLA's own weight gradient wherever the image is 64² or larger
-    (4 -> 64 at 512² to 2048 -> 1024 at 8²) and level with it (within 30%, never slower beyond
-    the spread) on the wide convs at 32² and below; the small preset's narrow convs gain more.
+    channels and image size (input [B, height, W, in_channels]). Measured per layer on every 3x3
+    shape of the paper preset at 512² (`bench.profile_layers`, one core, three runs, 2026-12-18):
+    with more than 16² outputs the matmul form was 1.25-8.7x faster than XLA's own weight
+    gradient at every shape, wide channels included (4 -> 64 at 512²: 1.08x in one run); with
+    16² outputs or fewer (the wide deep blocks) neither won in every run (0.7-1.7x), and those
+    convolutions take `conv2d_im2col` instead. No channel or size threshold measured better.
     """
     del stride, in_channels, out_channels, height
     return kernel_size <= MAX_MATMUL_GRAD_KERNEL and padding < kernel_size
@@ -194,7 +195,9 @@ def conv2d_reference(x, weight, stride, padding):
 
 BAND_BYTES = 2**20
 """`conv2d_weight_grad` takes its contraction over bands of image rows of about this size (bytes
-of the input's rows), one band at a time, so that its shifted copies stay small."""
+of the input's rows), one band at a time, so that its shifted copies stay small. 1 MB measured
+best of 16, 4, 2, 1 and 0.5 MB (the paper step's XLA peak 8.37 / 7.84 / - / 7.64 / - GB, its
+512² decoder conv's weight gradient 1.26 / 0.99 / 0.72 / 0.72 / 0.74 s on one core)."""
 
 
 def weight_grad_band(rows, row_bytes):
@@ -213,8 +216,9 @@ def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding, band_rows=Non
     cotangent is shifted instead of the input (the smaller copy: k column shifts, row shifts are
     windows of the flattened rows, k matmuls [in, B H W] x [B H W, k out]); otherwise every tap
     is ``x_shifted^T @ cotangent``. Large images go in bands of rows (`weight_grad_band`), summed
-    in a loop: the copies of one band exist at a time (at the paper's 512² decoder conv, 126 MB
-    of temporaries instead of 961 MB, at the same speed; bench/README.md "issue 29").
+    in a loop: the copies of one band exist at a time (at the paper's 512² decoder conv, 69 MB
+    of temporaries instead of 961 MB, and 2x faster on one core: the bands stay in cache;
+    bench/README.md, issue 29).
 
     Args:
         x: [B, H, W, in].
@@ -530,7 +534,7 @@ def mha(params, query, key_value, heads=8):
 
     # Heads-major operands and the scale on the queries: XLA:CPU runs the two batched products
     # 1.5x faster than with the heads axis between tokens and features (DinoV2 at 518², 1370
-    # tokens, 12 heads: 161 instead of 248 ms per block on one core, bench/README.md "issue 29").
+    # tokens, 12 heads: 161 instead of 248 ms per block on one core; bench/README.md, issue 29).
     queries = split_heads(linear(params["q"], query) * (1.0 / math.sqrt(head_dim)))
     keys = split_heads(linear(params["k"], key_value))
     values = split_heads(linear(params["v"], key_value))

@@ -47,10 +47,13 @@ NOTES = [
     "37x37 tokens to 4x4 from 8x8 = 64 of the 1369 tokens, ignoring the rest (tested: every token "
     "gets a gradient).",
     "- `nn.conv2d` computes its weight gradient (kernels up to 3x3) with matmuls "
-    "(`nn.conv2d_weight_grad`, a `custom_vjp`; the forward and the input gradient stay XLA's "
-    "convolution), and the decoders' bilinear 2x upsampling uses slices instead of a gather: "
-    "XLA:CPU runs the transposed convolution and the scatter-add that autodiff would emit several "
-    "times slower for the narrow channels of the small preset. Values are unchanged; gradients "
+    "(`nn.conv2d_weight_grad`, a `custom_vjp`, over bands of about 1 MB of image rows in a loop; "
+    "the forward and the input gradient stay XLA's convolution), except on small wide images (at "
+    "most 16² outputs and k·k·in >= 4096: the paper's deep blocks), which are one im2col matmul "
+    "forward and backward (`nn.conv2d_im2col`); the decoders' bilinear 2x upsampling uses slices "
+    "instead of a gather: XLA:CPU runs the transposed convolution, the convolutions of small wide "
+    "images and the scatter-add that autodiff would emit several times slower (bench/README.md, "
+    "`## step`). Values are unchanged but for the im2col convolutions' float rounding; gradients "
     "agree with autodiff to float rounding (tests/test_nn.py, tests/test_model.py).",
     "- GroupNorm uses min(32, C) groups. Where a group holds one channel (every block of the tiny "
     "preset, the 8- and 16-wide blocks of small) the conv bias before it is cancelled by the "
