@@ -85,7 +85,8 @@ def conv2d(params, x, stride=1, padding=None):
 
     The forward is XLA's convolution; the weight gradient of kernels up to 3x3 comes from
     `conv2d_weight_grad` (matmuls), which XLA:CPU runs several times faster than the transposed
-    convolution autodiff would emit (see `_conv_fast_grad`).
+    convolution autodiff would emit (see `_conv_fast_grad`). Small wide images (the deep blocks)
+    are one matmul instead, forward and backward (`conv2d_im2col`, `IM2COL_MAX_PIXELS`).
 
     Args:
         params: ``{"w": [k, k, in, out], "b": [out]}`` (bias optional).
@@ -106,7 +107,16 @@ def conv2d(params, x, stride=1, padding=None):
     if padding is None:
         padding = kernel_size // 2
     weight = weight.astype(x.dtype)
-    if kernel_size <= MAX_MATMUL_GRAD_KERNEL and padding < kernel_size:
+    out_channels = weight.shape[-1]
+    out_pixels = math.prod(
+        (side + 2 * padding - kernel_size) // stride + 1 for side in x.shape[1:3]
+    )
+    if (
+        kernel_size * kernel_size * in_channels >= IM2COL_MIN_DEPTH
+        and out_pixels <= IM2COL_MAX_PIXELS
+    ):
+        y = conv2d_im2col(x, weight, stride, padding)
+    elif matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, x.shape[1]):
         y = _conv_fast_grad(x, weight, stride, padding)
     else:
         y = conv2d_reference(x, weight, stride, padding)
@@ -120,6 +130,58 @@ MAX_MATMUL_GRAD_KERNEL = 3
 patch embedding) keep XLA's."""
 
 
+def matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, height):
+    """Whether `conv2d` takes `conv2d_weight_grad` (matmuls) for its weight gradient.
+
+    Kernels up to `MAX_MATMUL_GRAD_KERNEL` with padding below the kernel side, whatever the
+    channels and image size (input [B, height, W, in_channels]). Measured per layer on every 3x3
+    shape of the paper preset at 512² (`bench.profile_layers`, one core, three runs, 2026-12-18):
+    with more than 16² outputs the matmul form was 1.25-8.7x faster than XLA's own weight
+    gradient at every shape, wide channels included (4 -> 64 at 512²: 1.08x in one run); with
+    16² outputs or fewer (the wide deep blocks) neither won in every run (0.7-1.7x), and those
+    convolutions take `conv2d_im2col` instead. No channel or size threshold measured better.
+    """
+    del stride, in_channels, out_channels, height
+    return kernel_size <= MAX_MATMUL_GRAD_KERNEL and padding < kernel_size
+
+
+IM2COL_MAX_PIXELS = 16 * 16
+IM2COL_MIN_DEPTH = 4096
+"""`conv2d` computes convolutions with at most `IM2COL_MAX_PIXELS` output pixels (per image) and
+at least `IM2COL_MIN_DEPTH` inputs per output (k k in) as one matmul (`conv2d_im2col`), forward and
+backward by autodiff: XLA:CPU's convolutions are slow on such small, wide images (the paper's deep
+blocks; measured on one core, 2026-12-18, forward + input and weight gradients: 2048 -> 1024 at
+8² 422 -> 111 ms, 1536 -> 512 at 16² 224 -> 97 ms, 1024 -> 1024 at 8² to 4², stride 2, 131 ->
+36 ms; at 32² it is no faster, so larger images keep XLA's convolution)."""
+
+
+def _tap(padded, i, j, stride, rows, columns):
+    """The input pixels that kernel tap (i, j) meets: padded [B, Hp, Wp, C] -> [B, rows, columns,
+    C], rows and columns from (i, j) in steps of `stride`."""
+    batch, _, _, channels = padded.shape
+    end = (batch, i + stride * (rows - 1) + 1, j + stride * (columns - 1) + 1, channels)
+    return lax.slice(padded, (0, i, j, 0), end, (1, stride, stride, 1))
+
+
+def conv2d_im2col(x, weight, stride, padding):
+    """`conv2d_reference` as one matmul: the k k shifted (strided) copies of the padded input,
+    concatenated along channels [B, H', W', k k in], times the kernel as [k k in, out]."""
+    _, height, width, in_channels = x.shape
+    kernel_size, _, _, out_channels = weight.shape
+    padded = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    out_height = (height + 2 * padding - kernel_size) // stride + 1
+    out_width = (width + 2 * padding - kernel_size) // stride + 1
+    taps = [
+        _tap(padded, i, j, stride, out_height, out_width)
+        for i in range(kernel_size)
+        for j in range(kernel_size)
+    ]
+    columns = jnp.concatenate(taps, axis=-1)
+    return jnp.matmul(
+        columns, weight.reshape(kernel_size * kernel_size * in_channels, out_channels)
+    )
+
+
 def conv2d_reference(x, weight, stride, padding):
     """XLA's convolution (no bias): x [B, H, W, in], weight [k, k, in, out] -> [B, H', W', out]."""
     return lax.conv_general_dilated(
@@ -131,7 +193,21 @@ def conv2d_reference(x, weight, stride, padding):
     )
 
 
-def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding):
+BAND_BYTES = 2**20
+"""`conv2d_weight_grad` takes its contraction over bands of image rows of about this size (bytes
+of the input's rows), one band at a time, so that its shifted copies stay small. 1 MB measured
+best of 16, 4, 2, 1 and 0.5 MB (the paper step's XLA peak 8.37 / 7.84 / - / 7.64 / - GB, its
+512² decoder conv's weight gradient 1.26 / 0.99 / 0.72 / 0.72 / 0.74 s on one core)."""
+
+
+def weight_grad_band(rows, row_bytes):
+    """Rows per band of `conv2d_weight_grad`: the largest divisor of `rows` whose band of
+    `row_bytes`-byte rows is at most `BAND_BYTES` (at least 1)."""
+    fitting = max(1, BAND_BYTES // row_bytes)
+    return max(count for count in range(1, rows + 1) if rows % count == 0 and count <= fitting)
+
+
+def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding, band_rows=None):
     """The gradient of ``sum(conv2d_reference(x, w) * cotangent)`` w.r.t. w, as matmuls.
 
     Autodiff transposes the convolution into one whose "kernel" is the whole image, which
@@ -139,7 +215,10 @@ def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding):
     contraction over batch and pixels. With stride 1 and fewer output than input channels, the
     cotangent is shifted instead of the input (the smaller copy: k column shifts, row shifts are
     windows of the flattened rows, k matmuls [in, B H W] x [B H W, k out]); otherwise every tap
-    is ``x_shifted^T @ cotangent``.
+    is ``x_shifted^T @ cotangent``. Large images go in bands of rows (`weight_grad_band`), summed
+    in a loop: the copies of one band exist at a time (at the paper's 512² decoder conv, 69 MB
+    of temporaries instead of 961 MB, and 2x faster on one core: the bands stay in cache;
+    bench/README.md, issue 29).
 
     Args:
         x: [B, H, W, in].
@@ -147,56 +226,75 @@ def conv2d_weight_grad(x, cotangent, kernel_size, stride, padding):
         kernel_size: k.
         stride: the convolution's stride.
         padding: zeros on each side of H and W (at most k - 1).
+        band_rows: rows per band, a divisor of H (shifted cotangent) or H' (shifted input);
+            None: `weight_grad_band`'s choice.
 
     Returns:
         [k, k, in, out].
     """
     batch, out_height, out_width, out_channels = cotangent.shape
-    in_channels = x.shape[-1]
-    k = kernel_size
-    contract_rows = (((0,), (0,)), ((), ()))
+    height, width, in_channels = x.shape[1:]
+    k, itemsize = kernel_size, x.dtype.itemsize
     if stride == 1 and out_channels < in_channels:
         # x[q] meets cotangent[q + padding - (i, j)]: shift the (narrower) cotangent. Only the k
         # column shifts are copied; a row shift is a contiguous window of the flattened rows.
         edge = k - 1 - padding
         padded = jnp.pad(cotangent, ((0, 0), (edge, edge), (edge, edge), (0, 0)))
-        height, width = x.shape[1:3]
-        columns = jnp.concatenate(
-            [padded[:, :, k - 1 - j : k - 1 - j + width] for j in range(k)], axis=-1
-        ).reshape(batch, (height + k - 1) * width, k * out_channels)
-        flat_x = x.reshape(batch, height * width, in_channels)
-        rows = [
-            lax.dot_general(
-                flat_x,
-                lax.slice_in_dim(
-                    columns, (k - 1 - i) * width, (k - 1 - i + height) * width, axis=1
-                ),
-                (((0, 1), (0, 1)), ((), ())),
-            )
-            for i in range(k)
-        ]
-        grad = jnp.stack(rows).reshape(k, in_channels, k, out_channels)
-        return grad.transpose(0, 2, 1, 3)
-    padded = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-    flat_cotangent = cotangent.reshape(-1, out_channels)
-    taps = []
-    for i in range(k):
-        for j in range(k):
-            window = lax.slice(
-                padded,
-                (0, i, j, 0),
-                (
-                    batch,
-                    i + stride * (out_height - 1) + 1,
-                    j + stride * (out_width - 1) + 1,
-                    in_channels,
-                ),
-                (1, stride, stride, 1),
-            )
-            taps.append(
-                lax.dot_general(window.reshape(-1, in_channels), flat_cotangent, contract_rows)
-            )
-    return jnp.stack(taps).reshape(k, k, in_channels, out_channels)
+        total_rows, row_bytes = height, batch * width * in_channels * itemsize
+
+        def band(start, rows):  # the sums over input rows [start, start + rows): [k, in, k out]
+            window = lax.dynamic_slice_in_dim(padded, start, rows + k - 1, axis=1)
+            columns = jnp.concatenate(
+                [window[:, :, k - 1 - j : k - 1 - j + width] for j in range(k)], axis=-1
+            ).reshape(batch, (rows + k - 1) * width, k * out_channels)
+            flat_x = lax.dynamic_slice_in_dim(x, start, rows, axis=1)
+            flat_x = flat_x.reshape(batch, rows * width, in_channels)
+            taps = [
+                lax.dot_general(
+                    flat_x,
+                    lax.slice_in_dim(
+                        columns, (k - 1 - i) * width, (k - 1 - i + rows) * width, axis=1
+                    ),
+                    (((0, 1), (0, 1)), ((), ())),
+                )
+                for i in range(k)
+            ]
+            return jnp.stack(taps)
+
+        def finish(grad):
+            return grad.reshape(k, in_channels, k, out_channels).transpose(0, 2, 1, 3)
+    else:
+        padded = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+        total_rows = out_height
+        row_bytes = batch * stride * padded.shape[2] * in_channels * itemsize
+
+        def band(start, rows):  # the sums over output rows [start, start + rows): [k k, in, out]
+            x_rows = lax.dynamic_slice_in_dim(padded, start * stride, stride * (rows - 1) + k, 1)
+            flat_cotangent = lax.dynamic_slice_in_dim(cotangent, start, rows, axis=1)
+            flat_cotangent = flat_cotangent.reshape(-1, out_channels)
+            taps = []
+            for i in range(k):
+                for j in range(k):
+                    window = _tap(x_rows, i, j, stride, rows, out_width)
+                    taps.append(
+                        lax.dot_general(
+                            window.reshape(-1, in_channels),
+                            flat_cotangent,
+                            (((0,), (0,)), ((), ())),
+                        )
+                    )
+            return jnp.stack(taps)
+
+        def finish(grad):
+            return grad.reshape(k, k, in_channels, out_channels)
+
+    rows = weight_grad_band(total_rows, row_bytes) if band_rows is None else band_rows
+    if rows == total_rows:
+        return finish(band(0, rows))
+    # A loop, not unrolled bands: XLA would schedule those side by side, all copies at once.
+    first = band(0, rows)
+    total = lax.fori_loop(1, total_rows // rows, lambda n, acc: acc + band(n * rows, rows), first)
+    return finish(total)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -431,15 +529,18 @@ def mha(params, query, key_value, heads=8):
         )
     head_dim = dim // heads
 
-    def split_heads(tokens):
-        return tokens.reshape(*tokens.shape[:-1], heads, head_dim)
+    def split_heads(tokens):  # [..., L, dim] -> [..., heads, L, head_dim]
+        return jnp.swapaxes(tokens.reshape(*tokens.shape[:-1], heads, head_dim), -3, -2)
 
-    queries = split_heads(linear(params["q"], query))
+    # Heads-major operands and the scale on the queries: XLA:CPU runs the two batched products
+    # 1.5x faster than with the heads axis between tokens and features (DinoV2 at 518², 1370
+    # tokens, 12 heads: 161 instead of 248 ms per block on one core; bench/README.md, issue 29).
+    queries = split_heads(linear(params["q"], query) * (1.0 / math.sqrt(head_dim)))
     keys = split_heads(linear(params["k"], key_value))
     values = split_heads(linear(params["v"], key_value))
-    scores = jnp.einsum("...qhd,...khd->...hqk", queries, keys) / math.sqrt(head_dim)
+    scores = jnp.einsum("...hqd,...hkd->...hqk", queries, keys)
     weights = jax.nn.softmax(scores, axis=-1)
-    attended = jnp.einsum("...hqk,...khd->...qhd", weights, values)
+    attended = jnp.swapaxes(jnp.einsum("...hqk,...hkd->...hqd", weights, values), -3, -2)
     return linear(params["out"], attended.reshape(*attended.shape[:-2], dim))
 
 
