@@ -470,8 +470,24 @@ def test_conv2d_matmul_weight_gradient_equals_autodiff_of_xla_conv(
     check_grads(jax.jit(fast), (params, x), 1, ["rev"])
 
 
-@pytest.mark.parametrize(("kernel", "cin", "cout", "stride", "padding", "h", "w"), CONV_GRAD_CASES)
-@pytest.mark.parametrize("band", ["one row", "two bands"])
+def _banded_rows(kernel, cin, cout, stride, padding, h):
+    """The rows the banded weight gradient splits: the input's (shifted cotangent: stride 1 and
+    out < in) or the output's."""
+    return h if stride == 1 and cout < cin else (h + 2 * padding - kernel) // stride + 1
+
+
+# Every case in bands of one row, and in two equal bands where its rows are even.
+BAND_CASES = [
+    (band, *case)
+    for case in CONV_GRAD_CASES
+    for band in ("one row", "two bands")
+    if band == "one row" or _banded_rows(*case[:6]) % 2 == 0
+]
+
+
+@pytest.mark.parametrize(
+    ("band", "kernel", "cin", "cout", "stride", "padding", "h", "w"), BAND_CASES
+)
 def test_conv2d_weight_gradient_in_bands_equals_autodiff_of_xla_conv(
     x64, monkeypatch, band, kernel, cin, cout, stride, padding, h, w
 ):
@@ -481,10 +497,8 @@ def test_conv2d_weight_gradient_in_bands_equals_autodiff_of_xla_conv(
     x = jnp.asarray(rng.standard_normal((2, h, w, cin)))
     params = {"w": jnp.asarray(rng.standard_normal((kernel, kernel, cin, cout)))}
     shifted_cotangent = stride == 1 and cout < cin
-    rows = h if shifted_cotangent else (h + 2 * padding - kernel) // stride + 1
-    row_bytes = {"one row": 1, "two bands": -(-rows // 2)} if rows % 2 == 0 else {"one row": 1}
-    if band not in row_bytes:
-        pytest.skip("an odd number of rows has no two equal bands")
+    rows = _banded_rows(kernel, cin, cout, stride, padding, h)
+    row_bytes = {"one row": 1, "two bands": rows // 2}
     width = w if shifted_cotangent else w + 2 * padding
     in_row = 2 * (stride if not shifted_cotangent else 1) * width * cin * 8
     monkeypatch.setattr(nn, "BAND_BYTES", row_bytes[band] * in_row)
