@@ -156,12 +156,12 @@ def time_conv(conv: Conv, torch, repeats: int) -> dict:
         )
         times["torch_dx"] = _median_ms(lambda: torch_backward([True, False, False]), repeats)
         times["torch_dw"] = _median_ms(lambda: torch_backward([False, True, False]), repeats)
-    matmul = nn.matmul_weight_grad(k, stride, padding, conv.cin, conv.cout, conv.size)
+    matmul = nn.matmul_weight_grad(k, padding)
     rule = "mm" if matmul else "xla"
     dx = conv.needs_input_grad
     jax_dw = times["jax_dw_mm"] if matmul else times["jax_dw_xla"]
     times["jax_step_ms"] = conv.count * (times["jax_fwd"] + dx * times["jax_dx"] + jax_dw)
-    if k * k * conv.cin >= nn.IM2COL_MIN_DEPTH and conv.out_size**2 <= nn.IM2COL_MAX_PIXELS:
+    if nn.takes_im2col(k, conv.cin, conv.out_size**2):
         # nn.conv2d takes the one-matmul form here: its forward, and its vjp (both gradients)
 
         def im2col(x, w):

@@ -281,6 +281,12 @@ def _light_loop(m, lights, positions, brdf, chunk):
     return _LightLoop((first, second), tuple(shaders), single)
 
 
+def _zero_sums(per_light, *argument_shapes):
+    """Zeros shaped like `per_light`'s output at these argument shapes: a light loop's start."""
+    output = jax.eval_shape(per_light, *argument_shapes)
+    return jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), output)
+
+
 def _scan_lights(loop, per_light, chunk, collect):
     """The one loop over lights: `per_light(k, radiances)` for each light k, summed or stacked.
 
@@ -314,10 +320,8 @@ def _scan_lights(loop, per_light, chunk, collect):
     if collect:
         total = ()
     else:
-        index_shape = jax.ShapeDtypeStruct((), jnp.int32)
         light_shape = tuple(jax.ShapeDtypeStruct(a.shape[1:], a.dtype) for a in (first, second))
-        output = jax.eval_shape(one, index_shape, light_shape)
-        total = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), output)
+        total = _zero_sums(one, jax.ShapeDtypeStruct((), jnp.int32), light_shape)
     indices = jnp.arange(first.shape[0], dtype=jnp.int32)
     total, stacked = lax.scan(body, total, (indices, (first, second)), unroll=chunk)
     return stacked if collect else total
@@ -671,8 +675,7 @@ def render_first(m, lights, count, positions=None, brdf=hafmat_bsdf):
     def one(index):
         return shader((first[index], second[index]))
 
-    shape = jax.eval_shape(one, jax.ShapeDtypeStruct((), jnp.int32))
-    zero = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
+    zero = _zero_sums(one, jax.ShapeDtypeStruct((), jnp.int32))
 
     def add_light(state):
         index, total = state

@@ -107,16 +107,12 @@ def conv2d(params, x, stride=1, padding=None):
     if padding is None:
         padding = kernel_size // 2
     weight = weight.astype(x.dtype)
-    out_channels = weight.shape[-1]
     out_pixels = math.prod(
         (side + 2 * padding - kernel_size) // stride + 1 for side in x.shape[1:3]
     )
-    if (
-        kernel_size * kernel_size * in_channels >= IM2COL_MIN_DEPTH
-        and out_pixels <= IM2COL_MAX_PIXELS
-    ):
+    if takes_im2col(kernel_size, in_channels, out_pixels):
         y = conv2d_im2col(x, weight, stride, padding)
-    elif matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, x.shape[1]):
+    elif matmul_weight_grad(kernel_size, padding):
         y = _conv_fast_grad(x, weight, stride, padding)
     else:
         y = conv2d_reference(x, weight, stride, padding)
@@ -130,18 +126,17 @@ MAX_MATMUL_GRAD_KERNEL = 3
 patch embedding) keep XLA's."""
 
 
-def matmul_weight_grad(kernel_size, stride, padding, in_channels, out_channels, height):
+def matmul_weight_grad(kernel_size, padding):
     """Whether `conv2d` takes `conv2d_weight_grad` (matmuls) for its weight gradient.
 
     Kernels up to `MAX_MATMUL_GRAD_KERNEL` with padding below the kernel side, whatever the
-    channels and image size (input [B, height, W, in_channels]). Measured per layer on every 3x3
+    channels and image size. Measured per layer on every 3x3
     shape of the paper preset at 512² (`bench.profile_layers`, one core, three runs, 2026-12-18):
     with more than 16² outputs the matmul form was 1.25-8.7x faster than XLA's own weight
     gradient at every shape, wide channels included (4 -> 64 at 512²: 1.08x in one run); with
     16² outputs or fewer (the wide deep blocks) neither won in every run (0.7-1.7x), and those
     convolutions take `conv2d_im2col` instead. No channel or size threshold measured better.
     """
-    del stride, in_channels, out_channels, height
     return kernel_size <= MAX_MATMUL_GRAD_KERNEL and padding < kernel_size
 
 
@@ -153,6 +148,14 @@ backward by autodiff: XLA:CPU's convolutions are slow on such small, wide images
 blocks; measured on one core, 2026-12-18, forward + input and weight gradients: 2048 -> 1024 at
 8² 422 -> 111 ms, 1536 -> 512 at 16² 224 -> 97 ms, 1024 -> 1024 at 8² to 4², stride 2, 131 ->
 36 ms; at 32² it is no faster, so larger images keep XLA's convolution)."""
+
+
+def takes_im2col(kernel_size, in_channels, out_pixels):
+    """Whether `conv2d` computes a convolution as `conv2d_im2col` (see `IM2COL_MIN_DEPTH`)."""
+    return (
+        kernel_size * kernel_size * in_channels >= IM2COL_MIN_DEPTH
+        and out_pixels <= IM2COL_MAX_PIXELS
+    )
 
 
 def _tap(padded, i, j, stride, rows, columns):

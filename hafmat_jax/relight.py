@@ -324,8 +324,8 @@ def render_frames(materials: bsdf.Materials, mask, lights, brdf=bsdf.hafmat_bsdf
     per_device = -(-tiles // (calls * len(devices)))
     per_call = per_device * len(devices) * tile  # every call the same shape: one compile
     render = _tile_renderer(devices)
-    directions = np.asarray(lights[0])
-    if isinstance(lights, bsdf.DirectionalLights):
+    directions = np.asarray(lights[0]) if isinstance(lights, bsdf.DirectionalLights) else None
+    if directions is not None:  # culled: pixels grouped by normal first
         inside = inside[by_normal(flat[0][inside])]
     # Tile t of a call goes to device t % D, so that each device gets tiles of every direction
     # (tiles facing the lights take longer).
@@ -339,7 +339,7 @@ def render_frames(materials: bsdf.Materials, mask, lights, brdf=bsdf.hafmat_bsdf
             return array[padded].reshape(-1, 1, tile, array.shape[-1])
 
         reach = None
-        if isinstance(lights, bsdf.DirectionalLights):
+        if directions is not None:
             reach = lights_in_reach(gather(flat[0]).reshape(-1, tile, 3), directions)
         shaded = render(
             bsdf.Materials(*(gather(a) for a in flat)),
